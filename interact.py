@@ -1,0 +1,704 @@
+"""InterACT: Inter-dependency aware Action Chunking with hierarchical attention Transformers.
+
+One-file reference implementation of Lee et al., CoRL 2024 ("the paper"), and of the ACT baseline it
+is compared against (Zhao et al., RSS 2023). Read top to bottom, it follows the paper:
+
+    primitives        sinusoidal positions, transformer layers, ResNet18 backbone with frozen BN
+    Sec. 3.1          hierarchical attention encoder: segment-wise + cross-segment layers, CLS tokens
+                      (Algorithm 1), stacked interleaved
+    Sec. 3.2          multi-arm decoder: two arm decoders and a synchronization block (Algorithm 2)
+    Sec. 3.3          CVAE as in ACT (beta = 10, Appendix C), L1 + KL loss
+    models            InterACT, and ACT (with every decoder layer live)
+    run time          TemporalEnsembler, ChunkExecutor, Policy (normalisation + action selection),
+                      save_policy / load_policy (checkpoints that load with weights_only=True)
+
+Imports only torch, numpy and the standard library, so the file can be copied alone.
+
+Shape legend:
+    B      batch                      k      chunk size (actions predicted per query)
+    D      model width (d_model)      A      action / state width, 14 = two arms x (6 joints + gripper)
+    J      joints per arm, 7          C      CLS tokens of one segment (7 per arm, 5 visual)
+    n_cam  cameras                    H, W   image height and width
+    h, w   feature-map size (H/32, W/32)   N = n_cam * h * w visual tokens
+    L      latent width (32)          S      a token sequence's length
+"""
+import dataclasses
+import math
+import os
+from collections import deque
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# ----------------------------------------------------------------------------------------------------
+# Configuration (Appendix C)
+
+
+@dataclasses.dataclass
+class InterACTConfig:
+    # robot: two arms, each 6 joints + 1 gripper; arm1 (left) first, as in ALOHA
+    state_dim: int = 14
+    cameras: tuple = ("top",)
+    image_size: tuple = (480, 640)  # (H, W) the data is recorded at; the model accepts any size
+    # transformer, shared by InterACT and ACT (Appendix C, "common hyperparameters")
+    d_model: int = 512
+    n_heads: int = 8
+    dim_feedforward: int = 3200
+    dropout: float = 0.1
+    chunk_size: int = 50  # k; ACT used 100, InterACT 50
+    # hierarchical attention encoder (Appendix C): 3 segment-wise and 3 cross-segment layers,
+    # interleaved, so 3 blocks of (segment-wise layer, cross-segment layer)
+    encoder_blocks: int = 3
+    n_cls_arm: int = 7  # CLS tokens prepended to each arm's joint segment
+    n_cls_visual: int = 5  # CLS tokens prepended to the visual segment
+    # multi-arm decoder (Appendix C): 4 layers per arm, 1 synchronization block
+    decoder_layers: int = 4
+    sync_after: int = 2  # the sync block sits after this many arm-decoder layers (official code: 2)
+    sync_layers: int = 1
+    # ablations of Table 2; all on is the full model
+    cls_to_decoder: bool = True  # CLS tokens of the other arm and of vision join each arm's memory
+    cross_segment: bool = True  # cross-segment layers between the segment-wise layers
+    sync_block: bool = True  # synchronization block between the arm decoders
+    # ACT baseline (Appendix C, "unique hyperparameters of ACT")
+    act_encoder_layers: int = 4
+    act_decoder_layers: int = 7
+    # CVAE, as in ACT
+    latent_dim: int = 32
+    cvae_encoder_layers: int = 4
+    kl_weight: float = 10.0  # beta
+    # optimisation (Appendix C and ACT): AdamW, no schedule
+    lr: float = 1e-5
+    lr_backbone: float = 1e-5
+    weight_decay: float = 1e-4
+    batch_size: int = 8
+
+    def __post_init__(self):
+        self.cameras = tuple(self.cameras)
+        self.image_size = tuple(self.image_size)
+        if self.state_dim % 2:
+            raise ValueError(f"state_dim must be even (two arms), got {self.state_dim}")
+        if self.d_model % self.n_heads or self.d_model % 4:
+            raise ValueError(f"d_model must be a multiple of n_heads and of 4, got d_model={self.d_model}, n_heads={self.n_heads}")
+        if not 0 <= self.sync_after <= self.decoder_layers:
+            raise ValueError(f"sync_after must be in 0..decoder_layers={self.decoder_layers}, got {self.sync_after}")
+        if not self.cameras:
+            raise ValueError("cameras must name at least one camera, got ()")
+
+    @property
+    def arm_dim(self):  # J: values per arm (6 joints + gripper)
+        return self.state_dim // 2
+
+    @classmethod
+    def preset(cls, name, **overrides):
+        """Named configurations: "paper" (Appendix C) and "cpu" (the reduced one train.py runs on 2 CPU
+        cores: same code path, smaller sizes, and a learning rate for a from-scratch backbone)."""
+        presets = {
+            "paper": {},
+            "cpu": dict(image_size=(120, 160), d_model=128, n_heads=4, dim_feedforward=512,
+                        encoder_blocks=2, decoder_layers=2, sync_after=1, act_encoder_layers=2,
+                        act_decoder_layers=2, cvae_encoder_layers=2, lr=1e-4, lr_backbone=1e-4),
+        }
+        if name not in presets:
+            raise ValueError(f"unknown preset {name!r}, expected one of {sorted(presets)}")
+        return cls(**{**presets[name], **overrides})
+
+    def to_dict(self):
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d):
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - fields
+        if unknown:
+            raise ValueError(f"unknown config fields {sorted(unknown)}, expected a subset of {sorted(fields)}")
+        return cls(**d)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Primitives
+
+
+def sinusoid_1d(n, d):
+    """Fixed sinusoidal positions (Vaswani et al.), (n, d)."""
+    pos = torch.arange(n, dtype=torch.float32)[:, None]  # (n, 1)
+    freq = torch.exp(torch.arange(0, d, 2, dtype=torch.float32) * (-math.log(10000.0) / d))  # (d/2,)
+    table = torch.zeros(n, d)
+    table[:, 0::2] = torch.sin(pos * freq)
+    table[:, 1::2] = torch.cos(pos * freq)
+    return table  # (n, d)
+
+
+def sinusoid_2d(h, w, d):
+    """2-D sinusoidal positions of a feature map, as DETR/ACT: half the channels encode the row,
+    half the column, each normalised to [0, 2 pi]. Returns (h * w, d), row-major like flatten(2)."""
+    half = d // 2
+    y = torch.linspace(0, 2 * math.pi, h)[:, None].expand(h, w)  # (h, w)
+    x = torch.linspace(0, 2 * math.pi, w)[None, :].expand(h, w)  # (h, w)
+    freq = 10000.0 ** (-torch.arange(0, half, 2, dtype=torch.float32) / half)  # (half/2,)
+
+    def encode(v):
+        angles = v[..., None] * freq * 10  # (h, w, half/2); x10 spreads [0, 2 pi] over more phase
+        return torch.stack([angles.sin(), angles.cos()], dim=-1).flatten(-2)  # (h, w, half)
+
+    return torch.cat([encode(y), encode(x)], dim=-1).flatten(0, 1)  # (h * w, d)
+
+
+class EncoderLayer(nn.Module):
+    """Pre-norm transformer layer: self-attention + feed-forward. Positions are added to queries and
+    keys at every layer (DETR/ACT style), not to values. Pre-norm trains from scratch more stably at
+    the CPU preset's learning rate than ACT's post-norm."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(cfg.d_model)
+        self.attn = nn.MultiheadAttention(cfg.d_model, cfg.n_heads, dropout=cfg.dropout, batch_first=True)
+        self.norm2 = nn.LayerNorm(cfg.d_model)
+        self.ff = nn.Sequential(nn.Linear(cfg.d_model, cfg.dim_feedforward), nn.ReLU(), nn.Dropout(cfg.dropout),
+                                nn.Linear(cfg.dim_feedforward, cfg.d_model))
+        self.dropout = nn.Dropout(cfg.dropout)
+
+    def forward(self, x, pos, key_padding_mask=None):  # x, pos: (B, S, D); mask: (B, S) True = ignore
+        h = self.norm1(x)
+        x = x + self.dropout(self.attn(h + pos, h + pos, h, key_padding_mask=key_padding_mask, need_weights=False)[0])
+        return x + self.dropout(self.ff(self.norm2(x)))  # (B, S, D)
+
+
+class DecoderLayer(nn.Module):
+    """Pre-norm transformer decoder layer: self-attention over the action queries, cross-attention
+    to the memory, feed-forward."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        d = cfg.d_model
+        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.self_attn = nn.MultiheadAttention(d, cfg.n_heads, dropout=cfg.dropout, batch_first=True)
+        self.cross_attn = nn.MultiheadAttention(d, cfg.n_heads, dropout=cfg.dropout, batch_first=True)
+        self.ff = nn.Sequential(nn.Linear(d, cfg.dim_feedforward), nn.ReLU(), nn.Dropout(cfg.dropout),
+                                nn.Linear(cfg.dim_feedforward, d))
+        self.dropout = nn.Dropout(cfg.dropout)
+
+    def forward(self, x, query_pos, memory, memory_pos):  # x, query_pos: (B, k, D); memory*: (B, S, D)
+        h = self.norm1(x)
+        x = x + self.dropout(self.self_attn(h + query_pos, h + query_pos, h, need_weights=False)[0])
+        h = self.norm2(x)
+        x = x + self.dropout(self.cross_attn(h + query_pos, memory + memory_pos, memory, need_weights=False)[0])
+        return x + self.dropout(self.ff(self.norm3(x)))  # (B, k, D)
+
+
+# ----------------------------------------------------------------------------------------------------
+# ResNet18 backbone. Parameter and buffer names are torchvision's, so an ImageNet state dict from a
+# local file loads with load_torchvision_resnet18 (no weights can be downloaded by this file).
+
+
+class FrozenBatchNorm2d(nn.Module):
+    """Batch norm with fixed statistics and affine parameters, all buffers (as in DETR and ACT): with
+    batches of 8 learned statistics are noise. Freshly built it is the identity."""
+
+    def __init__(self, n):
+        super().__init__()
+        for name, value in [("weight", torch.ones(n)), ("bias", torch.zeros(n)),
+                            ("running_mean", torch.zeros(n)), ("running_var", torch.ones(n))]:
+            self.register_buffer(name, value)
+
+    def forward(self, x):  # (B, c, h, w)
+        scale = self.weight * (self.running_var + 1e-5).rsqrt()
+        shift = self.bias - self.running_mean * scale
+        return x * scale[None, :, None, None] + shift[None, :, None, None]
+
+
+class BasicBlock(nn.Module):
+    def __init__(self, c_in, c_out, stride):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.bn1 = FrozenBatchNorm2d(c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.bn2 = FrozenBatchNorm2d(c_out)
+        self.downsample = None
+        if stride != 1 or c_in != c_out:
+            self.downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), FrozenBatchNorm2d(c_out))
+
+    def forward(self, x):
+        identity = x if self.downsample is None else self.downsample(x)
+        out = F.relu(self.bn1(self.conv1(x)))
+        return F.relu(self.bn2(self.conv2(out)) + identity)
+
+
+class ResNet18(nn.Module):
+    """ResNet18 up to layer4 (no pooling, no fc): (B, 3, H, W) -> (B, 512, H/32, W/32)."""
+
+    channels = 512
+
+    def __init__(self):
+        super().__init__()
+        self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+        self.bn1 = FrozenBatchNorm2d(64)
+        widths = [64, 64, 128, 256, 512]
+        for i in range(1, 5):
+            stride = 1 if i == 1 else 2
+            setattr(self, f"layer{i}", nn.Sequential(BasicBlock(widths[i - 1], widths[i], stride),
+                                                     BasicBlock(widths[i], widths[i], 1)))
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        # From scratch the frozen BN is the identity, so nothing rescales the residual sum: scale each
+        # block's last conv down so that activations do not double block after block.
+        for m in self.modules():
+            if isinstance(m, BasicBlock):
+                m.conv2.weight.data.mul_(0.2)
+
+    def forward(self, x):  # (B, 3, H, W)
+        x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)  # (B, 64, H/4, W/4)
+        return self.layer4(self.layer3(self.layer2(self.layer1(x))))  # (B, 512, H/32, W/32)
+
+
+def load_torchvision_resnet18(backbone, path):
+    """Load a torchvision resnet18 state dict (e.g. ImageNet weights saved with torch.save) from a local
+    file into `backbone`; fc is dropped, num_batches_tracked is ignored."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = {k: v for k, v in state.items() if not k.startswith("fc.") and not k.endswith("num_batches_tracked")}
+    backbone.load_state_dict(state, strict=True)
+
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class VisualTokens(nn.Module):
+    """All cameras' images -> one sequence of visual tokens with 2-D sinusoidal positions (Sec. 3.1:
+    "convert and flatten the images along the spatial dimension"). Images come in [0, 1] and are
+    ImageNet-normalised here, so every caller feeds the same thing."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.backbone = ResNet18()
+        self.project = nn.Conv2d(ResNet18.channels, cfg.d_model, 1)  # 1x1 projection to D
+        self.camera_embed = nn.Parameter(torch.randn(len(cfg.cameras), cfg.d_model) * 0.02)  # which camera
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images):  # (B, n_cam, 3, H, W)
+        b, n_cam = images.shape[:2]
+        x = (images.flatten(0, 1) - self.mean) / self.std  # (B * n_cam, 3, H, W)
+        feat = self.project(self.backbone(x))  # (B * n_cam, D, h, w)
+        d, h, w = feat.shape[1:]
+        tokens = feat.flatten(2).transpose(1, 2).reshape(b, n_cam * h * w, d)  # (B, N, D)
+        pos = sinusoid_2d(h, w, d).to(feat)[None, None] + self.camera_embed[None, :, None]  # (1, n_cam, h*w, D)
+        return tokens, pos.reshape(1, n_cam * h * w, d).expand(b, -1, -1)  # (B, N, D) twice
+
+
+# ----------------------------------------------------------------------------------------------------
+# CVAE encoder (as in ACT; the paper's beta = 10 implies it). It sees qpos and the action chunk, not the
+# images, and outputs the mean and log-variance of the style latent z.
+
+
+class CVAEEncoder(nn.Module):
+    def __init__(self, cfg):
+        super().__init__()
+        d = cfg.d_model
+        self.cls = nn.Parameter(torch.randn(1, 1, d) * 0.02)
+        self.qpos_proj = nn.Linear(cfg.state_dim, d)
+        self.action_proj = nn.Linear(cfg.state_dim, d)
+        self.layers = nn.ModuleList([EncoderLayer(cfg) for _ in range(cfg.cvae_encoder_layers)])
+        self.norm = nn.LayerNorm(d)
+        self.to_latent = nn.Linear(d, 2 * cfg.latent_dim)
+        self.register_buffer("pos", sinusoid_1d(cfg.chunk_size + 2, d)[None], persistent=False)  # (1, k+2, D)
+
+    def forward(self, qpos, actions, is_pad):  # (B, A), (B, k, A), (B, k)
+        b = qpos.shape[0]
+        x = torch.cat([self.cls.expand(b, -1, -1), self.qpos_proj(qpos)[:, None], self.action_proj(actions)], 1)  # (B, k+2, D)
+        mask = torch.cat([torch.zeros(b, 2, dtype=torch.bool, device=is_pad.device), is_pad], 1)  # (B, k+2)
+        for layer in self.layers:
+            x = layer(x, self.pos, key_padding_mask=mask)
+        mu, logvar = self.to_latent(self.norm(x[:, 0])).chunk(2, dim=-1)  # (B, L) each
+        return mu, logvar
+
+
+def kl_divergence(mu, logvar):
+    """KL(N(mu, exp(logvar)) || N(0, I)), summed over latent dims, averaged over the batch (ACT)."""
+    return (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(-1).mean()
+
+
+# ----------------------------------------------------------------------------------------------------
+# Shared by InterACT and ACT: input checks, the CVAE, and the loss. Subclasses implement
+# predict(qpos, images, z) -> (B, k, A).
+
+
+class ActionChunkingModel(nn.Module):
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = cfg
+        self.cvae_encoder = CVAEEncoder(cfg)
+
+    def check_inputs(self, qpos, images, actions, is_pad):
+        cfg = self.cfg
+        if qpos.ndim != 2 or qpos.shape[1] != cfg.state_dim:
+            raise ValueError(f"qpos must be (B, {cfg.state_dim}), got {tuple(qpos.shape)}")
+        b = qpos.shape[0]
+        n_cam = len(cfg.cameras)
+        if images.ndim != 5 or images.shape[:3] != (b, n_cam, 3):
+            raise ValueError(f"images must be (B={b}, n_cam={n_cam}, 3, H, W), got {tuple(images.shape)}")
+        named = [("qpos", qpos), ("images", images)]
+        if actions is not None:
+            k = cfg.chunk_size
+            if actions.shape != (b, k, cfg.state_dim):
+                raise ValueError(f"actions must be (B={b}, k={k}, {cfg.state_dim}), got {tuple(actions.shape)}")
+            if is_pad is not None and (is_pad.shape != (b, k) or is_pad.dtype != torch.bool):
+                raise ValueError(f"is_pad must be a bool tensor (B={b}, k={k}), got {is_pad.dtype} {tuple(is_pad.shape)}")
+            named.append(("actions", actions))
+        for name, t in named:
+            if not torch.isfinite(t).all():
+                raise ValueError(f"{name} contains NaN or inf")
+
+    def forward(self, qpos, images, actions=None, is_pad=None):
+        """qpos (B, A) and actions (B, k, A) normalised; images (B, n_cam, 3, H, W) in [0, 1]; is_pad
+        (B, k) True past the episode end. Returns a_hat (B, k, A) and the losses ({} without actions)."""
+        self.check_inputs(qpos, images, actions, is_pad)
+        b = qpos.shape[0]
+        if actions is None:  # inference: z is the prior's mean (ACT)
+            z = qpos.new_zeros(b, self.cfg.latent_dim)  # (B, L)
+            return self.predict(qpos, images, z), {}
+        if is_pad is None:
+            is_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
+        mu, logvar = self.cvae_encoder(qpos, actions, is_pad)  # (B, L) each
+        z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)  # reparameterised sample, (B, L)
+        a_hat = self.predict(qpos, images, z)  # (B, k, A)
+        # L1 over the valid (non-padded) steps, divided by their number of entries, not by B * k * A
+        valid = (~is_pad)[..., None].to(a_hat.dtype)  # (B, k, 1)
+        l1 = ((a_hat - actions).abs() * valid).sum() / (valid.sum() * actions.shape[-1]).clamp(min=1)
+        kl = kl_divergence(mu, logvar)
+        return a_hat, {"loss": l1 + self.cfg.kl_weight * kl, "l1": l1, "kl": kl}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Sec. 3.1, Algorithm 1: the hierarchical attention encoder.
+
+
+class HierarchicalAttentionEncoder(nn.Module):
+    """Three segments, arm1 joints, arm2 joints and visual features, each with its CLS tokens prepended.
+    A block is one segment-wise layer (ONE set of weights, applied to each segment on its own: no
+    attention across segments) followed by one cross-segment layer over all CLS tokens, whose outputs
+    are written back into their segments before the next block (interleaved stacking)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        d, j = cfg.d_model, cfg.arm_dim
+        self.cfg = cfg
+        self.joint_embed = nn.Linear(1, d)  # one token per joint, one shared embedding (Sec. 3.1) ...
+        self.joint_id = nn.Parameter(torch.randn(2 * j, d) * 0.02)  # ... plus which joint it is
+        self.cls_tokens = nn.ParameterDict({
+            "arm1": nn.Parameter(torch.randn(cfg.n_cls_arm, d) * 0.02),
+            "arm2": nn.Parameter(torch.randn(cfg.n_cls_arm, d) * 0.02),
+            "visual": nn.Parameter(torch.randn(cfg.n_cls_visual, d) * 0.02)})
+        # positions inside a segment (Algorithm 1 line 7); image tokens bring 2-D sinusoids instead
+        self.arm_pos = nn.Parameter(torch.randn(cfg.n_cls_arm + j, d) * 0.02)
+        self.visual_cls_pos = nn.Parameter(torch.randn(cfg.n_cls_visual, d) * 0.02)
+        # the CLS tokens' own positions in the cross-segment sequence (Algorithm 1 line 13)
+        self.cross_pos = nn.Parameter(torch.randn(2 * cfg.n_cls_arm + cfg.n_cls_visual, d) * 0.02)
+        self.segment_encoder = nn.ModuleList([EncoderLayer(cfg) for _ in range(cfg.encoder_blocks)])
+        self.cross_segment_encoder = nn.ModuleList(
+            [EncoderLayer(cfg) for _ in range(cfg.encoder_blocks if cfg.cross_segment else 0)])
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, qpos, visual, visual_pos):  # (B, A), (B, N, D), (B, N, D)
+        cfg, b = self.cfg, qpos.shape[0]
+        c_arm, c_vis, j = cfg.n_cls_arm, cfg.n_cls_visual, cfg.arm_dim
+        joints = self.joint_embed(qpos[..., None]) + self.joint_id  # (B, 2J, D)
+        arms = torch.stack([  # Algorithm 1 line 6: S_i' = [CLS_i, S_i]
+            torch.cat([self.cls_tokens["arm1"].expand(b, -1, -1), joints[:, :j]], 1),
+            torch.cat([self.cls_tokens["arm2"].expand(b, -1, -1), joints[:, j:]], 1)], 1)  # (B, 2, C+J, D)
+        arms = arms.flatten(0, 1)  # (2B, C+J, D): both arm segments as separate batch items
+        arm_pos = self.arm_pos.expand(2 * b, -1, -1)  # (2B, C+J, D)
+        vis = torch.cat([self.cls_tokens["visual"].expand(b, -1, -1), visual], 1)  # (B, C_vis + N, D)
+        vis_pos = torch.cat([self.visual_cls_pos.expand(b, -1, -1), visual_pos], 1)  # (B, C_vis + N, D)
+        cross_pos = self.cross_pos.expand(b, -1, -1)  # (B, 2 C + C_vis, D)
+
+        for i, segment_layer in enumerate(self.segment_encoder):
+            # segment-wise: the same weights on each segment on its own (Algorithm 1 line 9)
+            arms = segment_layer(arms, arm_pos)  # (2B, C+J, D)
+            vis = segment_layer(vis, vis_pos)  # (B, C_vis + N, D)
+            if cfg.cross_segment:
+                # cross-segment over all CLS tokens (Algorithm 1 lines 12-15), written back in place
+                arm_cls = arms[:, :c_arm].reshape(b, 2 * c_arm, -1)  # (B, 2C, D): arm1's then arm2's
+                cls = torch.cat([arm_cls, vis[:, :c_vis]], 1)  # (B, 2C + C_vis, D)
+                cls = self.cross_segment_encoder[i](cls, cross_pos)  # (B, 2C + C_vis, D)
+                arms = torch.cat([cls[:, :2 * c_arm].reshape(2 * b, c_arm, -1), arms[:, c_arm:]], 1)  # (2B, C+J, D)
+                vis = torch.cat([cls[:, 2 * c_arm:], vis[:, c_vis:]], 1)  # (B, C_vis + N, D)
+
+        arms, vis = self.norm(arms).reshape(b, 2, c_arm + j, -1), self.norm(vis)  # (B, 2, C+J, D), (B, C_vis+N, D)
+        arm_pos = arm_pos.reshape(b, 2, c_arm + j, -1)
+        # Algorithm 1 line 16: {CLS_arm1, S'_arm1, CLS_arm2, S'_arm2, CLS_visual, S'_visual}, as (tokens, pos)
+        return {
+            "cls_arm1": (arms[:, 0, :c_arm], arm_pos[:, 0, :c_arm]), "arm1": (arms[:, 0, c_arm:], arm_pos[:, 0, c_arm:]),
+            "cls_arm2": (arms[:, 1, :c_arm], arm_pos[:, 1, :c_arm]), "arm2": (arms[:, 1, c_arm:], arm_pos[:, 1, c_arm:]),
+            "cls_visual": (vis[:, :c_vis], vis_pos[:, :c_vis]), "visual": (vis[:, c_vis:], vis_pos[:, c_vis:]),
+        }
+
+
+# ----------------------------------------------------------------------------------------------------
+# Sec. 3.2, Algorithm 2: the multi-arm decoder.
+
+
+class MultiArmDecoder(nn.Module):
+    """Two arm decoders run in parallel on their own memories; after `sync_after` layers the
+    synchronization block (self-attention over both arms' intermediate queries) shares information
+    between them; then the rest of the layers; then one 7-value head per arm.
+
+    Where the paper is open we chose: the sync block sits after layer 2 of 4 (`sync_after`, as the
+    official code), with residuals like any transformer layer; the CVAE latent z enters as one extra
+    memory token of both arms (the paper does not say; ACT puts it in its encoder input, which here
+    would make it one segment's token)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        d = cfg.d_model
+        self.cfg = cfg
+        self.arm_decoders = nn.ModuleList(
+            [nn.ModuleList([DecoderLayer(cfg) for _ in range(cfg.decoder_layers)]) for _ in range(2)])
+        self.sync_block = nn.ModuleList([EncoderLayer(cfg) for _ in range(cfg.sync_layers if cfg.sync_block else 0)])
+        self.arm_embed = nn.Parameter(torch.randn(2, 1, d) * 0.02)  # tells the sync block whose query is whose
+        self.target_tokens = nn.Parameter(torch.randn(2, cfg.chunk_size, d) * 0.02)  # T_pos, one set per arm
+        self.latent_pos = nn.Parameter(torch.randn(1, 1, d) * 0.02)
+        self.norms = nn.ModuleList([nn.LayerNorm(d) for _ in range(2)])
+        self.heads = nn.ModuleList([nn.Linear(d, cfg.arm_dim) for _ in range(2)])
+
+    def memories(self, enc, latent):  # enc: encoder outputs; latent: (B, 1, D)
+        """Algorithm 2 lines 8 and 13: arm1 sees {S_arm1, CLS_arm2, CLS_visual, S_visual}, arm2 the
+        mirror; without CLS tokens to the decoder (Table 2) only {S_arm, S_visual}."""
+        names = {"arm1": ["arm1", "cls_arm2", "cls_visual", "visual"],
+                 "arm2": ["cls_arm1", "arm2", "cls_visual", "visual"]}
+        out = []
+        for arm in ("arm1", "arm2"):
+            parts = [n for n in names[arm] if self.cfg.cls_to_decoder or not n.startswith("cls")]
+            tokens = torch.cat([latent] + [enc[n][0] for n in parts], 1)  # (B, S, D)
+            pos = torch.cat([self.latent_pos.expand(latent.shape[0], -1, -1)] + [enc[n][1] for n in parts], 1)
+            out.append((tokens, pos))
+        return out
+
+    def forward(self, enc, latent):
+        memories = self.memories(enc, latent)
+        b = latent.shape[0]
+        query_pos = [self.target_tokens[a].expand(b, -1, -1) for a in range(2)]  # 2 x (B, k, D)
+        x = [q.clone() for q in query_pos]  # target tokens start as their positional embeddings
+        for i in range(self.cfg.decoder_layers):
+            if i == self.cfg.sync_after and self.cfg.sync_block:
+                x = self.synchronize(x, query_pos)
+            x = [self.arm_decoders[a][i](x[a], query_pos[a], *memories[a]) for a in range(2)]  # 2 x (B, k, D)
+        if self.cfg.sync_after == self.cfg.decoder_layers and self.cfg.sync_block:
+            x = self.synchronize(x, query_pos)
+        return torch.cat([self.heads[a](self.norms[a](x[a])) for a in range(2)], -1)  # (B, k, 2J): arm1, arm2
+
+    def synchronize(self, x, query_pos):  # Algorithm 2 lines 17-21
+        k = x[0].shape[1]
+        both = torch.cat(x, 1)  # (B, 2k, D): concatenated arm outputs
+        pos = torch.cat([query_pos[a] + self.arm_embed[a] for a in range(2)], 1)  # (B, 2k, D)
+        for layer in self.sync_block:
+            both = layer(both, pos)
+        return [both[:, :k], both[:, k:]]  # split back, 2 x (B, k, D)
+
+
+class InterACT(ActionChunkingModel):
+    """Visual tokens -> hierarchical attention encoder -> multi-arm decoder (Fig. 1)."""
+
+    def __init__(self, cfg=None):
+        cfg = cfg or InterACTConfig()
+        super().__init__(cfg)
+        self.visual = VisualTokens(cfg)
+        self.encoder = HierarchicalAttentionEncoder(cfg)
+        self.latent_proj = nn.Linear(cfg.latent_dim, cfg.d_model)
+        self.decoder = MultiArmDecoder(cfg)
+
+    def predict(self, qpos, images, z):  # (B, A), (B, n_cam, 3, H, W), (B, L)
+        visual, visual_pos = self.visual(images)  # (B, N, D) twice
+        enc = self.encoder(qpos, visual, visual_pos)
+        return self.decoder(enc, self.latent_proj(z)[:, None])  # (B, k, A)
+
+
+class ACT(ActionChunkingModel):
+    """The baseline: one transformer encoder over [latent, qpos, image tokens], one decoder with k
+    learned queries, one linear head. Unlike ACT's published code, the head reads the LAST decoder
+    layer, so all decoder layers are trained."""
+
+    def __init__(self, cfg=None):
+        cfg = cfg or InterACTConfig()
+        super().__init__(cfg)
+        d = cfg.d_model
+        self.visual = VisualTokens(cfg)
+        self.latent_proj = nn.Linear(cfg.latent_dim, d)
+        self.qpos_proj = nn.Linear(cfg.state_dim, d)
+        self.extra_pos = nn.Parameter(torch.randn(1, 2, d) * 0.02)  # learned positions of latent and qpos
+        self.encoder = nn.ModuleList([EncoderLayer(cfg) for _ in range(cfg.act_encoder_layers)])
+        self.encoder_norm = nn.LayerNorm(d)
+        self.queries = nn.Parameter(torch.randn(1, cfg.chunk_size, d) * 0.02)
+        self.decoder = nn.ModuleList([DecoderLayer(cfg) for _ in range(cfg.act_decoder_layers)])
+        self.decoder_norm = nn.LayerNorm(d)
+        self.head = nn.Linear(d, cfg.state_dim)
+
+    def predict(self, qpos, images, z):
+        b = qpos.shape[0]
+        visual, visual_pos = self.visual(images)  # (B, N, D) twice
+        x = torch.cat([self.latent_proj(z)[:, None], self.qpos_proj(qpos)[:, None], visual], 1)  # (B, 2+N, D)
+        pos = torch.cat([self.extra_pos.expand(b, -1, -1), visual_pos], 1)  # (B, 2+N, D)
+        for layer in self.encoder:
+            x = layer(x, pos)
+        memory = self.encoder_norm(x)
+        query_pos = self.queries.expand(b, -1, -1)  # (B, k, D)
+        y = query_pos.clone()
+        for layer in self.decoder:
+            y = layer(y, query_pos, memory, pos)  # (B, k, D)
+        return self.head(self.decoder_norm(y))  # (B, k, A)
+
+
+MODELS = {"interact": InterACT, "act": ACT}
+
+# ----------------------------------------------------------------------------------------------------
+# Run time: temporal ensembling (ACT), open-loop chunk execution, and the policy wrapper.
+
+
+class TemporalEnsembler:
+    """ACT's temporal ensembling. The policy is queried every step; the action for the current step is
+    the weighted average of every chunk predicted so far that covers it, with weights exp(-m * i),
+    i = 0 for the OLDEST prediction (so, with m > 0, older predictions weigh more, as in ACT)."""
+
+    def __init__(self, chunk_size, m=0.01):
+        if chunk_size < 1 or m < 0:
+            raise ValueError(f"need chunk_size >= 1 and m >= 0, got chunk_size={chunk_size}, m={m}")
+        self.chunk_size, self.m = chunk_size, m
+        self.reset()
+
+    def reset(self):
+        self.chunks = deque()  # (chunk (B, k, A), steps since it was predicted), oldest first
+
+    def update(self, actions):  # (B, k, A) predicted at the current step -> (B, A) to execute now
+        if actions.ndim != 3 or actions.shape[1] != self.chunk_size:
+            raise ValueError(f"actions must be (B, k={self.chunk_size}, A), got {tuple(actions.shape)}")
+        self.chunks.append([actions, 0])
+        candidates = torch.stack([c[:, age] for c, age in self.chunks], 0)  # (n, B, A), oldest first
+        weights = torch.exp(-self.m * torch.arange(len(self.chunks), dtype=candidates.dtype))  # (n,)
+        action = (weights[:, None, None] * candidates).sum(0) / weights.sum()  # (B, A)
+        for entry in self.chunks:
+            entry[1] += 1
+        while self.chunks and self.chunks[0][1] >= self.chunk_size:  # no longer covers the next step
+            self.chunks.popleft()
+        return action
+
+
+class ChunkExecutor:
+    """The other mode: query once, execute the first `steps` actions of the chunk open loop, query
+    again (LeRobot measured this above ensembling on transfer cube, REFERENCE.md sec. 2)."""
+
+    def __init__(self, chunk_size, steps=None):
+        steps = chunk_size if steps is None else steps
+        if not 1 <= steps <= chunk_size:
+            raise ValueError(f"steps must be in 1..chunk_size={chunk_size}, got {steps}")
+        self.chunk_size, self.steps = chunk_size, steps
+        self.reset()
+
+    def reset(self):
+        self.queue = deque()
+
+    def needs_chunk(self):
+        return not self.queue
+
+    def update(self, actions):  # (B, k, A) -> queue the next `steps` actions
+        self.queue.extend(actions[:, i] for i in range(self.steps))
+
+    def next(self):  # -> (B, A)
+        return self.queue.popleft()
+
+
+class Policy(nn.Module):
+    """What runs on the robot: normalisation (its statistics are buffers, so they travel in the
+    state_dict), the model, and ensembling or chunk execution.
+
+        policy = Policy(model, stats, mode="ensemble")      # or mode="chunk", chunk_steps=n
+        policy.reset()                                      # at the start of each episode
+        action = policy.select_action(qpos, {"top": image}) # (14,) numpy; images (H, W, 3) uint8
+    """
+
+    def __init__(self, model, stats=None, mode="ensemble", m=0.01, chunk_steps=None):
+        super().__init__()
+        a = model.cfg.state_dim
+        self.model = model
+        stats = stats or {"qpos_mean": np.zeros(a), "qpos_std": np.ones(a),
+                          "action_mean": np.zeros(a), "action_std": np.ones(a)}
+        for name in ("qpos_mean", "qpos_std", "action_mean", "action_std"):
+            value = torch.as_tensor(np.asarray(stats[name]), dtype=torch.float32)
+            if value.shape != (a,):
+                raise ValueError(f"stats[{name!r}] must have shape ({a},), got {tuple(value.shape)}")
+            if name.endswith("std"):
+                value = value.clamp(min=1e-2)  # ACT: a joint that never moves must not blow up
+            self.register_buffer(name, value)
+        if mode not in ("ensemble", "chunk"):
+            raise ValueError(f"mode must be 'ensemble' or 'chunk', got {mode!r}")
+        k = model.cfg.chunk_size
+        self.mode = mode
+        self.executor = TemporalEnsembler(k, m) if mode == "ensemble" else ChunkExecutor(k, chunk_steps)
+
+    def reset(self):
+        self.executor.reset()
+
+    def normalize_qpos(self, qpos):
+        return (qpos - self.qpos_mean) / self.qpos_std
+
+    def normalize_actions(self, actions):
+        return (actions - self.action_mean) / self.action_std
+
+    def unnormalize_actions(self, actions):
+        return actions * self.action_std + self.action_mean
+
+    def images_to_tensor(self, images):
+        """dict camera -> (H, W, 3) uint8 -> (1, n_cam, 3, H, W) float in [0, 1], in config order."""
+        missing = [c for c in self.model.cfg.cameras if c not in images]
+        if missing:
+            raise ValueError(f"images lacks cameras {missing}; got {sorted(images)}")
+        frames = []
+        for cam in self.model.cfg.cameras:
+            img = np.asarray(images[cam])
+            if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+                raise ValueError(f"images[{cam!r}] must be (H, W, 3) uint8, got {img.shape} {img.dtype}")
+            frames.append(torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1))  # (3, H, W)
+        return torch.stack(frames)[None].float().div(255).to(self.qpos_mean.device)  # (1, n_cam, 3, H, W)
+
+    @torch.no_grad()
+    def select_action(self, qpos, images):
+        qpos = np.asarray(qpos, dtype=np.float32)
+        if qpos.shape != (self.model.cfg.state_dim,):
+            raise ValueError(f"qpos must be ({self.model.cfg.state_dim},), got {qpos.shape}")
+        if self.mode == "ensemble" or self.executor.needs_chunk():
+            was_training = self.model.training
+            self.model.eval()
+            q = self.normalize_qpos(torch.from_numpy(qpos).to(self.qpos_mean.device))[None]  # (1, A)
+            chunk, _ = self.model(q, self.images_to_tensor(images))  # (1, k, A)
+            self.model.train(was_training)
+            chunk = self.unnormalize_actions(chunk)
+            if self.mode == "ensemble":
+                return self.executor.update(chunk)[0].cpu().numpy()
+            self.executor.update(chunk)
+        return self.executor.next()[0].cpu().numpy()  # (A,)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Checkpoints: plain dicts of tensors, numbers and strings, so torch.load(..., weights_only=True) works.
+
+
+def atomic_save(obj, path):
+    """torch.save to a temporary file, then rename: a crash never leaves a half-written file."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def save_policy(path, policy):
+    name = next(n for n, cls in MODELS.items() if type(policy.model) is cls)
+    atomic_save({"config": policy.model.cfg.to_dict(), "policy": name, "model": policy.state_dict()}, path)
+
+
+def load_policy(path, mode="ensemble", m=0.01, chunk_steps=None, map_location="cpu"):
+    """Rebuild a Policy from save_policy's file or from train.py's checkpoint (same keys)."""
+    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    model = MODELS[ckpt["policy"]](InterACTConfig.from_dict(ckpt["config"]))
+    policy = Policy(model, mode=mode, m=m, chunk_steps=chunk_steps)
+    policy.load_state_dict(ckpt["model"])
+    return policy.eval()

@@ -1,0 +1,637 @@
+"""A small, fast MuJoCo sim of a two-arm ALOHA-like robot with the InterACT paper's three sim tasks.
+
+    env = AlohaEnv("transfer_cube", cameras=("top",), image_size=(480, 640), episode_len=400)
+    obs, info = env.reset(seed=0)
+    policy = scripted_policy(env)                      # a scripted demonstration for this episode
+    obs, reward, terminated, truncated, info = env.step(policy(obs))
+
+The scene is built in code as an MJCF string (primitive geoms, no mesh files). Two 6-DOF arms with
+ViperX 300 link lengths and joint ranges, each with a parallel two-finger gripper, face each other
+across a table (arm bases at x = -0.469 (left, arm1) and x = +0.469 (right, arm2), y = 0.5; table top
+at z = 0; ACT's frame). Position actuators; physics step 0.002 s, 10 physics steps a control step
+(50 Hz). Rendering has no shadows and no multisampling, so a small image costs about a millisecond.
+
+Observation and action layout, as ACT's (left arm first):
+    qpos, qvel (14,): per arm 6 joint angles (rad) + 1 gripper opening, normalised 0 closed .. 1 open
+    action (14,):     per arm 6 joint-position targets + 1 normalised gripper target; targets outside
+                      the joint limits (gripper: outside 0..1) are clipped to them
+
+Tasks (paper Sec. 4, Appendix A) and their subtasks, the columns of the paper's Table 1:
+    transfer_cube:   right arm picks a 4 cm cube and hands it to the left arm in the air.
+                     touch (right gripper touches the cube), lift (cube off the table, held by the
+                     right gripper), transfer (cube held by BOTH left fingers, off the table, not
+                     touched by the right gripper, for 10 consecutive control steps).
+    peg_insertion:   right arm picks a peg, left arm a socket; the peg goes into the socket in the air.
+                     grasp (each object held by its gripper, both off the table), contact (peg touches
+                     the socket, both in the air), insert (peg touches the pin inside the socket, both
+                     in the air).
+    slot_insertion:  a 40 cm, 0.4 kg beam (too heavy for one gripper to hold level) is lifted by both
+                     arms together and lowered into a slot fixed on the table.
+                     lift (beam held by both grippers, off the table, tilted less than 0.1 rad), insert
+                     (beam inside the slot, between its rails, resting on the table, released by both).
+A subtask counts once reached during the episode (as the paper reports); reward = subtasks reached.
+
+Randomised object positions (uniform, from the reset seed; metres, table frame):
+    cube   x [0.0, 0.2]   y [0.4, 0.6]                       (ACT's ranges)
+    peg    x [0.1, 0.2]   y [0.4, 0.6]; socket x [-0.2, -0.1] y [0.4, 0.6]   (ACT's ranges)
+    beam   x [-0.03, 0.03] y [0.42, 0.48]; slot x [-0.03, 0.03] y [0.60, 0.66]
+
+AlohaHardware is the same reset/step interface for the real robot; what needs the robot is left to
+implement (NotImplementedError says what), and the gripper conversion, loop timer and safety filter
+are real and shared with the sim.
+
+Imports only mujoco, numpy and the standard library.
+"""
+import os
+import time
+
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+    os.environ["MUJOCO_GL"] = "egl"  # headless rendering; must be set before mujoco is imported
+
+import mujoco
+import numpy as np
+
+TASKS = ("transfer_cube", "peg_insertion", "slot_insertion")
+SUBTASKS = {"transfer_cube": ("touch", "lift", "transfer"),
+            "peg_insertion": ("grasp", "contact", "insert"),
+            "slot_insertion": ("lift", "insert")}
+CAMERAS = ("top", "left_wrist", "right_wrist", "angle")
+
+DT = 0.02  # control period (50 Hz)
+PHYSICS_DT = 0.002  # do not raise with solref 0.01: grasps fail above it (REFERENCE.md sec. 3)
+SUBSTEPS = round(DT / PHYSICS_DT)
+HOLD_STEPS = 10  # control steps the final "held" condition of transfer_cube must last
+
+ARMS = ("left", "right")  # arm1, arm2
+ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
+ARM_BASE_X = 0.469
+ARM_BASE_Y = 0.5
+# ViperX 300 joint ranges (rad), per arm; the gripper entry is the normalised 0..1
+JOINT_LOWER = np.array([-np.pi, -1.85, -1.76, -np.pi, -1.87, -np.pi, 0.0] * 2)
+JOINT_UPPER = np.array([np.pi, 1.26, 1.61, np.pi, 2.23, np.pi, 1.0] * 2)
+START_POSE = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 1.0] * 2)  # ACT's start pose, grippers open
+GRIPPER_INDICES = (6, 13)
+
+# Fingers: each slides 0 (closed, inner faces meet) .. SIM_FINGER_OPEN from the gripper's centre plane.
+SIM_FINGER_OPEN, SIM_FINGER_CLOSED = 0.04, 0.0
+# The real ALOHA gripper's finger positions (m), for AlohaHardware.
+ALOHA_FINGER_OPEN, ALOHA_FINGER_CLOSED = 0.0580, 0.01844
+
+
+# ----------------------------------------------------------------------------------------------------
+# Shared with the hardware: gripper conversion, limits, loop timing
+
+
+def normalize_gripper(position, open_pos=ALOHA_FINGER_OPEN, closed_pos=ALOHA_FINGER_CLOSED):
+    """Finger position (m) -> normalised gripper value, 0 closed .. 1 open."""
+    return (np.asarray(position, dtype=float) - closed_pos) / (open_pos - closed_pos)
+
+
+def unnormalize_gripper(value, open_pos=ALOHA_FINGER_OPEN, closed_pos=ALOHA_FINGER_CLOSED):
+    """Normalised gripper value -> finger position (m)."""
+    return closed_pos + np.asarray(value, dtype=float) * (open_pos - closed_pos)
+
+
+def check_action(action):
+    """A (14,) finite action, clipped to the joint limits (gripper to 0..1)."""
+    action = np.asarray(action, dtype=float)
+    if action.shape != (14,):
+        raise ValueError(f"action must have shape (14,), got {action.shape}")
+    if not np.all(np.isfinite(action)):
+        raise ValueError(f"action must be finite, got NaN or inf at indices {np.flatnonzero(~np.isfinite(action)).tolist()}")
+    return np.clip(action, JOINT_LOWER, JOINT_UPPER)
+
+
+class SafetyFilter:
+    """Makes a target safe to send to the robot: refuses NaN and inf, clips to the joint limits, and
+    limits how far each joint may move in one control step (rad; grippers in normalised units)."""
+
+    def __init__(self, max_step=0.1, max_gripper_step=1.0):
+        self.max_delta = np.array(([max_step] * 6 + [max_gripper_step]) * 2)
+
+    def __call__(self, target, current):
+        target, current = check_action(target), np.asarray(current, dtype=float)
+        return np.clip(target, current - self.max_delta, current + self.max_delta)
+
+
+class LoopTimer:
+    """Keeps a control loop at `hz`: wait() sleeps until the next tick. If a step overran, it resyncs
+    instead of rushing to catch up, and counts the overrun."""
+
+    def __init__(self, hz=50.0, clock=time.monotonic, sleep=time.sleep):
+        self.period, self.clock, self.sleep = 1.0 / hz, clock, sleep
+        self.next_tick, self.overruns = None, 0
+
+    def wait(self):
+        now = self.clock()
+        if self.next_tick is None:
+            self.next_tick = now
+        self.next_tick += self.period
+        if self.next_tick > now:
+            self.sleep(self.next_tick - now)
+        else:
+            self.overruns += 1
+            self.next_tick = now
+
+
+# ----------------------------------------------------------------------------------------------------
+# The scene, as an MJCF string
+
+
+def _look_at(pos, target, up=(0, 0, 1)):
+    """xyaxes of a camera at pos looking at target (MuJoCo cameras look along their -z)."""
+    forward = np.subtract(target, pos) / np.linalg.norm(np.subtract(target, pos))
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    return " ".join(f"{v:.4f}" for v in (*right, *np.cross(right, forward)))
+
+
+def _arm_xml(side):
+    """One ViperX-300-like arm. Link offsets are REFERENCE.md sec. 3's; only the fingers collide."""
+    x, yaw = (-ARM_BASE_X, 0) if side == "left" else (ARM_BASE_X, np.pi)
+    r = "3.14159"
+    return f"""
+    <body name="{side}/base" pos="{x} {ARM_BASE_Y} 0" euler="0 0 {yaw}" childclass="arm">
+      <geom type="cylinder" size=".06 .02" pos="0 0 .02" rgba=".15 .15 .15 1"/>
+      <body name="{side}/shoulder_link" pos="0 0 0.079" gravcomp="1">
+        <joint name="{side}/waist" axis="0 0 1" range="-{r} {r}"/>
+        <geom type="cylinder" size=".04 .03"/>
+        <body name="{side}/upper_arm_link" pos="0 0 0.048" gravcomp="1">
+          <joint name="{side}/shoulder" axis="0 1 0" range="-1.85 1.26"/>
+          <geom type="capsule" fromto="0 0 0 0.06 0 0.3" size=".025"/>
+          <body name="{side}/upper_forearm_link" pos="0.06 0 0.3" gravcomp="1">
+            <joint name="{side}/elbow" axis="0 1 0" range="-1.76 1.61"/>
+            <geom type="capsule" fromto="0 0 0 0.2 0 0" size=".022"/>
+            <body name="{side}/lower_forearm_link" pos="0.2 0 0" gravcomp="1">
+              <joint name="{side}/forearm_roll" axis="1 0 0" range="-{r} {r}"/>
+              <geom type="capsule" fromto="0 0 0 0.1 0 0" size=".02"/>
+              <body name="{side}/wrist_link" pos="0.1 0 0" gravcomp="1">
+                <joint name="{side}/wrist_angle" axis="0 1 0" range="-1.87 2.23"/>
+                <geom type="capsule" fromto="0 0 0 0.07 0 0" size=".018"/>
+                <body name="{side}/gripper_link" pos="0.07 0 0" gravcomp="1">
+                  <joint name="{side}/wrist_rotate" axis="1 0 0" range="-{r} {r}"/>
+                  <geom type="box" pos=".05 0 0" size=".035 .05 .012" rgba=".25 .25 .25 1"/>
+                  <site name="{side}/tool" pos="0.13 0 0"/>
+                  <camera name="{side}_wrist" pos="0.03 0 0.05" xyaxes="0 -1 0 0.5 0 0.866" fovy="75"/>
+                  <body name="{side}/finger_a" gravcomp="1">
+                    <joint name="{side}/finger_a" type="slide" axis="0 1 0" range="0 {SIM_FINGER_OPEN}" class="finger"/>
+                    <geom type="box" pos=".115 .004 0" size=".025 .004 .006" class="pad"/>
+                  </body>
+                  <body name="{side}/finger_b" gravcomp="1">
+                    <joint name="{side}/finger_b" type="slide" axis="0 -1 0" range="0 {SIM_FINGER_OPEN}" class="finger"/>
+                    <geom type="box" pos=".115 -.004 0" size=".025 .004 .006" class="pad"/>
+                  </body>
+                </body>
+              </body>
+            </body>
+          </body>
+        </body>
+      </body>
+    </body>"""
+
+
+def _task_xml(task):
+    """The task's objects. Free bodies are placed at reset; the slot is a fixed body moved at reset."""
+    if task == "transfer_cube":
+        return """
+    <body name="cube" pos="0.1 0.5 0.02"><freejoint/>
+      <geom name="cube" type="box" size=".02 .02 .02" mass="0.05" class="object" rgba=".9 .1 .1 1"/></body>"""
+    if task == "peg_insertion":
+        # socket: 8 cm long tube with a 2.8 cm square hole along x, open at +x, a pin inside at -x
+        walls = "".join(
+            f'<geom name="socket_{n}" type="box" pos="0 {y} {z}" size=".04 {sy} {sz}" class="object" rgba=".1 .3 .9 1"/>'
+            for n, y, z, sy, sz in [("left", .017, 0, .003, .02), ("right", -.017, 0, .003, .02),
+                                    ("top", 0, .017, .014, .003), ("bottom", 0, -.017, .014, .003)])
+        return f"""
+    <body name="peg" pos="0.15 0.5 0.01"><freejoint/>
+      <geom name="peg" type="box" size=".06 .01 .01" mass="0.02" class="object" rgba=".9 .1 .1 1"/></body>
+    <body name="socket" pos="-0.15 0.5 0.02"><freejoint/>{walls}
+      <geom name="pin" type="box" pos="-0.03 0 0" size=".01 .008 .008" mass="0.005" class="object" rgba=".9 .9 .1 1"/></body>"""
+    if task == "slot_insertion":
+        return """
+    <body name="beam" pos="0 0.45 0.015"><freejoint/>
+      <geom name="beam" type="box" size=".2 .015 .015" mass="0.4" class="object" rgba=".9 .5 .1 1"/></body>
+    <body name="slot" pos="0 0.63 0">
+      <geom name="slot_rail_a" type="box" pos="0 .031 .02" size=".25 .008 .02" class="object" rgba=".3 .6 .3 1"/>
+      <geom name="slot_rail_b" type="box" pos="0 -.031 .02" size=".25 .008 .02" class="object" rgba=".3 .6 .3 1"/></body>"""
+    raise ValueError(f"unknown task {task!r}, expected one of {list(TASKS)}")
+
+
+def build_mjcf(task, image_size=(480, 640)):
+    h, w = image_size
+    arm_actuators = "".join(
+        f'<position name="{s}/{j}" joint="{s}/{j}" kp="{kp}" ctrlrange="{lo} {hi}"/>'
+        for s in ARMS for j, kp, lo, hi in zip(ARM_JOINTS, (300, 400, 400, 100, 150, 60), JOINT_LOWER[:6], JOINT_UPPER[:6]))
+    finger_actuators = "".join(
+        f'<position name="{s}/{f}" joint="{s}/{f}" kp="400" ctrlrange="0 {SIM_FINGER_OPEN}"/>'
+        for s in ARMS for f in ("finger_a", "finger_b"))
+    return f"""
+<mujoco model="aloha_{task}">
+  <compiler angle="radian"/>
+  <option timestep="{PHYSICS_DT}" cone="elliptic" impratio="10" integrator="implicitfast"/>
+  <visual><quality shadowsize="0" offsamples="0"/><headlight ambient=".35 .35 .35" diffuse=".4 .4 .4" specular="0 0 0"/><global offwidth="{max(w, 640)}" offheight="{max(h, 480)}"/></visual>
+  <default>
+    <default class="arm">
+      <joint damping="2" armature="0.05"/>
+      <geom contype="0" conaffinity="0" density="500" rgba=".4 .4 .45 1"/>
+      <default class="finger"><joint damping="5" armature="0.01"/></default>
+      <default class="pad"><geom contype="1" conaffinity="1" condim="4" friction="1.5 0.005 0.0001"
+                                 solref="0.01 1" density="1000" rgba=".1 .1 .1 1"/></default>
+    </default>
+    <default class="object"><geom condim="4" friction="1 0.005 0.0001" solref="0.01 1"/></default>
+  </default>
+  <worldbody>
+    <light directional="true" pos="0 0 2" dir="0 0.2 -1" castshadow="false" diffuse=".6 .6 .6" specular="0 0 0"/>
+    <geom name="floor" type="plane" pos="0 0.5 -0.75" size="2 2 .1" rgba=".3 .3 .3 1"/>
+    <geom name="table" type="box" pos="0 0.5 -0.02" size="0.7 0.45 0.02" rgba=".75 .65 .5 1"
+          condim="4" friction="1 0.005 0.0001"/>
+    <camera name="top" pos="0 0.5 0.8" xyaxes="1 0 0 0 1 0" fovy="40"/>
+    <camera name="angle" pos="0 -0.1 0.55" xyaxes="{_look_at((0, -0.1, 0.55), (0, 0.5, 0.05))}" fovy="50"/>
+    {_arm_xml("left")}{_arm_xml("right")}{_task_xml(task)}
+  </worldbody>
+  <contact>
+    <exclude body1="left/finger_a" body2="left/finger_b"/><exclude body1="right/finger_a" body2="right/finger_b"/>
+  </contact>
+  <actuator>{arm_actuators}{finger_actuators}</actuator>
+</mujoco>"""
+
+
+# ----------------------------------------------------------------------------------------------------
+# The environment
+
+
+class AlohaEnv:
+    """The gymnasium-shaped environment (reset/step), without depending on gymnasium."""
+
+    def __init__(self, task, cameras=("top",), image_size=(480, 640), episode_len=400):
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}, expected one of {list(TASKS)}")
+        unknown = [c for c in cameras if c not in CAMERAS]
+        if unknown:
+            raise ValueError(f"unknown cameras {unknown}, expected a subset of {list(CAMERAS)}")
+        if len(image_size) != 2 or min(image_size) < 1:
+            raise ValueError(f"image_size must be (H, W) with H, W >= 1, got {image_size}")
+        if episode_len < 1:
+            raise ValueError(f"episode_len must be >= 1, got {episode_len}")
+        self.task, self.cameras, self.image_size, self.episode_len = task, tuple(cameras), tuple(image_size), episode_len
+        self.subtask_names = SUBTASKS[task]
+        self.max_reward = len(self.subtask_names)
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(task, self.image_size))
+        self.data = mujoco.MjData(self.model)
+        self.renderer = mujoco.Renderer(self.model, *self.image_size) if self.cameras else None
+        m = self.model
+        jid = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
+        aid = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+        self.arm_qadr = np.array([m.jnt_qposadr[jid(f"{s}/{j}")] for s in ARMS for j in ARM_JOINTS])  # (12,)
+        self.arm_dadr = np.array([m.jnt_dofadr[jid(f"{s}/{j}")] for s in ARMS for j in ARM_JOINTS])
+        self.finger_qadr = np.array([m.jnt_qposadr[jid(f"{s}/finger_a")] for s in ARMS])  # (2,)
+        self.finger_dadr = np.array([m.jnt_dofadr[jid(f"{s}/finger_a")] for s in ARMS])
+        self.arm_ctrl = np.array([aid(f"{s}/{j}") for s in ARMS for j in ARM_JOINTS])
+        self.finger_ctrl = np.array([[aid(f"{s}/finger_a"), aid(f"{s}/finger_b")] for s in ARMS])  # (2, 2)
+        # what each geom is, for the contact-based subtask checks
+        labels = []
+        for g in range(m.ngeom):
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
+            body = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]) or ""
+            labels.append(body if "/finger" in body else name.split("_")[0] if name.startswith(("socket", "slot")) else name)
+        self.geom_label = np.array(labels, dtype=object)
+        self.object_qadr = {b: m.jnt_qposadr[m.body_jntadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b)]]
+                            for b in ("cube", "peg", "socket", "beam") if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) >= 0}
+        self.rng = np.random.default_rng()
+
+    # -- reset, step, observe
+
+    def reset(self, seed=None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self.arm_qadr] = np.delete(START_POSE, GRIPPER_INDICES)
+        self.data.qpos[self.finger_qadr] = SIM_FINGER_OPEN
+        self.data.qpos[self.finger_qadr + 1] = SIM_FINGER_OPEN
+        self.object_poses = self._place_objects()
+        self._apply(START_POSE)
+        mujoco.mj_forward(self.model, self.data)
+        self.t = 0
+        self.reached = {name: False for name in self.subtask_names}
+        self.hold_count = 0
+        return self._observe(), self._info()
+
+    def _place_objects(self):
+        """Sample the task's object positions (module docstring ranges); returns {name: (x, y)}."""
+        u = self.rng.uniform
+        if self.task == "transfer_cube":
+            poses = {"cube": (u(0.0, 0.2), u(0.4, 0.6))}
+        elif self.task == "peg_insertion":
+            poses = {"peg": (u(0.1, 0.2), u(0.4, 0.6)), "socket": (u(-0.2, -0.1), u(0.4, 0.6))}
+        else:
+            poses = {"beam": (u(-0.03, 0.03), u(0.42, 0.48)), "slot": (u(-0.03, 0.03), u(0.60, 0.66))}
+        for name, (x, y) in poses.items():
+            if name == "slot":  # fixed to the table: move the body itself
+                self.model.body_pos[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "slot")][:2] = (x, y)
+            else:
+                adr = self.object_qadr[name]
+                self.data.qpos[adr:adr + 2] = (x, y)
+                self.data.qpos[adr + 3:adr + 7] = (1, 0, 0, 0)
+        return poses
+
+    def _apply(self, action):
+        self.data.ctrl[self.arm_ctrl] = np.delete(action, GRIPPER_INDICES)
+        fingers = unnormalize_gripper(action[list(GRIPPER_INDICES)], SIM_FINGER_OPEN, SIM_FINGER_CLOSED)  # (2,)
+        self.data.ctrl[self.finger_ctrl] = fingers[:, None]
+
+    def step(self, action):
+        self._apply(check_action(action))
+        mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
+        self.t += 1
+        self._update_subtasks()
+        obs, info = self._observe(), self._info()
+        terminated = info["success"]
+        truncated = self.t >= self.episode_len and not terminated
+        return obs, float(sum(self.reached.values())), terminated, truncated, info
+
+    def _observe(self):
+        d = self.data
+        qpos = np.insert(d.qpos[self.arm_qadr], [6, 12], normalize_gripper(d.qpos[self.finger_qadr], SIM_FINGER_OPEN, SIM_FINGER_CLOSED))
+        qvel = np.insert(d.qvel[self.arm_dadr], [6, 12], d.qvel[self.finger_dadr] / (SIM_FINGER_OPEN - SIM_FINGER_CLOSED))
+        return {"qpos": qpos, "qvel": qvel, "images": self.render()}
+
+    def render(self):
+        images = {}
+        for cam in self.cameras:
+            self.renderer.update_scene(self.data, camera=cam)
+            images[cam] = self.renderer.render()  # (H, W, 3) uint8, a new array
+        return images
+
+    def _info(self):
+        return {"subtasks": dict(self.reached), "success": self.reached[self.subtask_names[-1]], "t": self.t}
+
+    def close(self):
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+
+    # -- subtasks
+
+    def contacts(self):
+        """The set of frozenset({label_a, label_b}) of geoms in contact now."""
+        pairs = self.geom_label[self.data.contact.geom[:self.data.ncon]]
+        return {frozenset(p) for p in pairs}
+
+    def _update_subtasks(self):
+        c = self.contacts()
+        touching = lambda a, b: frozenset((a, b)) in c
+        touched_by = lambda obj, side: touching(obj, f"{side}/finger_a") or touching(obj, f"{side}/finger_b")
+        held_by = lambda obj, side: touching(obj, f"{side}/finger_a") and touching(obj, f"{side}/finger_b")
+        on_table = lambda obj: touching(obj, "table")
+        now = {}
+        if self.task == "transfer_cube":
+            z = self.data.qpos[self.object_qadr["cube"] + 2]
+            in_air = not on_table("cube") and z > 0.04
+            now["touch"] = touched_by("cube", "right")
+            now["lift"] = in_air and touched_by("cube", "right")
+            handed_over = in_air and held_by("cube", "left") and not touched_by("cube", "right")
+            self.hold_count = self.hold_count + 1 if handed_over else 0
+            now["transfer"] = self.hold_count >= HOLD_STEPS
+        elif self.task == "peg_insertion":
+            in_air = not on_table("peg") and not on_table("socket")
+            now["grasp"] = in_air and held_by("peg", "right") and held_by("socket", "left")
+            now["contact"] = in_air and (touching("peg", "socket") or touching("peg", "pin"))
+            now["insert"] = in_air and touching("peg", "pin")
+        else:
+            adr = self.object_qadr["beam"]
+            pos, quat = self.data.qpos[adr:adr + 3], self.data.qpos[adr + 3:adr + 7]
+            tilt = np.arccos(np.clip(1 - 2 * (quat[1] ** 2 + quat[2] ** 2), -1, 1))  # angle of body z from world z
+            slot = self.model.body_pos[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "slot")]
+            now["lift"] = (not on_table("beam") and held_by("beam", "left") and held_by("beam", "right")
+                           and tilt < 0.1 and pos[2] > 0.04)
+            released = not any(touched_by("beam", s) for s in ARMS)
+            now["insert"] = (released and on_table("beam") and abs(pos[1] - slot[1]) < 0.02
+                             and abs(pos[0] - slot[0]) < 0.05 and pos[2] < 0.02 and tilt < 0.1)
+        for name, value in now.items():
+            self.reached[name] = self.reached[name] or bool(value)
+        # a later subtask implies the earlier ones were reached (e.g. contact without a "grasp" frame)
+        names = self.subtask_names
+        for i in range(len(names) - 1, 0, -1):
+            if self.reached[names[i]]:
+                self.reached[names[i - 1]] = True
+
+
+# ----------------------------------------------------------------------------------------------------
+# Scripted demonstrations: end-effector waypoints -> damped-least-squares IK -> joint targets
+
+
+def _quat_from_mat(mat):
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(mat, dtype=float).reshape(9))
+    return q
+
+
+def _slerp(q0, q1, s):
+    d = np.dot(q0, q1)
+    if d < 0:
+        q1, d = -q1, -d
+    if d > 0.9995:
+        q = q0 + s * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(d)
+    return (np.sin((1 - s) * theta) * q0 + np.sin(s * theta) * q1) / np.sin(theta)
+
+
+def _rot_y(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _rot_z(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def gripper_orientation(side, pitch):
+    """Gripper frame (x: approach, y: finger slide) for an arm facing the table centre, pitched down by
+    `pitch` rad: 0 points horizontally at the other arm, pi/2 points straight down."""
+    yaw = 0.0 if side == "left" else np.pi
+    return _quat_from_mat(_rot_z(yaw) @ _rot_y(pitch))
+
+
+class ArmIK:
+    """Damped least squares on the tool site's Jacobian (mj_jacSite), on a scratch MjData."""
+
+    def __init__(self, env, side, damping=0.05):
+        m = env.model
+        self.model, self.data, self.damping = m, mujoco.MjData(m), damping
+        self.site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{side}/tool")
+        arm = slice(0, 6) if side == "left" else slice(6, 12)
+        self.qadr, self.dadr = env.arm_qadr[arm], env.arm_dadr[arm]
+        self.lower, self.upper = np.delete(JOINT_LOWER, GRIPPER_INDICES)[arm], np.delete(JOINT_UPPER, GRIPPER_INDICES)[arm]
+
+    def forward(self, q):
+        """Tool position (3,) and orientation quaternion (4,) at joint angles q (6,)."""
+        self.data.qpos[self.qadr] = q
+        mujoco.mj_kinematics(self.model, self.data)
+        return self.data.site_xpos[self.site].copy(), _quat_from_mat(self.data.site_xmat[self.site])
+
+    def solve(self, q, pos, quat, iters=30, tol=1e-5):
+        q = np.array(q, dtype=float)
+        jacp, jacr, err_rot = np.zeros((3, self.model.nv)), np.zeros((3, self.model.nv)), np.zeros(3)
+        for _ in range(iters):
+            site_pos, site_quat = self.forward(q)
+            mujoco.mju_subQuat(err_rot, quat, site_quat)  # in the site frame
+            err = np.concatenate([pos - site_pos, self.data.site_xmat[self.site].reshape(3, 3) @ err_rot])
+            if np.linalg.norm(err) < tol:
+                break
+            mujoco.mj_comPos(self.model, self.data)
+            mujoco.mj_jacSite(self.model, self.data, jacp, jacr, self.site)
+            jac = np.vstack([jacp[:, self.dadr], jacr[:, self.dadr]])  # (6, 6)
+            dq = jac.T @ np.linalg.solve(jac @ jac.T + self.damping ** 2 * np.eye(6), err)
+            q = np.clip(q + dq, self.lower, self.upper)
+        return q
+
+
+class WaypointPolicy:
+    """Follows per-arm end-effector waypoints [(t, pos, quat, gripper)], linearly interpolated in time
+    (slerp for orientation), through IK warm-started at the previous solution."""
+
+    def __init__(self, env, waypoints):
+        self.env, self.waypoints = env, waypoints
+        self.ik = {side: ArmIK(env, side) for side in ARMS}
+        self.q = {side: np.delete(START_POSE, GRIPPER_INDICES)[:6].copy() for side in ARMS}
+        self.t = 0
+
+    def target(self, side, t):
+        wps = self.waypoints[side]
+        t = min(max(t, wps[0][0]), wps[-1][0])
+        for (t0, p0, q0, g0), (t1, p1, q1, g1) in zip(wps, wps[1:]):
+            if t0 <= t <= t1:
+                s = (t - t0) / max(t1 - t0, 1)
+                return p0 + s * (p1 - p0), _slerp(q0, q1, s), g0 + s * (g1 - g0)
+        return wps[-1][1:]
+
+    def __call__(self, obs=None):
+        self.t += 1
+        action = []
+        for side in ARMS:
+            pos, quat, grip = self.target(side, self.t)
+            self.q[side] = self.ik[side].solve(self.q[side], pos, quat)
+            action += [*self.q[side], grip]
+        return np.array(action)
+
+
+def scripted_policy(env, noise=0.0, seed=None):
+    """The scripted demonstration for env's current episode (call after env.reset). `noise` (m) jitters
+    the free-space waypoints (meeting points, approach heights) so demonstrations vary."""
+    rng = np.random.default_rng(seed)
+    jitter = lambda: rng.normal(0, noise, 3) if noise > 0 else np.zeros(3)
+    ik = {side: ArmIK(env, side) for side in ARMS}
+    home = {side: ik[side].forward(np.delete(START_POSE, GRIPPER_INDICES)[:6]) for side in ARMS}
+    down = {side: gripper_orientation(side, np.pi / 2) for side in ARMS}
+    level = {side: gripper_orientation(side, 0.0) for side in ARMS}
+    obj = {name: np.array([x, y]) for name, (x, y) in env.object_poses.items()}
+    wp = lambda t, pos, quat, grip: (t, np.asarray(pos, dtype=float), quat, float(grip))
+    start = {side: wp(0, home[side][0], home[side][1], 1) for side in ARMS}
+    xyz = lambda xy, z: np.array([xy[0], xy[1], z])
+
+    if env.task == "transfer_cube":
+        cube = xyz(obj["cube"], 0.02)
+        meet = np.array([0.0, 0.5, 0.22]) + jitter()
+        above = cube + [0, 0, 0.12] + jitter()
+        grasp = cube + [0, 0, 0.015]  # finger tips 5 mm above the cube's centre: the top half
+        right = [start["right"], wp(50, above, down["right"], 1), wp(90, grasp, down["right"], 1),
+                 wp(110, grasp, down["right"], 0), wp(170, meet + [0, 0, 0.015], down["right"], 0),
+                 wp(235, meet + [0, 0, 0.015], down["right"], 0), wp(255, meet + [0, 0, 0.015], down["right"], 1),
+                 wp(300, meet + [0, 0, 0.12], down["right"], 1)]
+        # the left gripper comes in level from -x, its pads under the right's finger tips
+        left_grasp = meet + [0.012, 0, -0.009]
+        left = [start["left"], wp(130, meet + [-0.12, 0, -0.009], level["left"], 1),
+                wp(190, left_grasp, level["left"], 1), wp(215, left_grasp, level["left"], 0),
+                wp(260, left_grasp, level["left"], 0), wp(310, left_grasp + [-0.05, 0, 0.03], level["left"], 0)]
+    elif env.task == "peg_insertion":
+        peg, socket = xyz(obj["peg"], 0.01), xyz(obj["socket"], 0.02)
+        socket_air = np.array([-0.10, 0.5, 0.20]) + jitter()
+        grasp_socket = [-0.025, 0, 0.015]  # left grasps the socket's back half from above
+        grasp_peg = [0.035, 0, 0.01]  # right grasps the peg's outer end from above
+        left = [start["left"], wp(50, socket + grasp_socket + [0, 0, 0.1], down["left"], 1),
+                wp(90, socket + grasp_socket, down["left"], 1), wp(110, socket + grasp_socket, down["left"], 0),
+                wp(170, socket_air + grasp_socket, down["left"], 0)]
+        peg_out = socket_air + [0.11, 0, 0]  # peg tip 1 cm outside the socket's opening
+        peg_in = socket_air + [0.035, 0, 0]  # peg tip 5 mm past the pin's face
+        right = [start["right"], wp(50, peg + grasp_peg + [0, 0, 0.1], down["right"], 1),
+                 wp(90, peg + grasp_peg, down["right"], 1), wp(110, peg + grasp_peg, down["right"], 0),
+                 wp(170, peg_out + grasp_peg, down["right"], 0), wp(190, peg_out + grasp_peg, down["right"], 0),
+                 wp(260, peg_in + grasp_peg, down["right"], 0)]
+    else:
+        beam = xyz(obj["beam"], 0.015)
+        slot = xyz(obj["slot"], 0.015)
+        lift_z = 0.15 + jitter()[2]
+        plans = {}
+        for side, dx in (("left", -0.15), ("right", 0.15)):
+            grasp = beam + [dx, 0, 0.012]
+            over_slot = xyz(slot[:2] + [dx, 0], lift_z)
+            into_slot = slot + [dx, 0, 0.015]
+            plans[side] = [start[side], wp(50, grasp + [0, 0, 0.1], down[side], 1), wp(90, grasp, down[side], 1),
+                           wp(110, grasp, down[side], 0), wp(160, xyz(grasp[:2], lift_z), down[side], 0),
+                           wp(220, over_slot, down[side], 0), wp(270, into_slot, down[side], 0),
+                           wp(290, into_slot, down[side], 1), wp(330, into_slot + [0, 0, 0.1], down[side], 1)]
+        left, right = plans["left"], plans["right"]
+    return WaypointPolicy(env, {"left": left, "right": right})
+
+
+# ----------------------------------------------------------------------------------------------------
+# The real robot
+
+
+class AlohaHardware:
+    """The real ALOHA with AlohaEnv's interface. The methods that need the robot raise
+    NotImplementedError saying what to implement; everything else (safety filter, gripper conversion,
+    50 Hz timing, observation layout) is real. Rewards and subtasks are not observable on hardware."""
+
+    def __init__(self, cameras=("top",), episode_len=400, safety=None, timer=None):
+        self.cameras, self.episode_len = tuple(cameras), episode_len
+        self.safety = safety or SafetyFilter()
+        self.timer = timer or LoopTimer(1 / DT)
+
+    # -- to implement on the robot
+
+    def read_joints(self):
+        """Return (12,) arm joint angles (rad, left arm first, ARM_JOINTS order) and (2,) finger positions
+        (m) of the left and right grippers, e.g. from the Dynamixel bus via the Interbotix SDK."""
+        raise NotImplementedError("AlohaHardware.read_joints: read the 12 arm joint angles and 2 gripper finger positions from the robot")
+
+    def read_velocities(self):
+        """Return (14,) joint velocities in the qvel layout."""
+        raise NotImplementedError("AlohaHardware.read_velocities: read the joint velocities from the robot")
+
+    def read_images(self):
+        """Return {camera: (H, W, 3) uint8 RGB} for self.cameras."""
+        raise NotImplementedError("AlohaHardware.read_images: grab one RGB frame from each camera in self.cameras")
+
+    def send_command(self, joints, finger_positions):
+        """Send (12,) joint targets (rad) and (2,) finger position targets (m) to the robot."""
+        raise NotImplementedError("AlohaHardware.send_command: write the 12 joint targets and 2 finger targets to the robot")
+
+    # -- the interface, shared with the sim
+
+    def observe(self):
+        joints, fingers = self.read_joints()
+        qpos = np.insert(np.asarray(joints, dtype=float), [6, 12], normalize_gripper(fingers))
+        return {"qpos": qpos, "qvel": np.asarray(self.read_velocities(), dtype=float), "images": self.read_images()}
+
+    def command(self, action):
+        safe = self.safety(action, self.last_command)
+        self.send_command(np.delete(safe, GRIPPER_INDICES), unnormalize_gripper(safe[list(GRIPPER_INDICES)]))
+        self.last_command = safe
+        return safe
+
+    def reset(self, seed=None):
+        """Moves to the start pose within the safety filter's step limit, then observes."""
+        self.t = 0
+        self.last_command = self.observe()["qpos"]
+        while not np.allclose(self.command(START_POSE), START_POSE):
+            self.timer.wait()
+        return self.observe(), {"subtasks": {}, "success": False, "t": 0}
+
+    def step(self, action):
+        self.command(action)
+        self.timer.wait()
+        self.t += 1
+        return self.observe(), 0.0, False, self.t >= self.episode_len, {"subtasks": {}, "success": False, "t": self.t}

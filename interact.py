@@ -683,11 +683,16 @@ class Policy(nn.Module):
 # Checkpoints: plain dicts of tensors, numbers and strings, so torch.load(..., weights_only=True) works.
 
 
-def atomic_save(obj, path):
-    """torch.save to a temporary file, then rename: a crash never leaves a half-written file."""
+def atomic_save(obj, path, save=None):
+    """save(obj, tmp) (default torch.save) to a temporary file, then rename it to path: a crash never
+    leaves a half-written file, and an older file at path survives intact."""
     tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        (save or torch.save)(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def save_policy(path, policy):
@@ -698,6 +703,10 @@ def save_policy(path, policy):
 def load_policy(path, mode="ensemble", m=0.01, chunk_steps=None, map_location="cpu"):
     """Rebuild a Policy from save_policy's file or from train.py's checkpoint (same keys)."""
     ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    return policy_from_checkpoint(ckpt, mode, m, chunk_steps)
+
+
+def policy_from_checkpoint(ckpt, mode="ensemble", m=0.01, chunk_steps=None):
     model = MODELS[ckpt["policy"]](InterACTConfig.from_dict(ckpt["config"]))
     policy = Policy(model, mode=mode, m=m, chunk_steps=chunk_steps)
     policy.load_state_dict(ckpt["model"])

@@ -327,3 +327,358 @@ def test_bad_inputs_raise_naming_the_shape():
         policy.select_action(np.zeros(14), {"left_wrist": np.zeros((64, 64, 3), np.uint8)})
     with pytest.raises(ValueError, match="unknown config fields"):
         InterACTConfig.from_dict({"d_model": 32, "colour": "red"})
+
+
+# ---------------------------------------------------------------------------------------------------
+# sim_aloha.py
+
+import sim_aloha
+from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, LoopTimer, SafetyFilter, normalize_gripper, scripted_policy,
+                       unnormalize_gripper)
+
+
+@pytest.fixture(scope="module")
+def envs():
+    made = {task: AlohaEnv(task, cameras=(), episode_len=400) for task in TASKS}
+    yield made
+    for env in made.values():
+        env.close()
+
+
+def run_episode(env, make_policy, seed, action_hook=None):
+    """One episode; make_policy(env) is called after reset and returns obs -> action."""
+    obs, info = env.reset(seed=seed)
+    policy = make_policy(env)
+    for t in range(env.episode_len):
+        action = policy(obs)
+        if action_hook:
+            action = action_hook(t, action, info)
+        obs, reward, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    return info, reward
+
+
+def test_reset_is_deterministic_and_randomises_within_ranges():
+    env = AlohaEnv("peg_insertion", cameras=("top",), image_size=(48, 64))
+    obs1, _ = env.reset(seed=3)
+    obs1b, _ = env.step(sim_aloha.START_POSE)[0], None
+    obs2, _ = env.reset(seed=3)
+    obs2b = env.step(sim_aloha.START_POSE)[0]
+    np.testing.assert_array_equal(obs1["qpos"], obs2["qpos"])
+    np.testing.assert_array_equal(obs1["images"]["top"], obs2["images"]["top"])
+    np.testing.assert_array_equal(obs1b["images"]["top"], obs2b["images"]["top"])
+    assert obs1["images"]["top"].shape == (48, 64, 3) and obs1["images"]["top"].dtype == np.uint8
+    poses = []
+    for seed in range(10):
+        env.reset(seed=seed)
+        peg, socket = env.object_poses["peg"], env.object_poses["socket"]
+        assert 0.1 <= peg[0] <= 0.2 and 0.4 <= peg[1] <= 0.6
+        assert -0.2 <= socket[0] <= -0.1 and 0.4 <= socket[1] <= 0.6
+        adr = env.object_qadr["peg"]
+        np.testing.assert_allclose(env.data.qpos[adr:adr + 2], peg)  # the sim really put it there
+        poses.append(peg)
+    assert len({tuple(np.round(p, 6)) for p in poses}) == 10
+    env.close()
+
+
+def test_observation_layout_and_no_cameras():
+    env = AlohaEnv("transfer_cube", cameras=())
+    obs, info = env.reset(seed=0)
+    assert obs["images"] == {} and obs["qpos"].shape == (14,) and obs["qvel"].shape == (14,)
+    np.testing.assert_allclose(obs["qpos"], sim_aloha.START_POSE, atol=1e-9)  # grippers open = 1
+    assert info["subtasks"] == {"touch": False, "lift": False, "transfer": False} and env.max_reward == 3
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_scripted_policy_succeeds_on_20_seeds(envs, task):
+    env = envs[task]
+    successes = 0
+    for seed in range(20):
+        info, reward = run_episode(env, lambda e, s=seed: scripted_policy(e, noise=0.01, seed=s), seed=1000 + seed)
+        successes += info["success"]
+        if info["success"]:
+            assert all(info["subtasks"].values()) and reward == env.max_reward
+    assert successes >= 19, f"{task}: {successes}/20"
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_holding_still_reaches_no_subtask(envs, task):
+    info, reward = run_episode(envs[task], lambda env: (lambda obs: sim_aloha.START_POSE), seed=0)
+    assert not any(info["subtasks"].values()) and reward == 0
+
+
+def test_cube_dropped_after_lift_never_transfers(envs):
+    env = envs["transfer_cube"]
+
+    def drop(t, action, info):
+        if info["subtasks"]["lift"]:
+            action = action.copy()
+            action[13] = 1.0  # the right gripper opens as soon as the cube is lifted
+        return action
+
+    info, _ = run_episode(env, scripted_policy, seed=0, action_hook=drop)
+    assert info["subtasks"]["lift"] and not info["subtasks"]["transfer"] and not info["success"]
+
+
+def test_slot_beam_lifted_by_one_arm_does_not_count_as_lift(envs):
+    env = envs["slot_insertion"]
+
+    def left_arm_lets_go(t, action, info):
+        action = action.copy()
+        action[6] = 1.0  # the left gripper never closes: the right arm lifts its end alone
+        return action
+
+    info, _ = run_episode(env, scripted_policy, seed=0, action_hook=left_arm_lets_go)
+    assert not info["subtasks"]["lift"] and not info["subtasks"]["insert"]
+
+
+def test_gripper_conversion_hand_computed():
+    # ALOHA: open 0.0580, closed 0.01844 -> (x - 0.01844) / 0.03956
+    assert normalize_gripper(0.0580) == pytest.approx(1.0)
+    assert normalize_gripper(0.01844) == pytest.approx(0.0)
+    assert normalize_gripper(0.03822) == pytest.approx(0.5)
+    assert unnormalize_gripper(0.25) == pytest.approx(0.01844 + 0.25 * 0.03956)
+    np.testing.assert_allclose(normalize_gripper(unnormalize_gripper(np.linspace(0, 1, 5))), np.linspace(0, 1, 5))
+
+
+def test_safety_filter_hand_computed():
+    f = SafetyFilter(max_step=0.1, max_gripper_step=0.5)
+    current = np.zeros(14)
+    target = np.array([0.05, -0.3, 5.0, 0.0, 0.0, 0.0, 1.0, -4.0, 0.0, 0.0, 0.0, 0.0, 0.0, -2.0])
+    expected = np.array([0.05, -0.1, 0.1, 0.0, 0.0, 0.0, 0.5, -0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(f(target, current), expected)
+    # joint limits first: elbow upper limit 1.61 even when the step limit would allow more
+    current = np.array([0, 0, 1.58, 0, 0, 0, 0.5] * 2)
+    assert f(np.array([0, 0, 3.0, 0, 0, 0, 0.5] * 2), current)[2] == pytest.approx(1.61)
+    with pytest.raises(ValueError, match="NaN or inf at indices \\[3\\]"):
+        f(np.array([0, 0, 0, np.nan, 0, 0, 0] + [0] * 7), current)
+
+
+def test_loop_timer_keeps_the_period_with_a_fake_clock():
+    now = [100.0]
+    sleeps = []
+    timer = LoopTimer(hz=50, clock=lambda: now[0], sleep=lambda s: (sleeps.append(s), now.__setitem__(0, now[0] + s)))
+    timer.wait()  # first tick: 20 ms after start
+    now[0] += 0.005  # 5 ms of work
+    timer.wait()
+    assert sleeps == pytest.approx([0.02, 0.015])
+    now[0] += 0.05  # a 50 ms overrun: resync, do not sleep
+    timer.wait()
+    assert timer.overruns == 1 and len(sleeps) == 2
+
+
+def test_hardware_stub_says_what_to_implement_and_filters_commands():
+    hw = AlohaHardware()
+    with pytest.raises(NotImplementedError, match="read the 12 arm joint angles"):
+        hw.reset()
+
+    class FakeRobot(AlohaHardware):
+        def __init__(self):
+            super().__init__(safety=SafetyFilter(max_step=0.5), timer=LoopTimer(clock=lambda: 0.0, sleep=lambda s: None))
+            self.joints, self.fingers, self.sent = np.zeros(12), np.full(2, 0.0580), []
+
+        def read_joints(self):
+            return self.joints, self.fingers
+
+        def read_velocities(self):
+            return np.zeros(14)
+
+        def read_images(self):
+            return {"top": np.zeros((4, 4, 3), np.uint8)}
+
+        def send_command(self, joints, finger_positions):
+            self.sent.append((joints.copy(), finger_positions.copy()))
+            self.joints, self.fingers = joints, finger_positions
+
+    robot = FakeRobot()
+    obs, _ = robot.reset()
+    np.testing.assert_allclose(obs["qpos"], sim_aloha.START_POSE)  # moved there in steps of <= 0.5 rad
+    assert len(robot.sent) == 3  # the elbow's 1.16 rad takes three steps
+    robot.step(np.array([0.0, -0.96, 1.16, 0, -0.3, 0, 0.0] * 2))  # close both grippers
+    np.testing.assert_allclose(robot.sent[-1][1], [0.01844, 0.01844])  # normalised 0 -> ALOHA closed
+    with pytest.raises(ValueError, match="action must have shape"):
+        robot.step(np.zeros(13))
+
+
+def test_sim_bad_inputs_and_clipping(envs):
+    env = envs["transfer_cube"]
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action must have shape \(14,\), got \(12,\)"):
+        env.step(np.zeros(12))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        env.step(np.full(14, np.inf))
+    with pytest.raises(ValueError, match="unknown task 'fold_laundry', expected one of"):
+        AlohaEnv("fold_laundry")
+    with pytest.raises(ValueError, match="unknown cameras"):
+        AlohaEnv("transfer_cube", cameras=("ceiling",))
+    action = sim_aloha.START_POSE.copy()
+    action[1], action[6] = 10.0, -3.0  # shoulder far past 1.26; gripper below 0
+    env.step(action)
+    assert env.data.ctrl[env.arm_ctrl[1]] == pytest.approx(1.26)
+    assert env.data.ctrl[env.finger_ctrl[0, 0]] == pytest.approx(sim_aloha.SIM_FINGER_CLOSED)
+
+
+# ---------------------------------------------------------------------------------------------------
+# train.py
+
+import json
+import os
+import subprocess
+import sys
+
+import train as train_py
+
+TINY = dict(d_model=32, n_heads=2, dim_feedforward=64, chunk_size=10, encoder_blocks=1, decoder_layers=2, sync_after=1,
+            n_cls_arm=2, n_cls_visual=2, act_encoder_layers=1, act_decoder_layers=1, cvae_encoder_layers=1)
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("demos"))
+    train_py.collect("transfer_cube", 2, out, image_size=(48, 64), episode_len=400, quiet=True)
+    return out
+
+
+def test_collect_writes_successful_episodes_in_act_layout(demo_dir):
+    files = train_py.episode_files(demo_dir)
+    assert len(files) == 2
+    ep = train_py.read_episode(files[0])
+    assert set(ep) == {"observations/qpos", "observations/qvel", "observations/images/top", "action", "sim"}
+    t = len(ep["action"])
+    assert ep["observations/qpos"].shape == (t, 14) and ep["observations/images/top"].shape == (t, 48, 64, 3)
+    assert ep["observations/images/top"].dtype == np.uint8 and bool(ep["sim"])
+    # replaying the recorded actions from the same seed reproduces the success (only successes are kept)
+    env = AlohaEnv("transfer_cube", cameras=())
+    env.reset(seed=int(os.path.basename(files[0])[8:14]))
+    for a in ep["action"]:
+        *_, info = env.step(a)
+    assert info["success"]
+
+
+def test_episode_roundtrip_and_hdf5(tmp_path, demo_dir, monkeypatch):
+    ep = train_py.read_episode(train_py.episode_files(demo_dir)[0])
+    path = str(tmp_path / "copy.npz")
+    train_py.write_episode(path, ep)
+    back = train_py.read_episode(path)
+    assert set(back) == set(ep) and all(np.array_equal(back[k], ep[k]) for k in ep)
+    h5py = pytest.importorskip("h5py") if "h5py" in sys.modules or _has("h5py") else None
+    if h5py is not None:
+        hpath = str(tmp_path / "episode_0.hdf5")
+        with h5py.File(hpath, "w") as f:  # ACT's own layout
+            f.attrs["sim"] = True
+            for k in ("observations/qpos", "observations/qvel", "observations/images/top", "action"):
+                f.create_dataset(k, data=ep[k])
+        back = train_py.read_episode(hpath)
+        assert all(np.array_equal(back[k], ep[k]) for k in ep)
+    # without h5py: a clear one-line message
+    monkeypatch.setitem(sys.modules, "h5py", None)
+    with pytest.raises(SystemExit):
+        train_py.read_episode(str(tmp_path / "any.hdf5"))
+
+
+def _has(module):
+    import importlib.util
+    return importlib.util.find_spec(module) is not None
+
+
+def test_no_partial_file_after_a_crash(tmp_path, monkeypatch):
+    def crash_midway(f, **arrays):
+        f.write(b"PK\x03\x04 half an archive")
+        raise KeyboardInterrupt  # the process is killed while writing
+
+    monkeypatch.setattr(np, "savez_compressed", crash_midway)
+    with pytest.raises(KeyboardInterrupt):
+        train_py.write_episode(str(tmp_path / "episode_000000.npz"), {"action": np.zeros((3, 14))})
+    assert os.listdir(tmp_path) == []
+    monkeypatch.undo()
+    # a checkpoint being overwritten: the old one survives a crash intact
+    from interact import atomic_save
+    ckpt = tmp_path / "checkpoint.pt"
+    atomic_save({"step": 1}, ckpt)
+
+    def torch_save_crash(obj, f):
+        open(f, "wb").write(b"half")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", torch_save_crash)
+    with pytest.raises(KeyboardInterrupt):
+        atomic_save({"step": 2}, ckpt)
+    monkeypatch.undo()
+    assert torch.load(ckpt, weights_only=True) == {"step": 1}
+    assert os.listdir(tmp_path) == ["checkpoint.pt"]
+
+
+def test_resume_gives_identical_weights(tmp_path, demo_dir):
+    common = dict(data=demo_dir, policy_name="interact", seed=3, save_every=3, log_every=100, overrides=TINY)
+    train_py.train(out=str(tmp_path / "straight"), steps=6, **common)
+    train_py.train(out=str(tmp_path / "interrupted"), steps=3, **common)  # "killed" after step 3
+    train_py.train(out=str(tmp_path / "interrupted"), steps=6, resume=True, **common)
+    a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=True)
+    b = torch.load(tmp_path / "interrupted" / "checkpoint.pt", weights_only=True)
+    assert a["step"] == b["step"] == 6
+    assert set(a) >= {"config", "model", "optimizer", "step", "stats", "rng"}
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    # and training did change the weights (the equality above is not two untouched copies)
+    first = torch.load(tmp_path / "interrupted" / "checkpoint.pt", weights_only=True)
+    c = train_py.train(out=str(tmp_path / "other_seed"), steps=6, **{**common, "seed": 4})
+    assert not torch.equal(torch.load(c, weights_only=True)["model"]["model.decoder.heads.0.weight"],
+                           first["model"]["model.decoder.heads.0.weight"])
+
+
+def test_eval_reports_every_subtask_and_rejects_bad_checkpoints(tmp_path, demo_dir, capsys):
+    ckpt = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "act"), steps=2, overrides=TINY)
+    res = train_py.evaluate(ckpt, episodes=1, mode="chunk", episode_len=20, out=str(tmp_path / "e.json"), quiet=True)
+    assert set(res["success"]) == {"touch", "lift", "transfer"}
+    assert json.load(open(tmp_path / "e.json"))["success"] == res["success"]
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(open(ckpt, "rb").read()[:1000])
+    for bad in (str(truncated), str(tmp_path / "missing.pt")):
+        with pytest.raises(SystemExit) as exc:
+            train_py.evaluate(bad, episodes=1)
+        assert exc.value.code != 0
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error:") and "\n" not in err and bad in err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["collect", "--task", "fold_laundry", "--episodes", "1", "--out", "x"], "unknown task 'fold_laundry'"),
+    (["train", "--data", "/nonexistent/demos", "--steps", "1"], "no episodes"),
+    (["eval", "--ckpt", "/nonexistent/checkpoint.pt"], "does not exist"),
+])
+def test_bad_command_lines_exit_with_one_line(argv, message, capsys):
+    with pytest.raises(SystemExit) as exc:
+        train_py.main(argv)
+    assert exc.value.code != 0
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err and "Traceback" not in err
+
+
+def test_empty_data_directory_is_an_error(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        train_py.main(["train", "--data", str(tmp_path), "--steps", "1", "--out", str(tmp_path / "o")])
+    assert "no episodes" in capsys.readouterr().err
+
+
+def test_smoke_run_end_to_end(tmp_path):
+    proc = subprocess.run([sys.executable, "train.py", "--smoke", "--out", str(tmp_path)], capture_output=True,
+                          text=True, timeout=600, cwd=os.path.dirname(os.path.abspath(__file__)))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    table = json.load(open(tmp_path / "table1_smoke.json"))
+    for name in ("act", "interact"):
+        assert set(table["results"][name]["success"]) == {"touch", "lift", "transfer"}
+        assert os.path.exists(tmp_path / f"{name}_smoke" / "checkpoint.pt")
+    assert "InterACT" in proc.stdout and "transfer" in proc.stdout
+
+
+def test_ddp_two_processes_gloo(tmp_path, demo_dir):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
+                           "train.py", "train", "--data", demo_dir, "--steps", "2", "--log-every", "1",
+                           "--out", str(tmp_path / "ddp")], capture_output=True, text=True, timeout=600, env=env,
+                          cwd=os.path.dirname(os.path.abspath(__file__)))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ckpt = torch.load(tmp_path / "ddp" / "checkpoint.pt", weights_only=True)
+    assert ckpt["step"] == 2 and not any(k.startswith("module.") for k in ckpt["model"])
+    assert "batch 8 x 2" in proc.stdout  # two ranks

@@ -260,6 +260,18 @@ def build_mjcf(task, image_size=(480, 640)):
 # The environment
 
 
+def _geom_label(model, geom):
+    """What a geom counts as in the subtask checks: a finger ("left/finger_a"), an object ("cube", "peg",
+    "pin", "beam"), one of the parts of a multi-geom object ("socket", "slot"), "table", or ""."""
+    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom) or ""
+    body = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, model.geom_bodyid[geom]) or ""
+    if "/finger" in body:
+        return body
+    if name.startswith(("socket_", "slot_")):
+        return name.split("_")[0]
+    return name
+
+
 class AlohaEnv:
     """The gymnasium-shaped environment (reset/step), without depending on gymnasium."""
 
@@ -284,19 +296,16 @@ class AlohaEnv:
         aid = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
         self.arm_qadr = np.array([m.jnt_qposadr[jid(f"{s}/{j}")] for s in ARMS for j in ARM_JOINTS])  # (12,)
         self.arm_dadr = np.array([m.jnt_dofadr[jid(f"{s}/{j}")] for s in ARMS for j in ARM_JOINTS])
-        self.finger_qadr = np.array([m.jnt_qposadr[jid(f"{s}/finger_a")] for s in ARMS])  # (2,)
-        self.finger_dadr = np.array([m.jnt_dofadr[jid(f"{s}/finger_a")] for s in ARMS])
+        fingers = [[f"{s}/finger_a", f"{s}/finger_b"] for s in ARMS]
+        self.finger_qadr = np.array([[m.jnt_qposadr[jid(f)] for f in pair] for pair in fingers])  # (2 arms, 2)
+        self.finger_dadr = np.array([[m.jnt_dofadr[jid(f)] for f in pair] for pair in fingers])
         self.arm_ctrl = np.array([aid(f"{s}/{j}") for s in ARMS for j in ARM_JOINTS])
-        self.finger_ctrl = np.array([[aid(f"{s}/finger_a"), aid(f"{s}/finger_b")] for s in ARMS])  # (2, 2)
+        self.finger_ctrl = np.array([[aid(f) for f in pair] for pair in fingers])  # (2 arms, 2)
         # what each geom is, for the contact-based subtask checks
-        labels = []
-        for g in range(m.ngeom):
-            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""
-            body = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]) or ""
-            labels.append(body if "/finger" in body else name.split("_")[0] if name.startswith(("socket", "slot")) else name)
-        self.geom_label = np.array(labels, dtype=object)
-        self.object_qadr = {b: m.jnt_qposadr[m.body_jntadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b)]]
-                            for b in ("cube", "peg", "socket", "beam") if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) >= 0}
+        self.geom_label = np.array([_geom_label(m, g) for g in range(m.ngeom)], dtype=object)
+        bodies = {b: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in ("cube", "peg", "socket", "beam", "slot")}
+        self.object_qadr = {b: m.jnt_qposadr[m.body_jntadr[i]] for b, i in bodies.items() if i >= 0 and b != "slot"}
+        self.slot_body = bodies["slot"]  # -1 unless slot_insertion
         self.rng = np.random.default_rng()
 
     # -- reset, step, observe
@@ -307,7 +316,6 @@ class AlohaEnv:
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self.arm_qadr] = np.delete(START_POSE, GRIPPER_INDICES)
         self.data.qpos[self.finger_qadr] = SIM_FINGER_OPEN
-        self.data.qpos[self.finger_qadr + 1] = SIM_FINGER_OPEN
         self.object_poses = self._place_objects()
         self._apply(START_POSE)
         mujoco.mj_forward(self.model, self.data)
@@ -327,7 +335,7 @@ class AlohaEnv:
             poses = {"beam": (u(-0.03, 0.03), u(0.42, 0.48)), "slot": (u(-0.03, 0.03), u(0.60, 0.66))}
         for name, (x, y) in poses.items():
             if name == "slot":  # fixed to the table: move the body itself
-                self.model.body_pos[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "slot")][:2] = (x, y)
+                self.model.body_pos[self.slot_body, :2] = (x, y)
             else:
                 adr = self.object_qadr[name]
                 self.data.qpos[adr:adr + 2] = (x, y)
@@ -351,8 +359,9 @@ class AlohaEnv:
 
     def _observe(self):
         d = self.data
-        qpos = np.insert(d.qpos[self.arm_qadr], [6, 12], normalize_gripper(d.qpos[self.finger_qadr], SIM_FINGER_OPEN, SIM_FINGER_CLOSED))
-        qvel = np.insert(d.qvel[self.arm_dadr], [6, 12], d.qvel[self.finger_dadr] / (SIM_FINGER_OPEN - SIM_FINGER_CLOSED))
+        finger, finger_vel = d.qpos[self.finger_qadr[:, 0]], d.qvel[self.finger_dadr[:, 0]]  # (2,): finger a of each arm
+        qpos = np.insert(d.qpos[self.arm_qadr], [6, 12], normalize_gripper(finger, SIM_FINGER_OPEN, SIM_FINGER_CLOSED))
+        qvel = np.insert(d.qvel[self.arm_dadr], [6, 12], finger_vel / (SIM_FINGER_OPEN - SIM_FINGER_CLOSED))
         return {"qpos": qpos, "qvel": qvel, "images": self.render()}
 
     def render(self):
@@ -401,7 +410,7 @@ class AlohaEnv:
             adr = self.object_qadr["beam"]
             pos, quat = self.data.qpos[adr:adr + 3], self.data.qpos[adr + 3:adr + 7]
             tilt = np.arccos(np.clip(1 - 2 * (quat[1] ** 2 + quat[2] ** 2), -1, 1))  # angle of body z from world z
-            slot = self.model.body_pos[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "slot")]
+            slot = self.model.body_pos[self.slot_body]
             now["lift"] = (not on_table("beam") and held_by("beam", "left") and held_by("beam", "right")
                            and tilt < 0.1 and pos[2] > 0.04)
             released = not any(touched_by("beam", s) for s in ARMS)

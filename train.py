@@ -167,6 +167,18 @@ def pick_device(name):
     return torch.device("cpu")
 
 
+def fast_bf16():
+    """Whether bfloat16 autocast is a real speed-up here: CUDA, or a CPU with AMX-BF16 (about 1.2-1.5x at
+    the cpu preset on this project's 2-core machine); elsewhere it can be slower than fp32."""
+    if torch.cuda.is_available():
+        return True
+    try:
+        with open("/proc/cpuinfo") as f:
+            return "amx_bf16" in f.read()
+    except OSError:
+        return False
+
+
 def step_seed(seed, rank, step):
     """Every step's randomness (batch, dropout, CVAE noise) is derived from (seed, rank, step), so an
     interrupted run resumes exactly and DDP ranks draw different batches."""
@@ -342,7 +354,7 @@ def write_png(path, image):
 # The main job: the reduced Table-1 experiment on Transfer Cube
 
 
-def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_episodes=None, mode="ensemble", bf16=False):
+def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_episodes=None, bf16=False):
     start = time.time()
     task = "transfer_cube"
     if smoke:  # the same pipeline at toy sizes: checks that everything connects, learns nothing
@@ -352,7 +364,7 @@ def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_ep
                          cvae_encoder_layers=1)
         image_size, data_dir = (48, 64), os.path.join(out, "data", f"{task}_smoke")
     else:
-        n_demos, steps, n_eval, episode_len = episodes or 50, steps or 3000, eval_episodes or 50, 400
+        n_demos, steps, n_eval, episode_len = episodes or 50, steps or 5000, eval_episodes or 50, 400
         overrides, image_size = {}, InterACTConfig.preset("cpu").image_size
         data_dir = os.path.join(out, "data", task)
     collect(task, n_demos, data_dir, image_size=image_size)  # cached: existing episodes are kept
@@ -361,14 +373,19 @@ def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_ep
         run_dir = os.path.join(out, f"{name}_smoke" if smoke else name)
         ckpt = train(data_dir, name, run_dir, steps, seed=seed, save_every=500, log_every=max(1, min(100, steps // 4)),
                      bf16=bf16, overrides=overrides)
-        results[name] = evaluate(ckpt, n_eval, task, mode=mode, episode_len=episode_len,
-                                 out=os.path.join(run_dir, "eval.json"), save_frames=os.path.join(run_dir, "rollout.png"))
+        # the paper's temporal ensembling, and open-loop chunks (cheap: one forward pass per 50 steps)
+        results[name] = {mode: evaluate(ckpt, n_eval, task, mode=mode, episode_len=episode_len,
+                                        out=os.path.join(run_dir, f"eval_{mode}.json"),
+                                        save_frames=os.path.join(run_dir, f"rollout_{mode}.png"))
+                         for mode in ("ensemble", "chunk")}
     names = sim_aloha.SUBTASKS[task]
-    print(f"\nTransfer Cube, {n_demos} scripted demos, {steps} steps, {n_eval} rollouts ({mode}), seed {seed}: success (%)")
-    print(f"{'':10s}" + "".join(f"{n:>10s}" for n in names))
-    for label, name in (("ACT", "act"), ("InterACT", "interact")):
-        print(f"{label:10s}" + "".join(f"{results[name]['success'][n]:10.0f}" for n in names))
-    table = {"task": task, "demos": n_demos, "steps": steps, "seed": seed, "results": results,
+    print(f"\nTransfer Cube, {n_demos} scripted demos, {steps} steps{' (bf16)' if bf16 else ''}, {n_eval} rollouts, "
+          f"seed {seed}: success (%)")
+    print(f"{'':30s}" + "".join(f"{n:>10s}" for n in names))
+    for mode, label in (("ensemble", "temporal ensemble"), ("chunk", "open-loop chunks")):
+        for policy_label, name in (("ACT", "act"), ("InterACT", "interact")):
+            print(f"{policy_label + ', ' + label:30s}" + "".join(f"{results[name][mode]['success'][n]:10.0f}" for n in names))
+    table = {"task": task, "demos": n_demos, "steps": steps, "seed": seed, "bf16": bf16, "results": results,
              "minutes": round((time.time() - start) / 60, 1)}
     path = os.path.join(out, "table1_smoke.json" if smoke else "table1.json")
     with open(path, "w") as f:
@@ -448,8 +465,9 @@ def parse_args(argv):
     p.add_argument("--out", default="runs", help="where data, checkpoints and results go (default: runs/)")
     p.add_argument("--smoke", action="store_true", help="run the main job tiny, in about a minute")
     p.add_argument("--seed", type=int, default=0, help="training seed of the main job")
-    p.add_argument("--steps", type=int, help="training steps of the main job (default 3000; smoke 4)")
-    p.add_argument("--bf16", action="store_true", help="train under bfloat16 autocast (fast on CPUs with AMX)")
+    p.add_argument("--steps", type=int, help="training steps of the main job, per policy (default 5000; smoke 4)")
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
+                   help="main job's training precision; auto: bfloat16 autocast where the CPU has AMX-BF16 or on CUDA")
     sub = p.add_subparsers(dest="command")
 
     c = sub.add_parser("collect", help="scripted demonstrations, successful ones only, one .npz per episode")
@@ -515,7 +533,8 @@ def main(argv=None):
     elif args.command == "benchmark":
         benchmark()
     else:
-        main_job(args.out, args.smoke, args.seed, args.steps, bf16=args.bf16)
+        bf16 = args.precision == "bf16" or (args.precision == "auto" and fast_bf16())
+        main_job(args.out, args.smoke, args.seed, args.steps, bf16=bf16)
 
 
 if __name__ == "__main__":

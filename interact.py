@@ -7,7 +7,7 @@ is compared against (Zhao et al., RSS 2023). Read top to bottom, it follows the 
     Sec. 3.1          hierarchical attention encoder: segment-wise + cross-segment layers, CLS tokens
                       (Algorithm 1), stacked interleaved
     Sec. 3.2          multi-arm decoder: two arm decoders and a synchronization block (Algorithm 2)
-    Sec. 3.3          CVAE as in ACT (beta = 10, Appendix C), L1 + KL loss
+    CVAE              as in ACT (the paper's beta = 10, Appendix C, implies it), L1 + KL loss
     models            InterACT, and ACT (with every decoder layer live)
     run time          TemporalEnsembler, ChunkExecutor, Policy (normalisation + action selection),
                       save_policy / load_policy (checkpoints that load with weights_only=True)
@@ -93,7 +93,9 @@ class InterACTConfig:
     @classmethod
     def preset(cls, name, **overrides):
         """Named configurations: "paper" (Appendix C) and "cpu" (the reduced one train.py runs on 2 CPU
-        cores: same code path, smaller sizes, and a learning rate for a from-scratch backbone)."""
+        cores: same code path and structure, smaller sizes, 120x160 images (a 480x640 training step takes
+        5 s on such a CPU), and lr 1e-4: ACT's 1e-5 is for an ImageNet-pretrained backbone, and no weights
+        can be downloaded here)."""
         presets = {
             "paper": {},
             "cpu": dict(image_size=(120, 160), d_model=128, n_heads=4, dim_feedforward=512,
@@ -139,7 +141,9 @@ def sinusoid_2d(h, w, d):
     freq = 10000.0 ** (-torch.arange(0, half, 2, dtype=torch.float32) / half)  # (half/2,)
 
     def encode(v):
-        angles = v[..., None] * freq * 10  # (h, w, half/2); x10 spreads [0, 2 pi] over more phase
+        # x10: with only 4x5 feature cells at the cpu preset, DETR's fastest channel (one cycle over the
+        # image) barely tells neighbouring cells apart; ten cycles do
+        angles = v[..., None] * freq * 10  # (h, w, half/2)
         return torch.stack([angles.sin(), angles.cos()], dim=-1).flatten(-2)  # (h, w, half)
 
     return torch.cat([encode(y), encode(x)], dim=-1).flatten(0, 1)  # (h * w, d)

@@ -667,8 +667,7 @@ def test_smoke_run_end_to_end(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     table = json.load(open(tmp_path / "table1_smoke.json"))
     for name in ("act", "interact"):
-        for mode in ("ensemble", "chunk"):
-            assert set(table["results"][name][mode]["success"]) == {"touch", "lift", "transfer"}
+        assert set(table["results"][name]["chunk"]["success"]) == {"touch", "lift", "transfer"}
         assert os.path.exists(tmp_path / f"{name}_smoke" / "checkpoint.pt")
     assert "InterACT" in proc.stdout and "transfer" in proc.stdout
 

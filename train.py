@@ -71,7 +71,7 @@ def episode_files(directory):
 # collect: scripted demonstrations, successful ones only
 
 
-def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=0.01, episode_len=400, quiet=False):
+def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=0.0, episode_len=400, quiet=False):
     os.makedirs(out, exist_ok=True)
     env = sim_aloha.AlohaEnv(task, cameras=cameras, image_size=image_size, episode_len=episode_len)
     have, seed, failures, start = len(episode_files(out)), 0, 0, time.time()
@@ -354,7 +354,8 @@ def write_png(path, image):
 # The main job: the reduced Table-1 experiment on Transfer Cube
 
 
-def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_episodes=None, bf16=False):
+def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_episodes=None, bf16=False,
+             modes=("chunk",)):
     start = time.time()
     task = "transfer_cube"
     if smoke:  # the same pipeline at toy sizes: checks that everything connects, learns nothing
@@ -373,17 +374,18 @@ def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_ep
         run_dir = os.path.join(out, f"{name}_smoke" if smoke else name)
         ckpt = train(data_dir, name, run_dir, steps, seed=seed, save_every=500, log_every=max(1, min(100, steps // 4)),
                      bf16=bf16, overrides=overrides)
-        # the paper's temporal ensembling, and open-loop chunks (cheap: one forward pass per 50 steps)
+        # open-loop chunks: one forward pass per 50 steps. Temporal ensembling (the paper's) needs one every
+        # step, 8-10 min per 50 rollouts here, which the hour does not hold: `train.py eval --temporal-ensemble`
         results[name] = {mode: evaluate(ckpt, n_eval, task, mode=mode, episode_len=episode_len,
                                         out=os.path.join(run_dir, f"eval_{mode}.json"),
                                         save_frames=os.path.join(run_dir, f"rollout_{mode}.png"))
-                         for mode in ("ensemble", "chunk")}
+                         for mode in modes}
     names = sim_aloha.SUBTASKS[task]
     print(f"\nTransfer Cube, {n_demos} scripted demos, {steps} steps{' (bf16)' if bf16 else ''}, {n_eval} rollouts, "
           f"seed {seed}: success (%)")
     print(f"{'':30s}" + "".join(f"{n:>10s}" for n in names))
     for mode, label in (("ensemble", "temporal ensemble"), ("chunk", "open-loop chunks")):
-        for policy_label, name in (("ACT", "act"), ("InterACT", "interact")):
+        for policy_label, name in (("ACT", "act"), ("InterACT", "interact")) if mode in modes else ():
             print(f"{policy_label + ', ' + label:30s}" + "".join(f"{results[name][mode]['success'][n]:10.0f}" for n in names))
     table = {"task": task, "demos": n_demos, "steps": steps, "seed": seed, "bf16": bf16, "results": results,
              "minutes": round((time.time() - start) / 60, 1)}
@@ -420,17 +422,22 @@ def benchmark(steps=400):
             raw = time.perf_counter() - t
             print(f"sim {'raw mj_step x10':24s}: {steps / raw:7.0f} control steps/s (wrapper adds {100 * (dt / raw - 1):.0f}%)")
         env.close()
-    env = sim_aloha.AlohaEnv("transfer_cube", cameras=(), episode_len=400)
-    t, n = time.perf_counter(), 0
-    while n < 20:
-        obs, _ = env.reset(seed=n)
-        policy = sim_aloha.scripted_policy(env)
-        for _ in range(400):
-            obs, _, terminated, truncated, _ = env.step(policy(obs))
-            if terminated or truncated:
-                break
-        n += 1
-    print(f"scripted transfer_cube episode (no camera): {(time.perf_counter() - t) / n * 1000:.0f} ms")
+    for task in sim_aloha.TASKS:  # scripted demonstrations: success rate and time, collect's seeds and noise
+        env = sim_aloha.AlohaEnv(task, cameras=(), episode_len=400)
+        t, successes = time.perf_counter(), 0
+        for seed in range(20):
+            obs, _ = env.reset(seed=seed)
+            policy = sim_aloha.scripted_policy(env, noise=0.01, seed=seed)
+            for _ in range(400):
+                obs, _, terminated, truncated, info = env.step(policy(obs))
+                if terminated or truncated:
+                    break
+            successes += info["success"]
+        print(f"scripted {task:15s}: {successes}/20 seeds succeed, {(time.perf_counter() - t) / 20 * 1000:.0f} ms "
+              f"an episode (no camera)")
+    for name in ("interact", "act"):
+        print(f"{name:8s} paper config: {sum(p.numel() for p in MODELS[name](InterACTConfig()).parameters()) / 1e6:.1f}M "
+              f"parameters; cpu preset: {sum(p.numel() for p in MODELS[name](InterACTConfig.preset('cpu')).parameters()) / 1e6:.1f}M")
     for name in ("interact", "act"):
         cfg = InterACTConfig.preset("cpu")
         model = MODELS[name](cfg)
@@ -477,7 +484,8 @@ def parse_args(argv):
     c.add_argument("--cameras", nargs="+", default=["top"], help=f"cameras to record, of {', '.join(sim_aloha.CAMERAS)}")
     c.add_argument("--image-size", nargs=2, type=int, default=list(InterACTConfig.preset("cpu").image_size),
                    metavar=("H", "W"), help="recorded image size (default: the cpu preset's)")
-    c.add_argument("--noise", type=float, default=0.01, help="std (m) of the scripted waypoint jitter")
+    c.add_argument("--noise", type=float, default=0.0,
+                   help="std (m) of the scripted waypoint jitter; default 0: only object poses vary, as in ACT")
 
     t = sub.add_parser("train", help="train a policy on a directory of episodes")
     t.add_argument("--data", required=True, help="directory of .npz (or ACT .hdf5) episodes")

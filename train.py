@@ -185,7 +185,7 @@ def step_seed(seed, rank, step):
     return (seed * 1_000_003 + rank * 10_007 + step) % (2 ** 63)
 
 
-def build_config(preset, policy, cameras, image_size, no_cls=False, no_cross_segment=False, no_sync=False, **overrides):
+def build_config(preset, cameras, image_size, no_cls=False, no_cross_segment=False, no_sync=False, **overrides):
     return InterACTConfig.preset(preset, cameras=tuple(cameras), image_size=tuple(image_size),
                                  cls_to_decoder=not no_cls, cross_segment=not no_cross_segment, sync_block=not no_sync,
                                  **overrides)
@@ -219,7 +219,7 @@ def train(data, policy_name, out, steps, preset="cpu", seed=0, cameras=("top",),
         fail(f"unknown policy {policy_name!r}, expected one of {sorted(MODELS)}")
     cfg_probe = InterACTConfig.preset(preset)  # validates the preset name before loading data
     dataset = EpisodeData(data, tuple(cameras), (overrides or {}).get("chunk_size", cfg_probe.chunk_size))
-    cfg = build_config(preset, policy_name, cameras, dataset.image_size, no_cls, no_cross_segment, no_sync,
+    cfg = build_config(preset, cameras, dataset.image_size, no_cls, no_cross_segment, no_sync,
                        **(overrides or {}))
     if lr is not None:
         cfg.lr = cfg.lr_backbone = lr
@@ -250,7 +250,7 @@ def train(data, policy_name, out, steps, preset="cpu", seed=0, cameras=("top",),
             atomic_save({"config": cfg.to_dict(), "policy": policy_name, "model": policy.state_dict(),
                          "optimizer": optimizer.state_dict(), "step": step, "seed": seed,
                          "stats": {k: getattr(policy, k).cpu() for k in dataset.stats},
-                         "rng": {"torch": torch.get_rng_state()}}, ckpt_path)
+                         "rng": {"seed": seed, "derived_from": "seed, rank, step"}}, ckpt_path)  # see step_seed
 
     log = open(os.path.join(out, "log.jsonl"), "a") if rank == 0 else None
     model.train()

@@ -421,15 +421,25 @@ def test_cube_dropped_after_lift_never_transfers(envs):
     assert info["subtasks"]["lift"] and not info["subtasks"]["transfer"] and not info["success"]
 
 
-def test_slot_beam_lifted_by_one_arm_does_not_count_as_lift(envs):
+def test_slot_beam_is_too_heavy_for_one_arm_to_lift_level(envs):
     env = envs["slot_insertion"]
+    tilts = []
 
     def left_arm_lets_go(t, action, info):
         action = action.copy()
         action[6] = 1.0  # the left gripper never closes: the right arm lifts its end alone
+        adr = env.object_qadr["beam"]
+        w, x, y, z = env.data.qpos[adr + 3:adr + 7]
+        c = env.contacts()
+        held = {frozenset(("beam", "right/finger_a")), frozenset(("beam", "right/finger_b"))} <= c
+        resting = frozenset(("beam", "table")) in c or frozenset(("beam", "slot")) in c
+        # in the air, held by the right gripper alone, above the slot's rails (0.055): how far from level?
+        if held and not resting and env.data.qpos[adr + 2] > 0.06:
+            tilts.append(np.arccos(np.clip(1 - 2 * (x * x + y * y), -1, 1)))
         return action
 
     info, _ = run_episode(env, scripted_policy, seed=0, action_hook=left_arm_lets_go)
+    assert tilts and min(tilts) > 0.1  # raised, but never level
     assert not info["subtasks"]["lift"] and not info["subtasks"]["insert"]
 
 

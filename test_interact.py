@@ -2,14 +2,22 @@
 
 Every test asserts a property that could be false; all are deterministic on a CPU.
 """
+import json
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
 
+import sim_aloha
+import train as train_py
 from interact import (ACT, ChunkExecutor, InterACT, InterACTConfig, Policy, ResNet18, TemporalEnsembler,
                       kl_divergence, load_policy, load_torchvision_resnet18, save_policy)
+from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, LoopTimer, SafetyFilter, normalize_gripper, scripted_policy,
+                       unnormalize_gripper)
 
 torch.set_num_threads(2)
 
@@ -332,10 +340,6 @@ def test_bad_inputs_raise_naming_the_shape():
 # ---------------------------------------------------------------------------------------------------
 # sim_aloha.py
 
-import sim_aloha
-from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, LoopTimer, SafetyFilter, normalize_gripper, scripted_policy,
-                       unnormalize_gripper)
-
 
 @pytest.fixture(scope="module")
 def envs():
@@ -532,15 +536,8 @@ def test_sim_bad_inputs_and_clipping(envs):
 # ---------------------------------------------------------------------------------------------------
 # train.py
 
-import json
-import os
-import subprocess
-import sys
 
-import train as train_py
-
-TINY = dict(d_model=32, n_heads=2, dim_feedforward=64, chunk_size=10, encoder_blocks=1, decoder_layers=2, sync_after=1,
-            n_cls_arm=2, n_cls_visual=2, act_encoder_layers=1, act_decoder_layers=1, cvae_encoder_layers=1)
+TINY = train_py.SMOKE_SIZES
 
 
 @pytest.fixture(scope="module")
@@ -566,30 +563,31 @@ def test_collect_writes_successful_episodes_in_act_layout(demo_dir):
     assert info["success"]
 
 
-def test_episode_roundtrip_and_hdf5(tmp_path, demo_dir, monkeypatch):
+def test_episode_file_roundtrip(tmp_path, demo_dir):
     ep = train_py.read_episode(train_py.episode_files(demo_dir)[0])
     path = str(tmp_path / "copy.npz")
     train_py.write_episode(path, ep)
     back = train_py.read_episode(path)
     assert set(back) == set(ep) and all(np.array_equal(back[k], ep[k]) for k in ep)
-    h5py = pytest.importorskip("h5py") if "h5py" in sys.modules or _has("h5py") else None
-    if h5py is not None:
-        hpath = str(tmp_path / "episode_0.hdf5")
-        with h5py.File(hpath, "w") as f:  # ACT's own layout
-            f.attrs["sim"] = True
-            for k in ("observations/qpos", "observations/qvel", "observations/images/top", "action"):
-                f.create_dataset(k, data=ep[k])
-        back = train_py.read_episode(hpath)
-        assert all(np.array_equal(back[k], ep[k]) for k in ep)
-    # without h5py: a clear one-line message
-    monkeypatch.setitem(sys.modules, "h5py", None)
+
+
+def test_act_hdf5_episode_reads_back_identically(tmp_path, demo_dir):
+    h5py = pytest.importorskip("h5py")  # optional dependency
+    ep = train_py.read_episode(train_py.episode_files(demo_dir)[0])
+    path = str(tmp_path / "episode_0.hdf5")
+    with h5py.File(path, "w") as f:  # ACT's own layout
+        f.attrs["sim"] = True
+        for k in ("observations/qpos", "observations/qvel", "observations/images/top", "action"):
+            f.create_dataset(k, data=ep[k])
+    back = train_py.read_episode(path)
+    assert set(back) == set(ep) and all(np.array_equal(back[k], ep[k]) for k in ep)
+
+
+def test_hdf5_without_h5py_says_so(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "h5py", None)  # import h5py now fails
     with pytest.raises(SystemExit):
-        train_py.read_episode(str(tmp_path / "any.hdf5"))
-
-
-def _has(module):
-    import importlib.util
-    return importlib.util.find_spec(module) is not None
+        train_py.read_episode(str(tmp_path / "episode_0.hdf5"))
+    assert "needs h5py (pip install h5py)" in capsys.readouterr().err
 
 
 def test_no_partial_file_after_a_crash(tmp_path, monkeypatch):

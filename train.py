@@ -354,15 +354,18 @@ def write_png(path, image):
 # The main job: the reduced Table-1 experiment on Transfer Cube
 
 
+SMOKE_SIZES = dict(d_model=32, n_heads=2, dim_feedforward=64, chunk_size=10, encoder_blocks=1, decoder_layers=2,
+                   sync_after=1, n_cls_arm=2, n_cls_visual=2, act_encoder_layers=1, act_decoder_layers=1,
+                   cvae_encoder_layers=1)  # --smoke: every structural piece, at toy sizes
+
+
 def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_episodes=None, bf16=False,
              modes=("chunk",)):
     start = time.time()
     task = "transfer_cube"
     if smoke:  # the same pipeline at toy sizes: checks that everything connects, learns nothing
         n_demos, steps, n_eval, episode_len = 2, steps or 4, eval_episodes or 2, 60
-        overrides = dict(d_model=32, n_heads=2, dim_feedforward=64, chunk_size=10, encoder_blocks=1, decoder_layers=2,
-                         sync_after=1, n_cls_arm=2, n_cls_visual=2, act_encoder_layers=1, act_decoder_layers=1,
-                         cvae_encoder_layers=1)
+        overrides = SMOKE_SIZES
         image_size, data_dir = (48, 64), os.path.join(out, "data", f"{task}_smoke")
     else:
         n_demos, steps, n_eval, episode_len = episodes or 50, steps or 5000, eval_episodes or 50, 400

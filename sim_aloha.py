@@ -502,7 +502,7 @@ class WaypointPolicy:
     (slerp for orientation), through IK warm-started at the previous solution."""
 
     def __init__(self, env, waypoints):
-        self.env, self.waypoints = env, waypoints
+        self.waypoints = waypoints
         self.ik = {side: ArmIK(env, side) for side in ARMS}
         self.q = {side: np.delete(START_POSE, GRIPPER_INDICES)[:6].copy() for side in ARMS}
         self.t = 0

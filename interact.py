@@ -141,8 +141,8 @@ def sinusoid_2d(h, w, d):
     freq = 10000.0 ** (-torch.arange(0, half, 2, dtype=torch.float32) / half)  # (half/2,)
 
     def encode(v):
-        # x10: with only 4x5 feature cells at the cpu preset, DETR's fastest channel (one cycle over the
-        # image) barely tells neighbouring cells apart; ten cycles do
+        # x10: the fastest channel makes ten cycles across the image, DETR's one (a choice, not tuned;
+        # the README's runs used it)
         angles = v[..., None] * freq * 10  # (h, w, half/2)
         return torch.stack([angles.sin(), angles.cos()], dim=-1).flatten(-2)  # (h, w, half)
 

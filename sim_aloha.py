@@ -92,6 +92,22 @@ def unnormalize_gripper(value, open_pos=ALOHA_FINGER_OPEN, closed_pos=ALOHA_FING
     return closed_pos + np.asarray(value, dtype=float) * (open_pos - closed_pos)
 
 
+def split_action(action):
+    """The (14,) layout -> (12,) arm joint values (left arm first) and (2,) gripper values."""
+    action = np.asarray(action)
+    return np.delete(action, GRIPPER_INDICES), action[list(GRIPPER_INDICES)]
+
+
+def join_qpos(joints, grippers):
+    """(12,) arm joint values and (2,) gripper values -> the (14,) layout, per arm 6 joints + gripper."""
+    return np.insert(np.asarray(joints, dtype=float), [6, 12], grippers)
+
+
+ARM_START, _ = split_action(START_POSE)  # (12,)
+ARM_LOWER, _ = split_action(JOINT_LOWER)
+ARM_UPPER, _ = split_action(JOINT_UPPER)
+
+
 def check_action(action):
     """A (14,) finite action, clipped to the joint limits (gripper to 0..1)."""
     action = np.asarray(action, dtype=float)
@@ -314,7 +330,7 @@ class AlohaEnv:
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[self.arm_qadr] = np.delete(START_POSE, GRIPPER_INDICES)
+        self.data.qpos[self.arm_qadr] = ARM_START
         self.data.qpos[self.finger_qadr] = SIM_FINGER_OPEN
         self.object_poses = self._place_objects()
         self._apply(START_POSE)
@@ -343,8 +359,9 @@ class AlohaEnv:
         return poses
 
     def _apply(self, action):
-        self.data.ctrl[self.arm_ctrl] = np.delete(action, GRIPPER_INDICES)
-        fingers = unnormalize_gripper(action[list(GRIPPER_INDICES)], SIM_FINGER_OPEN, SIM_FINGER_CLOSED)  # (2,)
+        joints, grippers = split_action(action)
+        self.data.ctrl[self.arm_ctrl] = joints
+        fingers = unnormalize_gripper(grippers, SIM_FINGER_OPEN, SIM_FINGER_CLOSED)  # (2,)
         self.data.ctrl[self.finger_ctrl] = fingers[:, None]
 
     def step(self, action):
@@ -360,8 +377,8 @@ class AlohaEnv:
     def _observe(self):
         d = self.data
         finger, finger_vel = d.qpos[self.finger_qadr[:, 0]], d.qvel[self.finger_dadr[:, 0]]  # (2,): finger a of each arm
-        qpos = np.insert(d.qpos[self.arm_qadr], [6, 12], normalize_gripper(finger, SIM_FINGER_OPEN, SIM_FINGER_CLOSED))
-        qvel = np.insert(d.qvel[self.arm_dadr], [6, 12], finger_vel / (SIM_FINGER_OPEN - SIM_FINGER_CLOSED))
+        qpos = join_qpos(d.qpos[self.arm_qadr], normalize_gripper(finger, SIM_FINGER_OPEN, SIM_FINGER_CLOSED))
+        qvel = join_qpos(d.qvel[self.arm_dadr], finger_vel / (SIM_FINGER_OPEN - SIM_FINGER_CLOSED))
         return {"qpos": qpos, "qvel": qvel, "images": self.render()}
 
     def render(self):
@@ -472,7 +489,7 @@ class ArmIK:
         self.site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{side}/tool")
         arm = slice(0, 6) if side == "left" else slice(6, 12)
         self.qadr, self.dadr = env.arm_qadr[arm], env.arm_dadr[arm]
-        self.lower, self.upper = np.delete(JOINT_LOWER, GRIPPER_INDICES)[arm], np.delete(JOINT_UPPER, GRIPPER_INDICES)[arm]
+        self.lower, self.upper = ARM_LOWER[arm], ARM_UPPER[arm]
 
     def forward(self, q):
         """Tool position (3,) and orientation quaternion (4,) at joint angles q (6,)."""
@@ -504,7 +521,7 @@ class WaypointPolicy:
     def __init__(self, env, waypoints):
         self.waypoints = waypoints
         self.ik = {side: ArmIK(env, side) for side in ARMS}
-        self.q = {side: np.delete(START_POSE, GRIPPER_INDICES)[:6].copy() for side in ARMS}
+        self.q = {side: ARM_START[:6].copy() for side in ARMS}
         self.t = 0
 
     def target(self, side, t):
@@ -532,7 +549,7 @@ def scripted_policy(env, noise=0.0, seed=None):
     rng = np.random.default_rng(seed)
     jitter = lambda: rng.normal(0, noise, 3) if noise > 0 else np.zeros(3)
     ik = {side: ArmIK(env, side) for side in ARMS}
-    home = {side: ik[side].forward(np.delete(START_POSE, GRIPPER_INDICES)[:6]) for side in ARMS}
+    home = {side: ik[side].forward(ARM_START[:6]) for side in ARMS}
     down = {side: gripper_orientation(side, np.pi / 2) for side in ARMS}
     level = {side: gripper_orientation(side, 0.0) for side in ARMS}
     obj = {name: np.array([x, y]) for name, (x, y) in env.object_poses.items()}
@@ -622,12 +639,13 @@ class AlohaHardware:
 
     def observe(self):
         joints, fingers = self.read_joints()
-        qpos = np.insert(np.asarray(joints, dtype=float), [6, 12], normalize_gripper(fingers))
+        qpos = join_qpos(joints, normalize_gripper(fingers))
         return {"qpos": qpos, "qvel": np.asarray(self.read_velocities(), dtype=float), "images": self.read_images()}
 
     def command(self, action):
         safe = self.safety(action, self.last_command)
-        self.send_command(np.delete(safe, GRIPPER_INDICES), unnormalize_gripper(safe[list(GRIPPER_INDICES)]))
+        joints, grippers = split_action(safe)
+        self.send_command(joints, unnormalize_gripper(grippers))
         self.last_command = safe
         return safe
 

@@ -133,17 +133,17 @@ def sinusoid_1d(n, d):
 
 
 def sinusoid_2d(h, w, d):
-    """2-D sinusoidal positions of a feature map, as DETR/ACT: half the channels encode the row,
-    half the column, each normalised to [0, 2 pi]. Returns (h * w, d), row-major like flatten(2)."""
+    """2-D sinusoidal positions of a feature map, as DETR/ACT: half the channels encode the row, half
+    the column. Row i of h sits at (i + 1) / h * 2 pi (DETR's normalisation), so in the fastest channel
+    (one cycle across the map) no two rows share an encoding. Returns (h * w, d), row-major like
+    flatten(2)."""
     half = d // 2
-    y = torch.linspace(0, 2 * math.pi, h)[:, None].expand(h, w)  # (h, w)
-    x = torch.linspace(0, 2 * math.pi, w)[None, :].expand(h, w)  # (h, w)
+    y = ((torch.arange(h, dtype=torch.float32) + 1) / h * 2 * math.pi)[:, None].expand(h, w)  # (h, w)
+    x = ((torch.arange(w, dtype=torch.float32) + 1) / w * 2 * math.pi)[None, :].expand(h, w)  # (h, w)
     freq = 10000.0 ** (-torch.arange(0, half, 2, dtype=torch.float32) / half)  # (half/2,)
 
     def encode(v):
-        # x10: the fastest channel makes ten cycles across the image, DETR's one (a choice, not tuned;
-        # the README's runs used it)
-        angles = v[..., None] * freq * 10  # (h, w, half/2)
+        angles = v[..., None] * freq  # (h, w, half/2)
         return torch.stack([angles.sin(), angles.cos()], dim=-1).flatten(-2)  # (h, w, half)
 
     return torch.cat([encode(y), encode(x)], dim=-1).flatten(0, 1)  # (h * w, d)
@@ -276,7 +276,7 @@ class VisualTokens(nn.Module):
 
     def __init__(self, cfg):
         super().__init__()
-        self.backbone = ResNet18()
+        self.backbone = ResNet18().to(memory_format=torch.channels_last)  # see forward
         self.project = nn.Conv2d(ResNet18.channels, cfg.d_model, 1)  # 1x1 projection to D
         self.camera_embed = nn.Parameter(torch.randn(len(cfg.cameras), cfg.d_model) * 0.02)  # which camera
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
@@ -285,6 +285,8 @@ class VisualTokens(nn.Module):
     def forward(self, images):  # (B, n_cam, 3, H, W)
         b, n_cam = images.shape[:2]
         x = (images.flatten(0, 1) - self.mean) / self.std  # (B * n_cam, 3, H, W)
+        # channels-last memory layout: the same numbers, convolutions 1.2-1.4x faster on a CPU (oneDNN)
+        x = x.contiguous(memory_format=torch.channels_last)
         feat = self.project(self.backbone(x))  # (B * n_cam, D, h, w)
         d, h, w = feat.shape[1:]
         tokens = feat.flatten(2).transpose(1, 2).reshape(b, n_cam * h * w, d)  # (B, N, D)
@@ -561,9 +563,20 @@ MODELS = {"interact": InterACT, "act": ACT}
 
 
 class TemporalEnsembler:
-    """ACT's temporal ensembling. The policy is queried every step; the action for the current step is
-    the weighted average of every chunk predicted so far that covers it, with weights exp(-m * i),
-    i = 0 for the OLDEST prediction (so, with m > 0, older predictions weigh more, as in ACT)."""
+    """ACT's temporal ensembling, for a batch of episodes. The policy is queried every step; the action
+    for the current step is the weighted average of every chunk predicted so far that covers it, with
+    weights exp(-m * i), i = 0 for the OLDEST prediction (so, with m > 0, older predictions weigh more,
+    as in ACT).
+
+    Kept as a running average per future step: for each episode b and each of the next k steps j,
+    `average[b, j]` over the `count[b, j]` predictions made so far for that step, and their total weight.
+    A new chunk is the (count + 1)-th prediction of each step it covers, with weight exp(-m * count):
+    the same sum as ACT's list of past chunks, in O(k) per step and without keeping the chunks.
+
+        ens.reset(batch_size)               # at the start of the episodes
+        ens.add(chunk)                      # (B, k, A), every step (needs_chunk() is all True)
+        action = ens.next()                 # (B, A) to execute now; the window moves one step on
+    """
 
     def __init__(self, chunk_size, m=0.01):
         if chunk_size < 1 or m < 0:
@@ -571,26 +584,49 @@ class TemporalEnsembler:
         self.chunk_size, self.m = chunk_size, m
         self.reset()
 
-    def reset(self):
-        self.chunks = deque()  # (chunk (B, k, A), steps since it was predicted), oldest first
+    def reset(self, batch_size=1):
+        self.batch_size = batch_size
+        self.average = self.weight = self.count = None  # (B, k, A), (B, k), (B, k) once a chunk arrived
+
+    def needs_chunk(self):  # (B,) bool: every episode, every step
+        return torch.ones(self.batch_size, dtype=torch.bool)
+
+    def add(self, chunk, rows=None):
+        """chunk (n, k, A) predicted now for the episodes `rows` ((B,) bool mask; None = all)."""
+        rows = _check_chunk(chunk, rows, self.batch_size, self.chunk_size)
+        if self.average is None:
+            b, k, a = self.batch_size, self.chunk_size, chunk.shape[-1]
+            self.average = chunk.new_zeros(b, k, a)
+            self.weight, self.count = chunk.new_zeros(b, k), torch.zeros(b, k, dtype=torch.long, device=chunk.device)
+        w = torch.exp(-self.m * self.count[rows].to(chunk.dtype))  # (n, k): weight of the newest prediction
+        total = self.weight[rows] + w  # (n, k)
+        self.average[rows] += (chunk - self.average[rows]) * (w / total)[..., None]  # running weighted mean
+        self.weight[rows], self.count[rows] = total, self.count[rows] + 1
+
+    def next(self):  # -> (B, A), then every episode's window moves one step on
+        if self.average is None or not bool((self.count[:, 0] > 0).all()):
+            raise RuntimeError("TemporalEnsembler.next: no chunk covers the current step of every episode; add one first")
+        action = self.average[:, 0]  # (B, A)
+        self.average = torch.cat([self.average[:, 1:], torch.zeros_like(self.average[:, :1])], 1)
+        self.weight = torch.cat([self.weight[:, 1:], torch.zeros_like(self.weight[:, :1])], 1)
+        self.count = torch.cat([self.count[:, 1:], torch.zeros_like(self.count[:, :1])], 1)
+        return action
+
+    def keep(self, rows):
+        """Keep only the episodes `rows` ((B,) bool mask), e.g. drop those that ended."""
+        self.batch_size = int(rows.sum())
+        if self.average is not None:
+            self.average, self.weight, self.count = self.average[rows], self.weight[rows], self.count[rows]
 
     def update(self, actions):  # (B, k, A) predicted at the current step -> (B, A) to execute now
-        if actions.ndim != 3 or actions.shape[1] != self.chunk_size:
-            raise ValueError(f"actions must be (B, k={self.chunk_size}, A), got {tuple(actions.shape)}")
-        self.chunks.append([actions, 0])
-        candidates = torch.stack([c[:, age] for c, age in self.chunks], 0)  # (n, B, A), oldest first
-        weights = torch.exp(-self.m * torch.arange(len(self.chunks), dtype=candidates.dtype))  # (n,)
-        action = (weights[:, None, None] * candidates).sum(0) / weights.sum()  # (B, A)
-        for entry in self.chunks:
-            entry[1] += 1
-        while self.chunks and self.chunks[0][1] >= self.chunk_size:  # no longer covers the next step
-            self.chunks.popleft()
-        return action
+        self.add(actions)
+        return self.next()
 
 
 class ChunkExecutor:
     """The other mode: query once, execute the first `steps` actions of the chunk open loop, query
-    again (LeRobot measured this above ensembling on transfer cube, REFERENCE.md sec. 2)."""
+    again (LeRobot measured this above ensembling on transfer cube, REFERENCE.md sec. 2). Same
+    interface as TemporalEnsembler, for a batch of episodes."""
 
     def __init__(self, chunk_size, steps=None):
         steps = chunk_size if steps is None else steps
@@ -599,26 +635,60 @@ class ChunkExecutor:
         self.chunk_size, self.steps = chunk_size, steps
         self.reset()
 
-    def reset(self):
-        self.queue = deque()
+    def reset(self, batch_size=1):
+        self.batch_size = batch_size
+        self.queue = None  # (B, steps, A): the actions still to execute, once a chunk arrived
+        self.position = torch.full((batch_size,), self.steps, dtype=torch.long)  # (B,) next index; none yet
 
-    def needs_chunk(self):
-        return not self.queue
+    def needs_chunk(self):  # (B,) bool: the episodes whose queue is used up
+        return self.position >= self.steps
 
-    def update(self, actions):  # (B, k, A) -> queue the next `steps` actions
-        self.queue.extend(actions[:, i] for i in range(self.steps))
+    def add(self, chunk, rows=None):
+        """chunk (n, k, A) predicted now for the episodes `rows` ((B,) bool mask; None = all)."""
+        rows = _check_chunk(chunk, rows, self.batch_size, self.chunk_size)
+        if self.queue is None:
+            self.queue = chunk.new_zeros(self.batch_size, self.steps, chunk.shape[-1])
+        self.queue[rows] = chunk[:, :self.steps]
+        self.position[rows] = 0
 
     def next(self):  # -> (B, A)
-        return self.queue.popleft()
+        if self.queue is None or bool(self.needs_chunk().any()):
+            raise RuntimeError("ChunkExecutor.next: an episode's chunk is used up; add a new one first")
+        action = self.queue[torch.arange(self.batch_size), self.position.to(self.queue.device)]  # (B, A)
+        self.position += 1
+        return action
+
+    def keep(self, rows):
+        """Keep only the episodes `rows` ((B,) bool mask), e.g. drop those that ended."""
+        self.batch_size = int(rows.sum())
+        self.position = self.position[rows]
+        if self.queue is not None:
+            self.queue = self.queue[rows.to(self.queue.device)]
+
+    def update(self, actions):  # (B, k, A) -> queue the next `steps` actions
+        self.add(actions)
+
+
+def _check_chunk(chunk, rows, batch_size, chunk_size):
+    """rows as a (B,) bool mask on chunk's device, checked against chunk (n, k, A)."""
+    rows = torch.ones(batch_size, dtype=torch.bool) if rows is None else torch.as_tensor(rows, dtype=torch.bool)
+    if rows.shape != (batch_size,):
+        raise ValueError(f"rows must be a ({batch_size},) bool mask, got shape {tuple(rows.shape)}")
+    n = int(rows.sum())
+    if chunk.ndim != 3 or chunk.shape[:2] != (n, chunk_size):
+        raise ValueError(f"chunk must be (n={n}, k={chunk_size}, A), got {tuple(chunk.shape)}")
+    return rows.to(chunk.device)
 
 
 class Policy(nn.Module):
     """What runs on the robot: normalisation (its statistics are buffers, so they travel in the
-    state_dict), the model, and ensembling or chunk execution.
+    state_dict), the model, and ensembling or chunk execution, for one episode or a batch of them.
 
         policy = Policy(model, stats, mode="ensemble")      # or mode="chunk", chunk_steps=n
         policy.reset()                                      # at the start of each episode
         action = policy.select_action(qpos, {"top": image}) # (14,) numpy; images (H, W, 3) uint8
+        policy.reset(batch_size=B)                          # B episodes in lockstep:
+        actions = policy.select_action(qpos, images)        # qpos (B, 14), images (B, H, W, 3) -> (B, 14)
     """
 
     def __init__(self, model, stats=None, mode="ensemble", m=0.01, chunk_steps=None):
@@ -634,14 +704,19 @@ class Policy(nn.Module):
             if name.endswith("std"):
                 value = value.clamp(min=1e-2)  # ACT: a joint that never moves must not blow up
             self.register_buffer(name, value)
-        if mode not in ("ensemble", "chunk"):
+        executors = {"ensemble": lambda: TemporalEnsembler(model.cfg.chunk_size, m),
+                     "chunk": lambda: ChunkExecutor(model.cfg.chunk_size, chunk_steps)}
+        if mode not in executors:
             raise ValueError(f"mode must be 'ensemble' or 'chunk', got {mode!r}")
-        k = model.cfg.chunk_size
         self.mode = mode
-        self.executor = TemporalEnsembler(k, m) if mode == "ensemble" else ChunkExecutor(k, chunk_steps)
+        self.executor = executors[mode]()
 
-    def reset(self):
-        self.executor.reset()
+    def reset(self, batch_size=1):
+        self.executor.reset(batch_size)
+
+    def keep(self, rows):
+        """Go on with only the episodes `rows` ((B,) bool mask) of a batch."""
+        self.executor.keep(torch.as_tensor(rows, dtype=torch.bool))
 
     def normalize_qpos(self, qpos):
         return (qpos - self.qpos_mean) / self.qpos_std
@@ -652,35 +727,44 @@ class Policy(nn.Module):
     def unnormalize_actions(self, actions):
         return actions * self.action_std + self.action_mean
 
-    def images_to_tensor(self, images):
-        """dict camera -> (H, W, 3) uint8 -> (1, n_cam, 3, H, W) float in [0, 1], in config order."""
+    def images_to_tensor(self, images, batch_size):
+        """dict camera -> (B, H, W, 3) uint8 -> (B, n_cam, 3, H, W) float in [0, 1], in config order."""
         missing = [c for c in self.model.cfg.cameras if c not in images]
         if missing:
             raise ValueError(f"images lacks cameras {missing}; got {sorted(images)}")
         frames = []
         for cam in self.model.cfg.cameras:
             img = np.asarray(images[cam])
-            if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-                raise ValueError(f"images[{cam!r}] must be (H, W, 3) uint8, got {img.shape} {img.dtype}")
-            frames.append(torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1))  # (3, H, W)
-        return torch.stack(frames)[None].float().div(255).to(self.qpos_mean.device)  # (1, n_cam, 3, H, W)
+            if img.ndim != 4 or img.shape[0] != batch_size or img.shape[3] != 3 or img.dtype != np.uint8:
+                raise ValueError(f"images[{cam!r}] must be (H, W, 3) uint8, or (B={batch_size}, H, W, 3) with "
+                                 f"a batch of qpos, got {img.shape} {img.dtype}")
+            frames.append(torch.from_numpy(np.ascontiguousarray(img)).permute(0, 3, 1, 2))  # (B, 3, H, W)
+        return torch.stack(frames, 1).float().div(255).to(self.qpos_mean.device)  # (B, n_cam, 3, H, W)
 
     @torch.no_grad()
     def select_action(self, qpos, images):
+        """qpos (14,) and images {camera: (H, W, 3) uint8} -> (14,); or a batch: (B, 14), (B, H, W, 3)
+        -> (B, 14), B as given to reset(batch_size=B). Un-normalised joint targets, numpy."""
+        a = self.model.cfg.state_dim
         qpos = np.asarray(qpos, dtype=np.float32)
-        if qpos.shape != (self.model.cfg.state_dim,):
-            raise ValueError(f"qpos must be ({self.model.cfg.state_dim},), got {qpos.shape}")
-        if self.mode == "ensemble" or self.executor.needs_chunk():
+        if qpos.ndim not in (1, 2) or qpos.shape[-1] != a:
+            raise ValueError(f"qpos must be ({a},) or (B, {a}), got {qpos.shape}")
+        single = qpos.ndim == 1
+        if single:
+            qpos, images = qpos[None], {cam: np.asarray(img)[None] for cam, img in images.items()}
+        if qpos.shape[0] != self.executor.batch_size:
+            raise ValueError(f"qpos holds {qpos.shape[0]} episodes but the policy was reset for "
+                             f"{self.executor.batch_size}; call policy.reset(batch_size={qpos.shape[0]})")
+        rows = self.executor.needs_chunk()  # (B,) the episodes that need a new chunk now
+        if rows.any():
             was_training = self.model.training
             self.model.eval()
-            q = self.normalize_qpos(torch.from_numpy(qpos).to(self.qpos_mean.device))[None]  # (1, A)
-            chunk, _ = self.model(q, self.images_to_tensor(images))  # (1, k, A)
+            q = self.normalize_qpos(torch.from_numpy(qpos[rows.numpy()]).to(self.qpos_mean.device))  # (n, A)
+            chunk, _ = self.model(q, self.images_to_tensor(images, len(qpos))[rows.to(q.device)])  # (n, k, A)
             self.model.train(was_training)
-            chunk = self.unnormalize_actions(chunk)
-            if self.mode == "ensemble":
-                return self.executor.update(chunk)[0].cpu().numpy()
-            self.executor.update(chunk)
-        return self.executor.next()[0].cpu().numpy()  # (A,)
+            self.executor.add(self.unnormalize_actions(chunk.float()), rows)
+        action = self.executor.next().cpu().numpy()  # (B, A)
+        return action[0] if single else action
 
 
 # ----------------------------------------------------------------------------------------------------

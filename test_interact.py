@@ -158,6 +158,20 @@ def test_every_parameter_gets_gradient(model_cls):
         assert {"encoder.cls_tokens.arm1", "encoder.cls_tokens.visual"} <= {n for n, _ in model.named_parameters()}
 
 
+def test_sinusoid_2d_is_detrs_and_never_aliases():
+    from interact import sinusoid_2d
+    pos = sinusoid_2d(4, 5, 8).view(4, 5, 8)  # channels: row (sin f0, cos f0, sin f1, cos f1), then column
+    f1 = 10000.0 ** (-2 / 4)
+    for i in range(4):
+        for j in range(5):
+            y, x = (i + 1) / 4 * 2 * math.pi, (j + 1) / 5 * 2 * math.pi  # DETR: (i + 1) / n * 2 pi
+            want = [math.sin(y), math.cos(y), math.sin(y * f1), math.cos(y * f1),
+                    math.sin(x), math.cos(x), math.sin(x * f1), math.cos(x * f1)]
+            np.testing.assert_allclose(pos[i, j].numpy(), want, atol=1e-5)
+    fastest = pos[..., :2].reshape(-1, 2)[::5]  # (rows, 2): the fastest row channels of column 0
+    assert torch.cdist(fastest, fastest).add(torch.eye(4) * 9).min() > 0.5  # first and last row differ too
+
+
 def test_kl_closed_form():
     mu = torch.tensor([[1.0, 2.0]])
     logvar = torch.tensor([[0.0, math.log(4.0)]])
@@ -233,6 +247,46 @@ def test_chunk_executor_runs_open_loop():
     assert [ex.next().item(), ex.next().item()] == [0.0, 1.0] and ex.needs_chunk()
     with pytest.raises(ValueError, match="steps must be in 1..chunk_size=4, got 5"):
         ChunkExecutor(4, 5)
+
+
+@pytest.mark.parametrize("executor", [lambda: TemporalEnsembler(5, m=0.1), lambda: ChunkExecutor(5, steps=3)])
+def test_executors_per_batch_element_equal_batch_of_one(executor):
+    g = torch.Generator().manual_seed(0)
+    chunks = torch.randn(12, 3, 5, 2, generator=g)  # (T, B=3, k=5, A=2): a new chunk every step
+    batched, alone = executor(), [executor() for _ in range(3)]
+    batched.reset(batch_size=3)
+    got, want = [], [[] for _ in range(3)]
+    for t in range(12):
+        rows = batched.needs_chunk()
+        if rows.any():
+            batched.add(chunks[t][rows], rows)
+        got.append(batched.next())
+        for b, ex in enumerate(alone):
+            if ex.needs_chunk().all():
+                ex.add(chunks[t, b:b + 1])
+            want[b].append(ex.next()[0])
+    torch.testing.assert_close(torch.stack(got), torch.stack([torch.stack(w) for w in want], 1))
+    # dropping an episode from the batch leaves the others as they were
+    batched.keep(torch.tensor([True, False, True]))
+    rows = batched.needs_chunk()
+    if rows.any():
+        batched.add(chunks[0, [0, 2]][rows], rows)
+    for b, ex in zip((0, 2), (alone[0], alone[2])):
+        if ex.needs_chunk().all():
+            ex.add(chunks[0, b:b + 1])
+    torch.testing.assert_close(batched.next(), torch.cat([alone[0].next(), alone[2].next()]))
+
+
+def test_executors_refuse_a_step_without_a_chunk():
+    with pytest.raises(RuntimeError, match="add one first"):
+        TemporalEnsembler(4).next()
+    ex = ChunkExecutor(4, steps=1)
+    ex.add(torch.zeros(1, 4, 2))
+    ex.next()
+    with pytest.raises(RuntimeError, match="add a new one first"):
+        ex.next()
+    with pytest.raises(ValueError, match=r"chunk must be \(n=1, k=4, A\), got \(1, 3, 2\)"):
+        ex.add(torch.zeros(1, 3, 2))
 
 
 def make_policy(mode, cfg=None, **kw):
@@ -329,7 +383,7 @@ def test_bad_inputs_raise_naming_the_shape():
     with pytest.raises(ValueError, match=r"actions must be .*got \(2, 7, 14\)"):
         model(qpos, images, actions[:, :7], is_pad)
     policy = Policy(model)
-    with pytest.raises(ValueError, match=r"qpos must be \(14,\), got \(13,\)"):
+    with pytest.raises(ValueError, match=r"qpos must be \(14,\) or \(B, 14\), got \(13,\)"):
         policy.select_action(np.zeros(13), {"top": np.zeros((64, 64, 3), np.uint8)})
     with pytest.raises(ValueError, match=r"images lacks cameras \['top'\]"):
         policy.select_action(np.zeros(14), {"left_wrist": np.zeros((64, 64, 3), np.uint8)})
@@ -563,6 +617,25 @@ def test_collect_writes_successful_episodes_in_act_layout(demo_dir):
     assert info["success"]
 
 
+def test_demonstrations_have_fixed_length_and_hold_the_cube_at_the_end(demo_dir):
+    ep = train_py.read_episode(train_py.episode_files(demo_dir)[0])
+    assert ep["action"].shape == (400, 14)  # episode_len, though the handover succeeds near step 250
+    env = AlohaEnv("transfer_cube", cameras=())
+    env.reset(seed=int(os.path.basename(train_py.episode_files(demo_dir)[0])[8:14]))
+    for a in ep["action"]:
+        env.step(a)
+    contacts = env.contacts()
+    held = all(frozenset(("cube", f"left/finger_{f}")) in contacts for f in "ab")
+    assert held and env.data.qpos[env.object_qadr["cube"] + 2] > 0.04  # still in the left gripper, in the air
+    assert not any(frozenset(("cube", f"right/finger_{f}")) in contacts for f in "ab")
+
+
+def test_collect_refuses_cached_episodes_of_another_length(demo_dir, capsys):
+    with pytest.raises(SystemExit):
+        train_py.collect("transfer_cube", 2, demo_dir, image_size=(48, 64), episode_len=300, quiet=True)
+    assert "has 400 steps, expected episode_len=300" in capsys.readouterr().err
+
+
 def test_episode_file_roundtrip(tmp_path, demo_dir):
     ep = train_py.read_episode(train_py.episode_files(demo_dir)[0])
     path = str(tmp_path / "copy.npz")
@@ -648,6 +721,46 @@ def test_eval_reports_every_subtask_and_rejects_bad_checkpoints(tmp_path, demo_d
         assert exc.value.code != 0
         err = capsys.readouterr().err.strip()
         assert err.startswith("error:") and "\n" not in err and bad in err
+
+
+@pytest.mark.parametrize("mode", ["ensemble", "chunk"])
+def test_batched_rollouts_equal_one_at_a_time(tmp_path, demo_dir, mode):
+    ckpt = train_py.train(data=demo_dir, policy_name="interact", out=str(tmp_path / "m"), steps=2, overrides=TINY)
+    common = dict(episodes=3, mode=mode, episode_len=25, quiet=True, record_actions=True)
+    batched = train_py.evaluate(ckpt, batch=3, out=str(tmp_path / "e.json"), **common)
+    alone = train_py.evaluate(ckpt, batch=1, **common)
+    for a, b in zip(batched["actions"], alone["actions"]):
+        assert a.shape == (25, 14)
+        np.testing.assert_allclose(a, b, atol=1e-4, rtol=0)
+    assert not np.allclose(batched["actions"][0], batched["actions"][1])  # different seeds, different episodes
+    detail = json.load(open(tmp_path / "e.json"))["per_episode"]
+    assert [d["seed"] for d in detail] == [train_py.EVAL_SEED_OFFSET + i for i in range(3)]
+    assert all(set(d["subtasks"]) == {"touch", "lift", "transfer"} and d["steps"] == 25 for d in detail)
+
+
+def test_animated_png_holds_every_frame(tmp_path):
+    import struct
+    import zlib
+    frames = [np.full((4, 6, 3), 40 * i, np.uint8) for i in range(3)]
+    frames[1][0, 0] = (255, 0, 0)
+    train_py.write_apng(str(tmp_path / "v.png"), frames, fps=10)
+    data = open(tmp_path / "v.png", "rb").read()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    chunks, pos = [], 8
+    while pos < len(data):  # parse it back: length, tag, data, crc
+        n, tag = struct.unpack(">I", data[pos:pos + 4])[0], data[pos + 4:pos + 8]
+        body = data[pos + 8:pos + 8 + n]
+        assert struct.unpack(">I", data[pos + 8 + n:pos + 12 + n])[0] == zlib.crc32(tag + body)
+        chunks.append((tag, body))
+        pos += 12 + n
+    tags = [t for t, _ in chunks]
+    assert tags == [b"IHDR", b"acTL", b"fcTL", b"IDAT", b"fcTL", b"fdAT", b"fcTL", b"fdAT", b"IEND"]
+    assert struct.unpack(">II", chunks[1][1]) == (3, 0)  # 3 frames, loop forever
+    seqs = [struct.unpack(">I", b[:4])[0] for t, b in chunks if t in (b"fcTL", b"fdAT")]
+    assert seqs == list(range(5))
+    pixels = zlib.decompress(chunks[5][1][4:])  # frame 1, after its sequence number
+    rows = [pixels[r * 19 + 1:(r + 1) * 19] for r in range(4)]  # filter byte + 6 * 3 bytes per row
+    assert np.array_equal(np.frombuffer(b"".join(rows), np.uint8).reshape(4, 6, 3), frames[1])
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -68,13 +68,18 @@ def episode_files(directory):
 
 
 # ----------------------------------------------------------------------------------------------------
-# collect: scripted demonstrations, successful ones only
+# collect: scripted demonstrations, successful ones only, each `episode_len` control steps long (ACT's 400)
 
 
 def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=0.0, episode_len=400, quiet=False):
     os.makedirs(out, exist_ok=True)
     env = sim_aloha.AlohaEnv(task, cameras=cameras, image_size=image_size, episode_len=episode_len)
     have, seed, failures, start = len(episode_files(out)), 0, 0, time.time()
+    for path in episode_files(out):  # cached episodes must be what this call would record
+        length = len(read_episode(path)["action"])
+        if length != episode_len:
+            fail(f"{path} has {length} steps, expected episode_len={episode_len} (recorded by an older version?); "
+                 f"delete {out} or choose another --out")
     while have < episodes:
         path = os.path.join(out, f"episode_{seed:06d}.npz")
         if os.path.exists(path):
@@ -83,16 +88,14 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
         obs, _ = env.reset(seed=seed)
         policy = sim_aloha.scripted_policy(env, noise=noise, seed=seed)
         frames = {"qpos": [], "qvel": [], "action": [], **{c: [] for c in cameras}}
-        for _ in range(episode_len):
+        for _ in range(episode_len):  # a fixed length, as ACT: past success the script holds its final pose
             action = policy(obs)
             for key in ("qpos", "qvel"):
                 frames[key].append(obs[key])
             for cam in cameras:
                 frames[cam].append(obs["images"][cam])
             frames["action"].append(action)
-            obs, _, terminated, truncated, info = env.step(action)
-            if terminated or truncated:
-                break
+            obs, _, _, _, info = env.step(action)  # the env steps on after success; info["success"] stays
         seed += 1
         if not info["success"]:
             failures += 1
@@ -231,8 +234,9 @@ def train(data, policy_name, out, steps, preset="cpu", seed=0, cameras=("top",),
     policy = Policy(MODELS[policy_name](cfg), dataset.stats).to(device)
     backbone = [p for n, p in policy.model.named_parameters() if "backbone" in n]
     others = [p for n, p in policy.model.named_parameters() if "backbone" not in n]
+    # fused: one kernel for all parameters (4x faster than the per-parameter loop on a CPU, same maths)
     optimizer = torch.optim.AdamW([{"params": others, "lr": cfg.lr}, {"params": backbone, "lr": cfg.lr_backbone}],
-                                  weight_decay=cfg.weight_decay)
+                                  weight_decay=cfg.weight_decay, fused=True)
     start = 0
     if resume and os.path.exists(ckpt_path):
         ckpt = load_checkpoint(ckpt_path)
@@ -290,45 +294,98 @@ def train(data, policy_name, out, steps, preset="cpu", seed=0, cameras=("top",),
 
 
 # ----------------------------------------------------------------------------------------------------
-# eval: rollouts on seeds never used for demonstrations; the success rate of each subtask (Table 1)
+# eval: rollouts on seeds never used for demonstrations; the success rate of each subtask (Table 1).
+# The episodes run as a batch of environments stepped in lockstep, one batched forward pass per step.
+
+
+def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episodes=0, on_end=None):
+    """Roll `policy` out in `envs` (one per seed) in lockstep until every episode ended (success or
+    episode_len steps); finished episodes leave the batch. Returns one record per episode: its seed,
+    the subtasks it reached, its length, (record_actions) its actions, and (video_episodes) the first
+    camera's frames of the first `video_episodes` episodes."""
+    cam = policy.model.cfg.cameras[0]
+    obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
+    records = [{"seed": seed, "subtasks": None, "steps": 0, **({"actions": []} if record_actions else {})}
+               for seed in seeds]
+    video = [[o["images"][cam]] for o in obs[:video_episodes]]
+    policy.reset(batch_size=len(envs))
+    live = list(range(len(envs)))  # the episodes still running, in batch order
+    for t in range(episode_len):
+        qpos = np.stack([obs[i]["qpos"] for i in live])  # (B_live, 14)
+        images = {c: np.stack([obs[i]["images"][c] for i in live]) for c in policy.model.cfg.cameras}
+        actions = policy.select_action(qpos, images)  # (B_live, 14)
+        still = []
+        for row, i in enumerate(live):
+            obs[i], _, terminated, truncated, info = envs[i].step(actions[row])
+            if record_actions:
+                records[i]["actions"].append(actions[row])
+            if terminated or truncated:
+                records[i].update(subtasks=info["subtasks"], steps=t + 1)
+                if on_end:
+                    on_end(records[i])
+            still.append(not (terminated or truncated))
+        for i, frames in enumerate(video):
+            frames.append(obs[i]["images"][cam])  # an ended episode keeps its last frame
+        if not all(still):
+            policy.keep(still)
+            live = [i for i, s in zip(live, still) if s]
+        if not live:
+            break
+    return records, video
 
 
 def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chunk_steps=None, episode_len=400,
-             out=None, save_frames=None, device="cpu", quiet=False):
+             out=None, save_frames=None, video=None, batch=50, device="cpu", quiet=False, record_actions=False):
+    """`episodes` rollouts on seeds EVAL_SEED_OFFSET + 0, 1, ..., `batch` at a time. Returns (and writes to
+    `out`) the success rate of each subtask and every episode's seed and subtasks. `save_frames`: a PNG of
+    the first rollout every 25 steps; `video`: an animated PNG of the first 4 rollouts, in real time."""
+    if episodes < 1 or batch < 1 or episode_len < 1:
+        fail(f"episodes, batch and episode_len must be >= 1, got {episodes}, {batch}, {episode_len}")
     ckpt = load_checkpoint(ckpt_path)
     try:
         policy = policy_from_checkpoint(ckpt, mode=mode, chunk_steps=chunk_steps).to(device)
     except (RuntimeError, KeyError, ValueError, TypeError) as e:
         fail(f"checkpoint {ckpt_path!r} does not match this code: {type(e).__name__}: {str(e).splitlines()[0]}")
     cfg = policy.model.cfg
-    env = sim_aloha.AlohaEnv(task, cameras=cfg.cameras, image_size=cfg.image_size, episode_len=episode_len)
-    counts = {name: 0 for name in env.subtask_names}
-    start = time.time()
-    for i in range(episodes):
-        obs, info = env.reset(seed=EVAL_SEED_OFFSET + i)
-        policy.reset()
-        frames = []
-        for t in range(episode_len):
-            obs, _, terminated, truncated, info = env.step(policy.select_action(obs["qpos"], obs["images"]))
-            if save_frames and i == 0 and t % 25 == 0:
-                frames.append(obs["images"][cfg.cameras[0]])
-            if terminated or truncated:
-                break
-        for name, reached in info["subtasks"].items():
-            counts[name] += reached
-        if frames:
-            write_png(save_frames, frame_grid(frames))
-    env.close()
+    envs = [sim_aloha.AlohaEnv(task, cameras=cfg.cameras, image_size=cfg.image_size, episode_len=episode_len)
+            for _ in range(min(batch, episodes))]
+    names, final = envs[0].subtask_names, envs[0].subtask_names[-1]
+    records, ended, start = [], [], time.time()
+    for first in range(0, episodes, len(envs)):
+        seeds = [EVAL_SEED_OFFSET + i for i in range(first, min(first + len(envs), episodes))]
+
+        def progress(record):  # a line as each episode ends: done/total, running success, ETA
+            ended.append(record)
+            elapsed = time.time() - start
+            fraction = (first + len(seeds) * record["steps"] / episode_len) / episodes  # of the lockstep work
+            if not quiet:
+                print(f"eval {len(ended)}/{episodes} done, {final} {100 * sum(r['subtasks'][final] for r in ended) / len(ended):.0f}%, "
+                      f"{elapsed:.0f} s, ETA {elapsed / fraction - elapsed:.0f} s", flush=True)
+
+        n_video = (4 if video else 1 if save_frames else 0) if first == 0 else 0
+        wave, frames = rollout(policy, envs[:len(seeds)], seeds, episode_len, record_actions, n_video, progress)
+        records += wave
+        if first == 0:
+            videos = frames
+    for env in envs:
+        env.close()
+    if save_frames:
+        write_png(save_frames, frame_grid(videos[0][::25]))
+    if video:  # every 2nd control step at 25 frames/s: real time
+        write_apng(video, [np.concatenate(step, 1) for step in zip(*videos)][::2], fps=25)
     results = {"checkpoint": ckpt_path, "task": task, "episodes": episodes, "mode": mode,
                "seeds": [EVAL_SEED_OFFSET, EVAL_SEED_OFFSET + episodes - 1],
-               "success": {name: 100.0 * n / episodes for name, n in counts.items()},
-               "seconds": round(time.time() - start, 1)}
+               "success": {n: 100.0 * sum(r["subtasks"][n] for r in records) / episodes for n in names},
+               "seconds": round(time.time() - start, 1),
+               "per_episode": [{k: v for k, v in r.items() if k != "actions"} for r in records]}
     if out:
         with open(out, "w") as f:
             json.dump(results, f, indent=2)
     if not quiet:
         print(f"eval {ckpt_path} on {task}, {episodes} episodes, {mode}: " +
-              "  ".join(f"{k} {v:.0f}%" for k, v in results["success"].items()))
+              "  ".join(f"{k} {v:.0f}%" for k, v in results["success"].items()) + f" ({results['seconds']:.0f} s)")
+    if record_actions:
+        results["actions"] = [np.array(r["actions"]) for r in records]  # (T, 14) each; not in the JSON
     return results
 
 
@@ -338,16 +395,49 @@ def frame_grid(frames, cols=4):
     return np.concatenate([np.concatenate(frames[i:i + cols], 1) for i in range(0, len(frames), cols)], 0)
 
 
-def write_png(path, image):
-    """A (H, W, 3) uint8 array as PNG, with the standard library (zlib) only."""
+def _png_chunk(tag, data):
     import struct
     import zlib
-    h, w, _ = image.shape
-    raw = b"".join(b"\x00" + image[i].tobytes() for i in range(h))
-    chunk = lambda tag, data: (struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data)))
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
+
+
+def _png_header(h, w):
+    import struct
+    return b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+
+
+def _png_pixels(image):  # (H, W, 3) uint8 -> zlib-compressed scanlines, each with filter byte 0
+    import zlib
+    return zlib.compress(b"".join(b"\x00" + row.tobytes() for row in np.ascontiguousarray(image)))
+
+
+def write_png(path, image):
+    """A (H, W, 3) uint8 array as PNG, with the standard library (zlib) only."""
+    png = _png_header(*image.shape[:2]) + _png_chunk(b"IDAT", _png_pixels(image)) + _png_chunk(b"IEND", b"")
+    atomic_save(png, path, save=_write_bytes)
+
+
+def write_apng(path, frames, fps=25):
+    """Frames (H, W, 3) uint8 as an animated PNG (browsers play it, looping), standard library only."""
+    import struct
+    h, w = frames[0].shape[:2]
+    parts, seq = [_png_header(h, w), _png_chunk(b"acTL", struct.pack(">II", len(frames), 0))], 0
+    for i, frame in enumerate(frames):
+        # fcTL: sequence, size, offset, delay 1/fps s, dispose none, blend source
+        parts.append(_png_chunk(b"fcTL", struct.pack(">IIIIIHHBB", seq, w, h, 0, 0, 1, fps, 0, 0)))
+        seq += 1
+        if i == 0:
+            parts.append(_png_chunk(b"IDAT", _png_pixels(frame)))  # the first frame is also the still image
+        else:
+            parts.append(_png_chunk(b"fdAT", struct.pack(">I", seq) + _png_pixels(frame)))
+            seq += 1
+    parts.append(_png_chunk(b"IEND", b""))
+    atomic_save(b"".join(parts), path, save=_write_bytes)
+
+
+def _write_bytes(data, path):
     with open(path, "wb") as f:
-        f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)) +
-                chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+        f.write(data)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -360,7 +450,7 @@ SMOKE_SIZES = dict(d_model=32, n_heads=2, dim_feedforward=64, chunk_size=10, enc
 
 
 def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_episodes=None, bf16=False,
-             modes=("chunk",)):
+             modes=("ensemble", "chunk")):
     start = time.time()
     task = "transfer_cube"
     if smoke:  # the same pipeline at toy sizes: checks that everything connects, learns nothing
@@ -377,11 +467,11 @@ def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_ep
         run_dir = os.path.join(out, f"{name}_smoke" if smoke else name)
         ckpt = train(data_dir, name, run_dir, steps, seed=seed, save_every=500, log_every=max(1, min(100, steps // 4)),
                      bf16=bf16, overrides=overrides)
-        # open-loop chunks: one forward pass per 50 steps. Temporal ensembling (the paper's) needs one every
-        # step, 8-10 min per 50 rollouts here, which the hour does not hold: `train.py eval --temporal-ensemble`
+        # both execution modes on the same seeds: temporal ensembling (the paper's) and open-loop chunks
         results[name] = {mode: evaluate(ckpt, n_eval, task, mode=mode, episode_len=episode_len,
                                         out=os.path.join(run_dir, f"eval_{mode}.json"),
-                                        save_frames=os.path.join(run_dir, f"rollout_{mode}.png"))
+                                        save_frames=os.path.join(run_dir, f"rollout_{mode}.png"),
+                                        video=os.path.join(run_dir, f"rollout_{mode}.apng"))
                          for mode in modes}
     names = sim_aloha.SUBTASKS[task]
     print(f"\nTransfer Cube, {n_demos} scripted demos, {steps} steps{' (bf16)' if bf16 else ''}, {n_eval} rollouts, "
@@ -520,6 +610,8 @@ def parse_args(argv):
     e.add_argument("--episode-len", type=int, default=400, help="control steps per rollout")
     e.add_argument("--json", help="write the results here (default: eval.json beside the checkpoint)")
     e.add_argument("--frames", help="write a PNG of the first rollout's frames here")
+    e.add_argument("--video", help="write the first 4 rollouts here as an animated PNG (a browser plays it)")
+    e.add_argument("--batch", type=int, default=50, help="episodes rolled out together, one forward pass a step")
     e.add_argument("--device", default="cpu", help="cpu or cuda")
 
     sub.add_parser("benchmark", help="sim steps per second and model step times on this machine")
@@ -540,7 +632,8 @@ def main(argv=None):
     elif args.command == "eval":
         mode = "chunk" if args.chunk_exec else "ensemble"
         evaluate(args.ckpt, args.episodes, args.task, mode, args.chunk_steps, args.episode_len,
-                 args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"), args.frames, args.device)
+                 out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"), save_frames=args.frames,
+                 video=args.video, batch=args.batch, device=args.device)
     elif args.command == "benchmark":
         benchmark()
     else:

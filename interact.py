@@ -3,14 +3,17 @@
 One-file reference implementation of Lee et al., CoRL 2024 ("the paper"), and of the ACT baseline it
 is compared against (Zhao et al., RSS 2023). Read top to bottom, it follows the paper:
 
-    primitives        sinusoidal positions, transformer layers, ResNet18 backbone with frozen BN
+    configuration     InterACTConfig: Appendix C's hyperparameters, presets "paper", "cpu", "tiny"
+    primitives        sinusoidal positions, transformer encoder and decoder layers
+    backbone          ResNet18 with frozen batch norm; VisualTokens: images -> one visual segment
     Sec. 3.1          hierarchical attention encoder: segment-wise + cross-segment layers, CLS tokens
                       (Algorithm 1), stacked interleaved
     Sec. 3.2          multi-arm decoder: two arm decoders and a synchronization block (Algorithm 2)
-    CVAE              as in ACT (the paper's beta = 10, Appendix C, implies it), L1 + KL loss
-    models            InterACT, and ACT (with every decoder layer live)
-    run time          TemporalEnsembler, ChunkExecutor, Policy (normalisation + action selection),
-                      save_policy / load_policy (checkpoints that load with weights_only=True)
+    CVAE and loss     as in ACT (the paper's beta = 10, Appendix C, implies it), L1 + KL; input checks
+    the two models    InterACT (Fig. 1), and ACT (with every decoder layer live)
+    run time          TemporalEnsembler, ChunkExecutor (one interface, a batch of episodes), Policy
+                      (normalisation + action selection)
+    checkpoints       save_policy / load_policy (plain dicts that load with weights_only=True)
 
 Imports only torch, numpy and the standard library, so the file can be copied alone.
 
@@ -22,10 +25,10 @@ Shape legend:
     h, w   feature-map size (H/32, W/32)   N = n_cam * h * w visual tokens
     L      latent width (32)          S      a token sequence's length
 """
+import contextlib
 import dataclasses
 import math
 import os
-from collections import deque
 
 import numpy as np
 import torch
@@ -64,7 +67,8 @@ class InterACTConfig:
     # ACT baseline (Appendix C, "unique hyperparameters of ACT")
     act_encoder_layers: int = 4
     act_decoder_layers: int = 7
-    # CVAE, as in ACT
+    # CVAE, as in ACT; use_cvae=False trains L1 only with no latent token, as the public InterACT code
+    use_cvae: bool = True
     latent_dim: int = 32
     cvae_encoder_layers: int = 4
     kl_weight: float = 10.0  # beta
@@ -92,7 +96,7 @@ class InterACTConfig:
 
     @classmethod
     def preset(cls, name, **overrides):
-        """Named configurations: "paper" (Appendix C) and "cpu" (the reduced one train.py runs on 2 CPU
+        """Named configurations: "paper" (Appendix C), "tiny" (toy sizes), and "cpu" (the reduced one train.py runs on 2 CPU
         cores: same code path and structure, smaller sizes, 120x160 images (a 480x640 training step takes
         5 s on such a CPU), and lr 1e-4: ACT's 1e-5 is for an ImageNet-pretrained backbone, and no weights
         can be downloaded here)."""
@@ -101,6 +105,12 @@ class InterACTConfig:
             "cpu": dict(image_size=(120, 160), d_model=128, n_heads=4, dim_feedforward=512,
                         encoder_blocks=2, decoder_layers=2, sync_after=1, act_encoder_layers=2,
                         act_decoder_layers=2, cvae_encoder_layers=2, lr=1e-4, lr_backbone=1e-4),
+            # every structural piece (several blocks, sync between decoder layers) at toy sizes: for the
+            # tests and `train.py --smoke`, which check that things connect, not that they learn
+            "tiny": dict(image_size=(48, 64), d_model=32, n_heads=2, dim_feedforward=64, chunk_size=8,
+                         encoder_blocks=2, decoder_layers=2, sync_after=1, n_cls_arm=3, n_cls_visual=2,
+                         act_encoder_layers=2, act_decoder_layers=2, cvae_encoder_layers=1, latent_dim=4,
+                         lr=1e-4, lr_backbone=1e-4),
         }
         if name not in presets:
             raise ValueError(f"unknown preset {name!r}, expected one of {sorted(presets)}")
@@ -183,11 +193,16 @@ class DecoderLayer(nn.Module):
                                 nn.Linear(cfg.dim_feedforward, d))
         self.dropout = nn.Dropout(cfg.dropout)
 
-    def forward(self, x, query_pos, memory, memory_pos):  # x, query_pos: (B, k, D); memory*: (B, S, D)
+    def forward(self, x, query_pos, memory, memory_pos, attention=None):
+        """x, query_pos (B, k, D); memory, memory_pos (B, S, D). `attention`: a list to append the
+        cross-attention weights to, (B, k, S) averaged over heads (for record_attention)."""
         h = self.norm1(x)
         x = x + self.dropout(self.self_attn(h + query_pos, h + query_pos, h, need_weights=False)[0])
         h = self.norm2(x)
-        x = x + self.dropout(self.cross_attn(h + query_pos, memory + memory_pos, memory, need_weights=False)[0])
+        out, weights = self.cross_attn(h + query_pos, memory + memory_pos, memory, need_weights=attention is not None)
+        if attention is not None:
+            attention.append(weights)  # (B, k, S)
+        x = x + self.dropout(out)
         return x + self.dropout(self.ff(self.norm3(x)))  # (B, k, D)
 
 
@@ -295,6 +310,173 @@ class VisualTokens(nn.Module):
 
 
 # ----------------------------------------------------------------------------------------------------
+# Sec. 3.1, Algorithm 1: the hierarchical attention encoder.
+
+
+# What the encoder returns, by name: each a (tokens (B, S, D), positions (B, S, D)) pair. The CLS groups are
+# the segments' summaries (Algorithm 1 line 16); the decoder's memories are built from these names.
+CLS_GROUPS = ("cls_arm1", "cls_arm2", "cls_visual")
+ENCODER_OUTPUTS = ("cls_arm1", "arm1", "cls_arm2", "arm2", "cls_visual", "visual")
+
+
+class HierarchicalAttentionEncoder(nn.Module):
+    """Three segments, arm1 joints, arm2 joints and visual features, each with its CLS tokens prepended.
+    A block is one segment-wise layer (ONE set of weights, applied to each segment on its own: no
+    attention across segments) followed by one cross-segment layer over all CLS tokens, whose outputs
+    are written back into their segments before the next block (interleaved stacking)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        d, j = cfg.d_model, cfg.arm_dim
+        self.cfg = cfg
+        self.joint_embed = nn.Linear(1, d)  # one token per joint, one shared embedding (Sec. 3.1) ...
+        self.joint_id = nn.Parameter(torch.randn(2 * j, d) * 0.02)  # ... plus which joint it is
+        self.cls_tokens = nn.ParameterDict({
+            "arm1": nn.Parameter(torch.randn(cfg.n_cls_arm, d) * 0.02),
+            "arm2": nn.Parameter(torch.randn(cfg.n_cls_arm, d) * 0.02),
+            "visual": nn.Parameter(torch.randn(cfg.n_cls_visual, d) * 0.02)})
+        # positions inside a segment (Algorithm 1 line 7); image tokens bring 2-D sinusoids instead
+        self.arm_pos = nn.Parameter(torch.randn(cfg.n_cls_arm + j, d) * 0.02)
+        self.visual_cls_pos = nn.Parameter(torch.randn(cfg.n_cls_visual, d) * 0.02)
+        # the CLS tokens' own positions in the cross-segment sequence (Algorithm 1 line 13)
+        self.cross_pos = nn.Parameter(torch.randn(2 * cfg.n_cls_arm + cfg.n_cls_visual, d) * 0.02)
+        self.segment_encoder = nn.ModuleList([EncoderLayer(cfg) for _ in range(cfg.encoder_blocks)])
+        self.cross_segment_encoder = nn.ModuleList(
+            [EncoderLayer(cfg) for _ in range(cfg.encoder_blocks if cfg.cross_segment else 0)])
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, qpos, visual, visual_pos):
+        """qpos (B, A) normalised joint values, arm1's J then arm2's; visual (B, N, D) visual tokens and
+        visual_pos (B, N, D) their positions. Returns {name: (tokens (B, S, D), positions (B, S, D))} for
+        the names in ENCODER_OUTPUTS: each segment's CLS tokens and its other tokens, encoded."""
+        cfg, b = self.cfg, qpos.shape[0]
+        c_arm, c_vis, j = cfg.n_cls_arm, cfg.n_cls_visual, cfg.arm_dim
+        joints = self.joint_embed(qpos[..., None]) + self.joint_id  # (B, 2J, D)
+        arms = torch.stack([  # Algorithm 1 line 6: S_i' = [CLS_i, S_i]
+            torch.cat([self.cls_tokens["arm1"].expand(b, -1, -1), joints[:, :j]], 1),
+            torch.cat([self.cls_tokens["arm2"].expand(b, -1, -1), joints[:, j:]], 1)], 1)  # (B, 2, C+J, D)
+        arms = arms.flatten(0, 1)  # (2B, C+J, D): both arm segments as separate batch items
+        arm_pos = self.arm_pos.expand(2 * b, -1, -1)  # (2B, C+J, D)
+        vis = torch.cat([self.cls_tokens["visual"].expand(b, -1, -1), visual], 1)  # (B, C_vis + N, D)
+        vis_pos = torch.cat([self.visual_cls_pos.expand(b, -1, -1), visual_pos], 1)  # (B, C_vis + N, D)
+        cross_pos = self.cross_pos.expand(b, -1, -1)  # (B, 2 C + C_vis, D)
+
+        for i, segment_layer in enumerate(self.segment_encoder):
+            # segment-wise: the same weights on each segment on its own (Algorithm 1 line 9)
+            arms = segment_layer(arms, arm_pos)  # (2B, C+J, D)
+            vis = segment_layer(vis, vis_pos)  # (B, C_vis + N, D)
+            if cfg.cross_segment:
+                # cross-segment over all CLS tokens (Algorithm 1 lines 12-15), written back in place
+                arm_cls = arms[:, :c_arm].reshape(b, 2 * c_arm, -1)  # (B, 2C, D): arm1's then arm2's
+                cls = torch.cat([arm_cls, vis[:, :c_vis]], 1)  # (B, 2C + C_vis, D)
+                cls = self.cross_segment_encoder[i](cls, cross_pos)  # (B, 2C + C_vis, D)
+                arms = torch.cat([cls[:, :2 * c_arm].reshape(2 * b, c_arm, -1), arms[:, c_arm:]], 1)  # (2B, C+J, D)
+                vis = torch.cat([cls[:, 2 * c_arm:], vis[:, c_vis:]], 1)  # (B, C_vis + N, D)
+
+        arms, vis = self.norm(arms).reshape(b, 2, c_arm + j, -1), self.norm(vis)  # (B, 2, C+J, D), (B, C_vis+N, D)
+        arm_pos = arm_pos.reshape(b, 2, c_arm + j, -1)
+        # Algorithm 1 line 16: {CLS_arm1, S'_arm1, CLS_arm2, S'_arm2, CLS_visual, S'_visual}, as (tokens, pos),
+        # under the names ENCODER_OUTPUTS gives
+        return {
+            "cls_arm1": (arms[:, 0, :c_arm], arm_pos[:, 0, :c_arm]), "arm1": (arms[:, 0, c_arm:], arm_pos[:, 0, c_arm:]),
+            "cls_arm2": (arms[:, 1, :c_arm], arm_pos[:, 1, :c_arm]), "arm2": (arms[:, 1, c_arm:], arm_pos[:, 1, c_arm:]),
+            "cls_visual": (vis[:, :c_vis], vis_pos[:, :c_vis]), "visual": (vis[:, c_vis:], vis_pos[:, c_vis:]),
+        }
+
+
+# ----------------------------------------------------------------------------------------------------
+# Sec. 3.2, Algorithm 2: the multi-arm decoder.
+
+
+class MultiArmDecoder(nn.Module):
+    """Two arm decoders run in parallel on their own memories; after `sync_after` layers the
+    synchronization block (self-attention over both arms' intermediate queries) shares information
+    between them; then the rest of the layers; then one 7-value head per arm.
+
+    Where the paper is open we chose: the sync block sits after layer 2 of 4 (`sync_after`, as the
+    official code), with residuals like any transformer layer; the CVAE latent z enters as one extra
+    memory token of both arms (the paper does not say; ACT puts it in its encoder input, which here
+    would make it one segment's token)."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        d = cfg.d_model
+        self.cfg = cfg
+        self.arm_decoders = nn.ModuleList(
+            [nn.ModuleList([DecoderLayer(cfg) for _ in range(cfg.decoder_layers)]) for _ in range(2)])
+        # the layers of the synchronization block (cfg.sync_block switches it on; Table 2's ablation)
+        self.synchronization_block = nn.ModuleList(
+            [EncoderLayer(cfg) for _ in range(cfg.sync_layers if cfg.sync_block else 0)])
+        self.arm_embed = nn.Parameter(torch.randn(2, 1, d) * 0.02)  # tells the sync block whose query is whose
+        self.target_tokens = nn.Parameter(torch.randn(2, cfg.chunk_size, d) * 0.02)  # T_pos, one set per arm
+        self.latent_pos = nn.Parameter(torch.randn(1, 1, d) * 0.02) if cfg.use_cvae else None
+        self.norms = nn.ModuleList([nn.LayerNorm(d) for _ in range(2)])
+        self.heads = nn.ModuleList([nn.Linear(d, cfg.arm_dim) for _ in range(2)])
+        self.recording = None  # a dict while record_attention is on
+
+    # Algorithm 2 lines 8 and 13, by the encoder's output names (ENCODER_OUTPUTS): arm1 sees {S_arm1,
+    # CLS_arm2, CLS_visual, S_visual}, arm2 the mirror; the no-CLS ablation (Table 2) drops CLS_GROUPS
+    ARM_MEMORY = {"arm1": ("arm1", "cls_arm2", "cls_visual", "visual"),
+                  "arm2": ("cls_arm1", "arm2", "cls_visual", "visual")}
+
+    def memory_groups(self, arm):
+        """The names of the groups in `arm`'s memory, in order, after the latent token."""
+        return [n for n in self.ARM_MEMORY[arm] if self.cfg.cls_to_decoder or n not in CLS_GROUPS]
+
+    def memories(self, enc, latent):
+        """enc: {name: (tokens, pos)} as ENCODER_OUTPUTS; latent (B, 1, D), or None without the CVAE.
+        Each arm's memory: [latent, its groups] as tokens (B, S, D) and positions (B, S, D)."""
+        out = []
+        for arm in ("arm1", "arm2"):
+            parts = [enc[n] for n in self.memory_groups(arm)]
+            if latent is not None:
+                parts.insert(0, (latent, self.latent_pos.expand(latent.shape[0], -1, -1)))
+            out.append((torch.cat([t for t, _ in parts], 1), torch.cat([p for _, p in parts], 1)))  # (B, S, D) x2
+        return out
+
+    def forward(self, enc, latent):
+        """enc: the encoder's outputs (ENCODER_OUTPUTS); latent (B, 1, D) the projected CVAE latent z.
+        Returns the chunk (B, k, A): arm1's J values, then arm2's, for each of the k steps."""
+        memories = self.memories(enc, latent)
+        b = enc["visual"][0].shape[0]
+        query_pos = [self.target_tokens[a].expand(b, -1, -1) for a in range(2)]  # 2 x (B, k, D)
+        x = [q.clone() for q in query_pos]  # target tokens start as their positional embeddings
+        attention = [[], []] if self.recording is not None else [None, None]  # see record_attention
+        for i in range(self.cfg.decoder_layers):
+            if i == self.cfg.sync_after and self.cfg.sync_block:
+                x = self.synchronize(x, query_pos)
+            x = [self.arm_decoders[a][i](x[a], query_pos[a], *memories[a], attention[a]) for a in range(2)]  # 2 x (B, k, D)
+        if self.cfg.sync_after == self.cfg.decoder_layers and self.cfg.sync_block:
+            x = self.synchronize(x, query_pos)
+        if self.recording is not None:
+            self.record(enc, latent, attention)
+        return torch.cat([self.heads[a](self.norms[a](x[a])) for a in range(2)], -1)  # (B, k, 2J): arm1, arm2
+
+    # Figure 2: how much of each arm decoder's cross-attention goes to each kind of memory token
+    FIGURE2_GROUPS = {"arm1": {"arm1": "own_joints", "cls_arm2": "other_cls", "cls_visual": "visual_cls",
+                               "visual": "visual"},
+                      "arm2": {"arm2": "own_joints", "cls_arm1": "other_cls", "cls_visual": "visual_cls",
+                               "visual": "visual"}}
+
+    def record(self, enc, latent, attention):
+        """Into self.recording: {arm: {group: (B, decoder_layers, k) attention mass on its tokens}}."""
+        for a, arm in enumerate(("arm1", "arm2")):
+            weights = torch.stack(attention[a], 1).detach().float()  # (B, layers, k, S)
+            names = ([("latent", 1)] if latent is not None else []) + [
+                (self.FIGURE2_GROUPS[arm][n], enc[n][0].shape[1]) for n in self.memory_groups(arm)]
+            masses = weights.split([size for _, size in names], dim=-1)  # per group (B, layers, k, size)
+            self.recording[arm] = {name: m.sum(-1) for (name, _), m in zip(names, masses)}
+
+    def synchronize(self, x, query_pos):  # Algorithm 2 lines 17-21
+        k = x[0].shape[1]
+        both = torch.cat(x, 1)  # (B, 2k, D): concatenated arm outputs
+        pos = torch.cat([query_pos[a] + self.arm_embed[a] for a in range(2)], 1)  # (B, 2k, D)
+        for layer in self.synchronization_block:
+            both = layer(both, pos)
+        return [both[:, :k], both[:, k:]]  # split back, 2 x (B, k, D)
+
+
+# ----------------------------------------------------------------------------------------------------
 # CVAE encoder (as in ACT; the paper's beta = 10 implies it). It sees qpos and the action chunk, not the
 # images, and outputs the mean and log-variance of the style latent z.
 
@@ -335,7 +517,7 @@ class ActionChunkingModel(nn.Module):
     def __init__(self, cfg):
         super().__init__()
         self.cfg = cfg
-        self.cvae_encoder = CVAEEncoder(cfg)
+        self.cvae_encoder = CVAEEncoder(cfg) if cfg.use_cvae else None
 
     def check_inputs(self, qpos, images, actions, is_pad):
         cfg = self.cfg
@@ -362,146 +544,26 @@ class ActionChunkingModel(nn.Module):
         (B, k) True past the episode end. Returns a_hat (B, k, A) and the losses ({} without actions)."""
         self.check_inputs(qpos, images, actions, is_pad)
         b = qpos.shape[0]
-        if actions is None:  # inference: z is the prior's mean (ACT)
-            z = qpos.new_zeros(b, self.cfg.latent_dim)  # (B, L)
+        if actions is None:  # inference: z is the prior's mean (ACT); None without the CVAE
+            z = qpos.new_zeros(b, self.cfg.latent_dim) if self.cfg.use_cvae else None  # (B, L)
             return self.predict(qpos, images, z), {}
         if is_pad is None:
             is_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
-        mu, logvar = self.cvae_encoder(qpos, actions, is_pad)  # (B, L) each
-        z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)  # reparameterised sample, (B, L)
+        if self.cfg.use_cvae:
+            mu, logvar = self.cvae_encoder(qpos, actions, is_pad)  # (B, L) each
+            z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)  # reparameterised sample, (B, L)
+        else:
+            z = None
         a_hat = self.predict(qpos, images, z)  # (B, k, A)
         # L1 over the valid (non-padded) steps, divided by their number of entries, not by B * k * A
         valid = (~is_pad)[..., None].to(a_hat.dtype)  # (B, k, 1)
         l1 = ((a_hat - actions).abs() * valid).sum() / (valid.sum() * actions.shape[-1]).clamp(min=1)
-        kl = kl_divergence(mu, logvar)
+        kl = kl_divergence(mu, logvar) if self.cfg.use_cvae else l1.new_zeros(())
         return a_hat, {"loss": l1 + self.cfg.kl_weight * kl, "l1": l1, "kl": kl}
 
 
 # ----------------------------------------------------------------------------------------------------
-# Sec. 3.1, Algorithm 1: the hierarchical attention encoder.
-
-
-class HierarchicalAttentionEncoder(nn.Module):
-    """Three segments, arm1 joints, arm2 joints and visual features, each with its CLS tokens prepended.
-    A block is one segment-wise layer (ONE set of weights, applied to each segment on its own: no
-    attention across segments) followed by one cross-segment layer over all CLS tokens, whose outputs
-    are written back into their segments before the next block (interleaved stacking)."""
-
-    def __init__(self, cfg):
-        super().__init__()
-        d, j = cfg.d_model, cfg.arm_dim
-        self.cfg = cfg
-        self.joint_embed = nn.Linear(1, d)  # one token per joint, one shared embedding (Sec. 3.1) ...
-        self.joint_id = nn.Parameter(torch.randn(2 * j, d) * 0.02)  # ... plus which joint it is
-        self.cls_tokens = nn.ParameterDict({
-            "arm1": nn.Parameter(torch.randn(cfg.n_cls_arm, d) * 0.02),
-            "arm2": nn.Parameter(torch.randn(cfg.n_cls_arm, d) * 0.02),
-            "visual": nn.Parameter(torch.randn(cfg.n_cls_visual, d) * 0.02)})
-        # positions inside a segment (Algorithm 1 line 7); image tokens bring 2-D sinusoids instead
-        self.arm_pos = nn.Parameter(torch.randn(cfg.n_cls_arm + j, d) * 0.02)
-        self.visual_cls_pos = nn.Parameter(torch.randn(cfg.n_cls_visual, d) * 0.02)
-        # the CLS tokens' own positions in the cross-segment sequence (Algorithm 1 line 13)
-        self.cross_pos = nn.Parameter(torch.randn(2 * cfg.n_cls_arm + cfg.n_cls_visual, d) * 0.02)
-        self.segment_encoder = nn.ModuleList([EncoderLayer(cfg) for _ in range(cfg.encoder_blocks)])
-        self.cross_segment_encoder = nn.ModuleList(
-            [EncoderLayer(cfg) for _ in range(cfg.encoder_blocks if cfg.cross_segment else 0)])
-        self.norm = nn.LayerNorm(d)
-
-    def forward(self, qpos, visual, visual_pos):  # (B, A), (B, N, D), (B, N, D)
-        cfg, b = self.cfg, qpos.shape[0]
-        c_arm, c_vis, j = cfg.n_cls_arm, cfg.n_cls_visual, cfg.arm_dim
-        joints = self.joint_embed(qpos[..., None]) + self.joint_id  # (B, 2J, D)
-        arms = torch.stack([  # Algorithm 1 line 6: S_i' = [CLS_i, S_i]
-            torch.cat([self.cls_tokens["arm1"].expand(b, -1, -1), joints[:, :j]], 1),
-            torch.cat([self.cls_tokens["arm2"].expand(b, -1, -1), joints[:, j:]], 1)], 1)  # (B, 2, C+J, D)
-        arms = arms.flatten(0, 1)  # (2B, C+J, D): both arm segments as separate batch items
-        arm_pos = self.arm_pos.expand(2 * b, -1, -1)  # (2B, C+J, D)
-        vis = torch.cat([self.cls_tokens["visual"].expand(b, -1, -1), visual], 1)  # (B, C_vis + N, D)
-        vis_pos = torch.cat([self.visual_cls_pos.expand(b, -1, -1), visual_pos], 1)  # (B, C_vis + N, D)
-        cross_pos = self.cross_pos.expand(b, -1, -1)  # (B, 2 C + C_vis, D)
-
-        for i, segment_layer in enumerate(self.segment_encoder):
-            # segment-wise: the same weights on each segment on its own (Algorithm 1 line 9)
-            arms = segment_layer(arms, arm_pos)  # (2B, C+J, D)
-            vis = segment_layer(vis, vis_pos)  # (B, C_vis + N, D)
-            if cfg.cross_segment:
-                # cross-segment over all CLS tokens (Algorithm 1 lines 12-15), written back in place
-                arm_cls = arms[:, :c_arm].reshape(b, 2 * c_arm, -1)  # (B, 2C, D): arm1's then arm2's
-                cls = torch.cat([arm_cls, vis[:, :c_vis]], 1)  # (B, 2C + C_vis, D)
-                cls = self.cross_segment_encoder[i](cls, cross_pos)  # (B, 2C + C_vis, D)
-                arms = torch.cat([cls[:, :2 * c_arm].reshape(2 * b, c_arm, -1), arms[:, c_arm:]], 1)  # (2B, C+J, D)
-                vis = torch.cat([cls[:, 2 * c_arm:], vis[:, c_vis:]], 1)  # (B, C_vis + N, D)
-
-        arms, vis = self.norm(arms).reshape(b, 2, c_arm + j, -1), self.norm(vis)  # (B, 2, C+J, D), (B, C_vis+N, D)
-        arm_pos = arm_pos.reshape(b, 2, c_arm + j, -1)
-        # Algorithm 1 line 16: {CLS_arm1, S'_arm1, CLS_arm2, S'_arm2, CLS_visual, S'_visual}, as (tokens, pos)
-        return {
-            "cls_arm1": (arms[:, 0, :c_arm], arm_pos[:, 0, :c_arm]), "arm1": (arms[:, 0, c_arm:], arm_pos[:, 0, c_arm:]),
-            "cls_arm2": (arms[:, 1, :c_arm], arm_pos[:, 1, :c_arm]), "arm2": (arms[:, 1, c_arm:], arm_pos[:, 1, c_arm:]),
-            "cls_visual": (vis[:, :c_vis], vis_pos[:, :c_vis]), "visual": (vis[:, c_vis:], vis_pos[:, c_vis:]),
-        }
-
-
-# ----------------------------------------------------------------------------------------------------
-# Sec. 3.2, Algorithm 2: the multi-arm decoder.
-
-
-class MultiArmDecoder(nn.Module):
-    """Two arm decoders run in parallel on their own memories; after `sync_after` layers the
-    synchronization block (self-attention over both arms' intermediate queries) shares information
-    between them; then the rest of the layers; then one 7-value head per arm.
-
-    Where the paper is open we chose: the sync block sits after layer 2 of 4 (`sync_after`, as the
-    official code), with residuals like any transformer layer; the CVAE latent z enters as one extra
-    memory token of both arms (the paper does not say; ACT puts it in its encoder input, which here
-    would make it one segment's token)."""
-
-    def __init__(self, cfg):
-        super().__init__()
-        d = cfg.d_model
-        self.cfg = cfg
-        self.arm_decoders = nn.ModuleList(
-            [nn.ModuleList([DecoderLayer(cfg) for _ in range(cfg.decoder_layers)]) for _ in range(2)])
-        self.sync_block = nn.ModuleList([EncoderLayer(cfg) for _ in range(cfg.sync_layers if cfg.sync_block else 0)])
-        self.arm_embed = nn.Parameter(torch.randn(2, 1, d) * 0.02)  # tells the sync block whose query is whose
-        self.target_tokens = nn.Parameter(torch.randn(2, cfg.chunk_size, d) * 0.02)  # T_pos, one set per arm
-        self.latent_pos = nn.Parameter(torch.randn(1, 1, d) * 0.02)
-        self.norms = nn.ModuleList([nn.LayerNorm(d) for _ in range(2)])
-        self.heads = nn.ModuleList([nn.Linear(d, cfg.arm_dim) for _ in range(2)])
-
-    def memories(self, enc, latent):  # enc: encoder outputs; latent: (B, 1, D)
-        """Algorithm 2 lines 8 and 13: arm1 sees {S_arm1, CLS_arm2, CLS_visual, S_visual}, arm2 the
-        mirror; without CLS tokens to the decoder (Table 2) only {S_arm, S_visual}."""
-        names = {"arm1": ["arm1", "cls_arm2", "cls_visual", "visual"],
-                 "arm2": ["cls_arm1", "arm2", "cls_visual", "visual"]}
-        out = []
-        for arm in ("arm1", "arm2"):
-            parts = [n for n in names[arm] if self.cfg.cls_to_decoder or not n.startswith("cls")]
-            tokens = torch.cat([latent] + [enc[n][0] for n in parts], 1)  # (B, S, D)
-            pos = torch.cat([self.latent_pos.expand(latent.shape[0], -1, -1)] + [enc[n][1] for n in parts], 1)
-            out.append((tokens, pos))
-        return out
-
-    def forward(self, enc, latent):
-        memories = self.memories(enc, latent)
-        b = latent.shape[0]
-        query_pos = [self.target_tokens[a].expand(b, -1, -1) for a in range(2)]  # 2 x (B, k, D)
-        x = [q.clone() for q in query_pos]  # target tokens start as their positional embeddings
-        for i in range(self.cfg.decoder_layers):
-            if i == self.cfg.sync_after and self.cfg.sync_block:
-                x = self.synchronize(x, query_pos)
-            x = [self.arm_decoders[a][i](x[a], query_pos[a], *memories[a]) for a in range(2)]  # 2 x (B, k, D)
-        if self.cfg.sync_after == self.cfg.decoder_layers and self.cfg.sync_block:
-            x = self.synchronize(x, query_pos)
-        return torch.cat([self.heads[a](self.norms[a](x[a])) for a in range(2)], -1)  # (B, k, 2J): arm1, arm2
-
-    def synchronize(self, x, query_pos):  # Algorithm 2 lines 17-21
-        k = x[0].shape[1]
-        both = torch.cat(x, 1)  # (B, 2k, D): concatenated arm outputs
-        pos = torch.cat([query_pos[a] + self.arm_embed[a] for a in range(2)], 1)  # (B, 2k, D)
-        for layer in self.sync_block:
-            both = layer(both, pos)
-        return [both[:, :k], both[:, k:]]  # split back, 2 x (B, k, D)
+# The two models: InterACT (Fig. 1) and the ACT baseline. Each implements predict(qpos, images, z).
 
 
 class InterACT(ActionChunkingModel):
@@ -512,13 +574,15 @@ class InterACT(ActionChunkingModel):
         super().__init__(cfg)
         self.visual = VisualTokens(cfg)
         self.encoder = HierarchicalAttentionEncoder(cfg)
-        self.latent_proj = nn.Linear(cfg.latent_dim, cfg.d_model)
+        self.latent_proj = nn.Linear(cfg.latent_dim, cfg.d_model) if cfg.use_cvae else None
         self.decoder = MultiArmDecoder(cfg)
 
-    def predict(self, qpos, images, z):  # (B, A), (B, n_cam, 3, H, W), (B, L)
+    def predict(self, qpos, images, z):
+        """qpos (B, A) normalised, images (B, n_cam, 3, H, W) in [0, 1], z (B, L) -> chunk (B, k, A)."""
         visual, visual_pos = self.visual(images)  # (B, N, D) twice
         enc = self.encoder(qpos, visual, visual_pos)
-        return self.decoder(enc, self.latent_proj(z)[:, None])  # (B, k, A)
+        latent = self.latent_proj(z)[:, None] if z is not None else None  # (B, 1, D)
+        return self.decoder(enc, latent)  # (B, k, A)
 
 
 class ACT(ActionChunkingModel):
@@ -531,9 +595,10 @@ class ACT(ActionChunkingModel):
         super().__init__(cfg)
         d = cfg.d_model
         self.visual = VisualTokens(cfg)
-        self.latent_proj = nn.Linear(cfg.latent_dim, d)
+        self.latent_proj = nn.Linear(cfg.latent_dim, d) if cfg.use_cvae else None
         self.qpos_proj = nn.Linear(cfg.state_dim, d)
-        self.extra_pos = nn.Parameter(torch.randn(1, 2, d) * 0.02)  # learned positions of latent and qpos
+        n_extra = 2 if cfg.use_cvae else 1
+        self.extra_pos = nn.Parameter(torch.randn(1, n_extra, d) * 0.02)  # learned positions of [latent,] qpos
         self.encoder = nn.ModuleList([EncoderLayer(cfg) for _ in range(cfg.act_encoder_layers)])
         self.encoder_norm = nn.LayerNorm(d)
         self.queries = nn.Parameter(torch.randn(1, cfg.chunk_size, d) * 0.02)
@@ -542,9 +607,11 @@ class ACT(ActionChunkingModel):
         self.head = nn.Linear(d, cfg.state_dim)
 
     def predict(self, qpos, images, z):
+        """qpos (B, A) normalised, images (B, n_cam, 3, H, W) in [0, 1], z (B, L) -> chunk (B, k, A)."""
         b = qpos.shape[0]
         visual, visual_pos = self.visual(images)  # (B, N, D) twice
-        x = torch.cat([self.latent_proj(z)[:, None], self.qpos_proj(qpos)[:, None], visual], 1)  # (B, 2+N, D)
+        latent = [self.latent_proj(z)[:, None]] if z is not None else []  # (B, 1, D), none without the CVAE
+        x = torch.cat(latent + [self.qpos_proj(qpos)[:, None], visual], 1)  # (B, 2+N, D)
         pos = torch.cat([self.extra_pos.expand(b, -1, -1), visual_pos], 1)  # (B, 2+N, D)
         for layer in self.encoder:
             x = layer(x, pos)
@@ -557,6 +624,27 @@ class ACT(ActionChunkingModel):
 
 
 MODELS = {"interact": InterACT, "act": ACT}
+
+
+@contextlib.contextmanager
+def record_attention(model):
+    """Figure 2: record where each arm decoder's cross-attention goes, grouped by memory token kind.
+
+        with record_attention(model) as rec:
+            model(qpos, images)
+        rec["arm1"]["other_cls"]   # (B, decoder_layers, k): attention mass on arm2's CLS tokens
+
+    Groups: "latent" (with the CVAE), "own_joints", "other_cls", "visual_cls" (with CLS tokens to the
+    decoder), "visual"; each entry sums the attention weights over the group's tokens, averaged over
+    heads, so the groups of an arm add up to 1. `rec` holds the last forward pass. Outputs are unchanged."""
+    if not isinstance(model, InterACT):
+        raise ValueError(f"record_attention needs an InterACT model (the multi-arm decoder), got {type(model).__name__}")
+    rec = {}
+    model.decoder.recording = rec
+    try:
+        yield rec
+    finally:
+        model.decoder.recording = None
 
 # ----------------------------------------------------------------------------------------------------
 # Run time: temporal ensembling (ACT), open-loop chunk execution, and the policy wrapper.

@@ -24,10 +24,7 @@ torch.set_num_threads(2)
 
 def tiny_config(**overrides):
     """The smallest config that keeps every structural feature (several blocks, sync in the middle)."""
-    base = dict(d_model=32, n_heads=2, dim_feedforward=64, chunk_size=8, encoder_blocks=2, decoder_layers=2,
-                sync_after=1, n_cls_arm=3, n_cls_visual=2, act_encoder_layers=2, act_decoder_layers=2,
-                cvae_encoder_layers=1, latent_dim=4, image_size=(64, 64))
-    return InterACTConfig(**{**base, **overrides})
+    return InterACTConfig.preset("tiny", **overrides)
 
 
 def batch(cfg, b=2, seed=0, n_cam=None):
@@ -146,8 +143,9 @@ def test_segment_wise_layer_does_not_mix_segments():
 
 
 @pytest.mark.parametrize("model_cls", [InterACT, ACT])
-def test_every_parameter_gets_gradient(model_cls):
-    cfg = tiny_config(dropout=0.0)
+@pytest.mark.parametrize("use_cvae", [True, False])
+def test_every_parameter_gets_gradient(model_cls, use_cvae):
+    cfg = tiny_config(dropout=0.0, use_cvae=use_cvae)
     torch.manual_seed(0)
     model = model_cls(cfg)
     _, losses = model(*batch(cfg))
@@ -156,6 +154,50 @@ def test_every_parameter_gets_gradient(model_cls):
     assert not dead, f"parameters without gradient: {dead}"
     if model_cls is InterACT:
         assert {"encoder.cls_tokens.arm1", "encoder.cls_tokens.visual"} <= {n for n, _ in model.named_parameters()}
+
+
+def test_without_cvae_the_loss_is_l1_and_z_has_no_token():
+    cfg = tiny_config(dropout=0.0, use_cvae=False)
+    torch.manual_seed(0)
+    model = InterACT(cfg)
+    assert model.cvae_encoder is None and not any("latent" in n for n, _ in model.named_parameters())
+    qpos, images, actions, is_pad = batch(cfg)
+    a_hat, losses = model(qpos, images, actions, is_pad)
+    assert losses["kl"].item() == 0 and torch.equal(losses["loss"], losses["l1"])
+    torch.testing.assert_close(model.eval()(qpos, images)[0], model(qpos, images, actions, is_pad)[0])  # no noise
+
+
+@pytest.mark.parametrize("ablations, groups", [
+    ({}, {"latent", "own_joints", "other_cls", "visual_cls", "visual"}),
+    ({"cls_to_decoder": False}, {"latent", "own_joints", "visual"}),
+    ({"use_cvae": False}, {"own_joints", "other_cls", "visual_cls", "visual"}),
+])
+def test_record_attention_groups_sum_to_one_and_change_nothing(ablations, groups):
+    from interact import record_attention
+    cfg = tiny_config(dropout=0.0, **ablations)
+    torch.manual_seed(0)
+    model = InterACT(cfg).eval()
+    qpos, images, _, _ = batch(cfg, b=3)
+    plain, _ = model(qpos, images)
+    with record_attention(model) as rec:
+        recorded, _ = model(qpos, images)
+    torch.testing.assert_close(recorded, plain, rtol=1e-5, atol=1e-6)  # recording does not change outputs
+    for arm in ("arm1", "arm2"):
+        assert set(rec[arm]) == groups
+        total = sum(rec[arm].values())  # (B, layers, k)
+        assert total.shape == (3, cfg.decoder_layers, cfg.chunk_size)
+        torch.testing.assert_close(total, torch.ones_like(total))
+        assert all(0 <= v.min() and v.max() <= 1 for v in rec[arm].values())
+    # other_cls is the OTHER arm's CLS tokens: scaling arm2's CLS tokens moves arm1's mass on them only
+    if "other_cls" in groups:
+        with record_attention(model) as rec2:
+            model.encoder.cls_tokens["arm2"].data.mul_(50)
+            model(qpos, images)
+        assert not torch.allclose(rec2["arm1"]["other_cls"], rec["arm1"]["other_cls"])
+    assert model.decoder.recording is None  # off after the block
+    with pytest.raises(ValueError, match="needs an InterACT model"):
+        with record_attention(ACT(cfg)):
+            pass
 
 
 def test_sinusoid_2d_is_detrs_and_never_aliases():
@@ -372,7 +414,7 @@ def test_bad_inputs_raise_naming_the_shape():
     qpos, images, actions, is_pad = batch(cfg)
     with pytest.raises(ValueError, match=r"qpos must be \(B, 14\), got \(2, 12\)"):
         model(qpos[:, :12], images)
-    with pytest.raises(ValueError, match=r"images must be .*got \(2, 3, 64, 64\)"):
+    with pytest.raises(ValueError, match=r"images must be .*got \(2, 3, 48, 64\)"):
         model(qpos, images[:, 0])
     with pytest.raises(ValueError, match=r"images must be .*got \(2, 1, 4, 64, 64\)"):
         model(qpos, torch.rand(2, 1, 4, 64, 64))
@@ -591,7 +633,6 @@ def test_sim_bad_inputs_and_clipping(envs):
 # train.py
 
 
-TINY = train_py.SMOKE_SIZES
 
 
 @pytest.fixture(scope="module")
@@ -630,10 +671,9 @@ def test_demonstrations_have_fixed_length_and_hold_the_cube_at_the_end(demo_dir)
     assert not any(frozenset(("cube", f"right/finger_{f}")) in contacts for f in "ab")
 
 
-def test_collect_refuses_cached_episodes_of_another_length(demo_dir, capsys):
-    with pytest.raises(SystemExit):
+def test_collect_refuses_cached_episodes_of_another_length(demo_dir):
+    with pytest.raises(train_py.CommandError, match="has 400 steps, expected episode_len=300"):
         train_py.collect("transfer_cube", 2, demo_dir, image_size=(48, 64), episode_len=300, quiet=True)
-    assert "has 400 steps, expected episode_len=300" in capsys.readouterr().err
 
 
 def test_episode_file_roundtrip(tmp_path, demo_dir):
@@ -656,11 +696,10 @@ def test_act_hdf5_episode_reads_back_identically(tmp_path, demo_dir):
     assert set(back) == set(ep) and all(np.array_equal(back[k], ep[k]) for k in ep)
 
 
-def test_hdf5_without_h5py_says_so(tmp_path, monkeypatch, capsys):
+def test_hdf5_without_h5py_says_so(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "h5py", None)  # import h5py now fails
-    with pytest.raises(SystemExit):
+    with pytest.raises(train_py.CommandError, match=r"needs h5py \(pip install h5py\)"):
         train_py.read_episode(str(tmp_path / "episode_0.hdf5"))
-    assert "needs h5py (pip install h5py)" in capsys.readouterr().err
 
 
 def test_no_partial_file_after_a_crash(tmp_path, monkeypatch):
@@ -691,7 +730,7 @@ def test_no_partial_file_after_a_crash(tmp_path, monkeypatch):
 
 
 def test_resume_gives_identical_weights(tmp_path, demo_dir):
-    common = dict(data=demo_dir, policy_name="interact", seed=3, save_every=3, log_every=100, overrides=TINY)
+    common = dict(data=demo_dir, policy_name="interact", seed=3, save_every=3, log_every=100, preset="tiny")
     train_py.train(out=str(tmp_path / "straight"), steps=6, **common)
     train_py.train(out=str(tmp_path / "interrupted"), steps=3, **common)  # "killed" after step 3
     train_py.train(out=str(tmp_path / "interrupted"), steps=6, resume=True, **common)
@@ -709,23 +748,26 @@ def test_resume_gives_identical_weights(tmp_path, demo_dir):
 
 
 def test_eval_reports_every_subtask_and_rejects_bad_checkpoints(tmp_path, demo_dir, capsys):
-    ckpt = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "act"), steps=2, overrides=TINY)
+    ckpt = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "act"), steps=2, preset="tiny")
     res = train_py.evaluate(ckpt, episodes=1, mode="chunk", episode_len=20, out=str(tmp_path / "e.json"), quiet=True)
     assert set(res["success"]) == {"touch", "lift", "transfer"}
     assert json.load(open(tmp_path / "e.json"))["success"] == res["success"]
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(open(ckpt, "rb").read()[:1000])
     for bad in (str(truncated), str(tmp_path / "missing.pt")):
-        with pytest.raises(SystemExit) as exc:
+        with pytest.raises(train_py.CommandError) as exc:  # a library call raises; only main() exits
             train_py.evaluate(bad, episodes=1)
-        assert exc.value.code != 0
+        assert "\n" not in str(exc.value) and bad in str(exc.value)
+        with pytest.raises(SystemExit) as exc:
+            train_py.main(["eval", "--ckpt", bad])
+        assert exc.value.code == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("error:") and "\n" not in err and bad in err
 
 
 @pytest.mark.parametrize("mode", ["ensemble", "chunk"])
 def test_batched_rollouts_equal_one_at_a_time(tmp_path, demo_dir, mode):
-    ckpt = train_py.train(data=demo_dir, policy_name="interact", out=str(tmp_path / "m"), steps=2, overrides=TINY)
+    ckpt = train_py.train(data=demo_dir, policy_name="interact", out=str(tmp_path / "m"), steps=2, preset="tiny")
     common = dict(episodes=3, mode=mode, episode_len=25, quiet=True, record_actions=True)
     batched = train_py.evaluate(ckpt, batch=3, out=str(tmp_path / "e.json"), **common)
     alone = train_py.evaluate(ckpt, batch=1, **common)
@@ -767,6 +809,12 @@ def test_animated_png_holds_every_frame(tmp_path):
     (["collect", "--task", "fold_laundry", "--episodes", "1", "--out", "x"], "unknown task 'fold_laundry'"),
     (["train", "--data", "/nonexistent/demos", "--steps", "1"], "no episodes"),
     (["eval", "--ckpt", "/nonexistent/checkpoint.pt"], "does not exist"),
+    (["train", "--data", "d", "--steps", "-1"], "--steps: must be a whole number >= 1, got -1"),
+    (["train", "--data", "d", "--batch-size", "0"], "--batch-size: must be a whole number >= 1, got 0"),
+    (["train", "--data", "d", "--lr", "nan"], "--lr: must be a finite number > 0, got nan"),
+    (["collect", "--task", "transfer_cube", "--out", "x", "--image-size", "0", "0"], "--image-size: must be a whole"),
+    (["collect", "--task", "transfer_cube", "--out", "x", "--cameras", "nosuchcam"], "invalid choice: 'nosuchcam'"),
+    (["eval", "--ckpt", "c.pt", "--batch", "0"], "--batch: must be a whole number >= 1, got 0"),
 ])
 def test_bad_command_lines_exit_with_one_line(argv, message, capsys):
     with pytest.raises(SystemExit) as exc:
@@ -774,6 +822,139 @@ def test_bad_command_lines_exit_with_one_line(argv, message, capsys):
     assert exc.value.code != 0
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("argv, flags", [
+    (["--steps", "10", "train", "--data", "d", "--policy", "act"], "--steps"),
+    (["--seed", "3", "train", "--data", "d"], "--seed"),
+    (["--out", "o", "train", "--data", "d"], "--out"),
+    (["--precision", "fp32", "eval", "--ckpt", "c.pt"], "--precision"),
+    (["--device", "cpu", "eval", "--ckpt", "c.pt"], "--device"),
+    (["--smoke", "collect", "--task", "transfer_cube", "--out", "x"], "--smoke"),
+])
+def test_main_job_flags_before_a_command_are_refused(argv, flags, capsys):
+    with pytest.raises(SystemExit) as exc:
+        train_py.main(argv)
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and f"{flags} before the command" in err and "\n" not in err
+
+
+def test_flags_after_the_command_are_honoured():
+    args = train_py.parse_args(["train", "--data", "d", "--steps", "10", "--seed", "3", "--out", "o",
+                                "--precision", "fp32", "--device", "cpu"])
+    assert (args.steps, args.seed, args.out, args.precision, args.device) == (10, 3, "o", "fp32", "cpu")
+    main = train_py.parse_args(["--steps", "10", "--seed", "3", "--out", "o", "--precision", "bf16"])
+    assert (main.command, main.main_steps, main.main_seed, main.main_out, main.main_precision) == (None, 10, 3, "o", "bf16")
+    # one precision flag and one device flag, with the same defaults for every command
+    for argv in (["train", "--data", "d"], ["eval", "--ckpt", "c.pt"]):
+        args = train_py.parse_args(argv)
+        assert (args.precision, args.device) == ("auto", "auto")
+
+
+def test_bad_episode_files_are_named(tmp_path, demo_dir, capsys):
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    (corrupt / "episode_000000.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(train_py.CommandError, match=r"cannot read episode .*episode_000000.npz"):
+        train_py.EpisodeData(str(corrupt), ("top",))
+    nan = tmp_path / "nan"
+    nan.mkdir()
+    ep = train_py.read_episode(train_py.episode_files(demo_dir)[0])
+    ep["observations/qpos"][7, 3] = np.nan
+    train_py.write_episode(str(nan / "episode_000000.npz"), ep)
+    with pytest.raises(train_py.CommandError, match=r"episode_000000.npz: observations/qpos has NaN or inf at frame 7"):
+        train_py.EpisodeData(str(nan), ("top",))
+    with pytest.raises(train_py.CommandError, match=r"has no images for camera 'angle'; it has \['top'\]"):
+        train_py.EpisodeData(demo_dir, ("angle",))
+    with pytest.raises(SystemExit):  # and on the command line, one line, before any training
+        train_py.main(["train", "--data", str(nan), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert "frame 7" in err and "\n" not in err and not os.path.exists(tmp_path / "o")
+
+
+def test_float64_episodes_train(tmp_path, demo_dir):
+    data = tmp_path / "f64"
+    data.mkdir()
+    for f in train_py.episode_files(demo_dir):
+        ep = train_py.read_episode(f)
+        for k in ("observations/qpos", "observations/qvel", "action"):
+            ep[k] = ep[k].astype(np.float64)  # what np.array(list_of_float_arrays) gives
+        train_py.write_episode(str(data / os.path.basename(f)), ep)
+    ckpt = train_py.train(str(data), policy_name="act", out=str(tmp_path / "o"), steps=1, preset="tiny")
+    assert torch.load(ckpt, weights_only=True)["step"] == 1
+
+
+def write_result(results, task, variant, seed, ensemble, chunk=None):
+    names = sim_aloha.SUBTASKS[task]
+    r = {"task": task, "variant": variant, "seed": seed, "steps": 100, "eval_episodes": 50,
+         "success": {"ensemble": dict(zip(names, ensemble)), "chunk": dict(zip(names, chunk or ensemble))}}
+    path = train_py.result_path(str(results), task, variant, seed)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    json.dump(r, open(path, "w"))
+
+
+def test_tables_are_built_from_result_files(tmp_path):
+    write_result(tmp_path, "transfer_cube", "act", 0, (80, 60, 40))
+    write_result(tmp_path, "transfer_cube", "act", 1, (90, 70, 60))
+    write_result(tmp_path, "transfer_cube", "act", 2, (100, 80, 50), chunk=(10, 10, 10))
+    write_result(tmp_path, "peg_insertion", "interact", 0, (88, 70, 30))
+    write_result(tmp_path, "transfer_cube", "no_sync", 0, (74, 50, 20))
+    paths = train_py.write_tables(str(tmp_path))
+    table1 = open(paths["table1"]).read()
+    ensemble, chunk = table1.split("## open-loop chunks")
+    def row(text, label):  # the cells of the row that starts with label
+        line = next(l for l in text.splitlines() if l.startswith(f"| {label}"))
+        return [c.strip() for c in line.strip().strip("|").split("|")]
+    # mean and sample std of (80, 90, 100) = 90 ± 10; (60, 70, 80) = 70 ± 10; (40, 60, 50) = 50 ± 10
+    assert row(ensemble, "ACT, ours")[1:4] == ["90 ± 10", "70 ± 10", "50 ± 10"]
+    assert "(seeds: 3)" in row(ensemble, "ACT, ours")[0]
+    assert row(ensemble, "ACT, ours")[4:7] == ["–", "–", "–"]  # no ACT peg cell yet
+    assert row(ensemble, "ACT, paper")[1:4] == ["82", "60", "50"]
+    assert row(ensemble, "InterACT, ours")[4:7] == ["88", "70", "30"]  # one seed: its value
+    # chunk mode: (80, 90, 10) -> mean 60, sample std 43.6
+    assert row(chunk, "ACT, ours")[1] == "60 ± 44"
+    table2 = open(paths["table2"]).read()
+    assert row(table2, "InterACT (no sync block), ours")[1:4] == ["74", "50", "20"]
+    assert row(table2, "InterACT (no sync block), paper")[1:4] == ["74", "54", "54"]
+    assert "InterACT (no CVAE, L1 only), ours" in table2
+
+
+def test_experiment_skips_finished_cells_and_resumes_after_a_kill(tmp_path, monkeypatch):
+    results, out = str(tmp_path / "results"), str(tmp_path / "runs")
+    write_result(results, "transfer_cube", "act", 0, (1, 2, 3))  # finished, maybe on another machine
+    calls, real_evaluate = [], train_py.evaluate
+
+    def killed_in_eval(*args, **kw):
+        raise KeyboardInterrupt  # the run is killed after training, before the cell's result
+
+    monkeypatch.setattr(train_py, "evaluate", killed_in_eval)
+    common = dict(tasks=("transfer_cube",), variants=("act", "interact"), seeds=(0,), steps=3, results=results,
+                  out=out, demos=2, eval_episodes=1, smoke=True)
+    with pytest.raises(KeyboardInterrupt):
+        train_py.experiment(**common)
+    assert not os.path.exists(train_py.result_path(results, "transfer_cube", "interact", 0))
+    log = os.path.join(out, "experiment_smoke", "transfer_cube", "interact", "seed0", "log.jsonl")
+    trained = open(log).read()
+    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: calls.append(a[3] if len(a) > 3 else a) or
+                        real_evaluate(*a, **kw))
+    train_py.experiment(**common)
+    assert json.load(open(train_py.result_path(results, "transfer_cube", "act", 0)))["success"]["ensemble"] == \
+        {"touch": 1, "lift": 2, "transfer": 3}  # the finished cell was left alone
+    r = json.load(open(train_py.result_path(results, "transfer_cube", "interact", 0)))
+    assert r["steps"] == 3 and set(r["success"]) == {"ensemble", "chunk"} and len(calls) == 2
+    assert open(log).read() == trained  # resumed from the checkpoint: no step trained again
+    assert {e["seed"] for e in r["per_episode"]["ensemble"]} == {train_py.EVAL_SEED_OFFSET}
+
+
+def test_smoke_experiment_end_to_end(tmp_path):
+    proc = subprocess.run([sys.executable, "train.py", "experiment", "--smoke", "--tasks", "slot_insertion",
+                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=600,
+                          cwd=os.path.dirname(os.path.abspath(__file__)))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    for variant in train_py.VARIANTS:
+        r = json.load(open(train_py.result_path(str(tmp_path / "results_smoke"), "slot_insertion", variant, 0)))
+        assert set(r["success"]["ensemble"]) == {"lift", "insert"} and r["variant"] == variant
+    assert "no CVAE" in open(tmp_path / "results_smoke" / "table2.md").read()
 
 
 def test_empty_data_directory_is_an_error(tmp_path, capsys):

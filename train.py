@@ -12,8 +12,10 @@ experiment reduced to what a 2-core CPU does in under an hour.
 Read top to bottom: episode files, collect, data, train, eval, the main job, benchmark, arguments.
 """
 import argparse
+import contextlib
 import glob
 import json
+import math
 import os
 import sys
 import time
@@ -22,15 +24,15 @@ import numpy as np
 import torch
 
 import sim_aloha
-from interact import MODELS, InterACTConfig, Policy, atomic_save, policy_from_checkpoint
+from interact import MODELS, InterACTConfig, Policy, atomic_save, policy_from_checkpoint, record_attention
 
 EVAL_SEED_OFFSET = 1_000_000  # evaluation seeds start here; demonstrations use seeds 0, 1, 2, ...
 
 
-def fail(message):
-    """A one-line error for the command line, no traceback."""
-    print(f"error: {message}", file=sys.stderr)
-    sys.exit(2)
+class CommandError(Exception):
+    """Bad input from the user (a flag, a file, a checkpoint). The message is one line naming the value
+    and what was expected; `main` prints it as `error: ...` and exits with status 2, and code that
+    imports these functions gets the exception."""
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -52,15 +54,22 @@ def read_episode(path):
         try:
             import h5py
         except ImportError:
-            fail(f"{path} is an HDF5 episode; reading it needs h5py (pip install h5py)")
+            raise CommandError(f"{path} is an HDF5 episode; reading it needs h5py (pip install h5py)")
         with h5py.File(path, "r") as f:
             episode = {"observations/qpos": f["observations/qpos"][()], "observations/qvel": f["observations/qvel"][()],
                        "action": f["action"][()], "sim": np.array(bool(f.attrs.get("sim", False)))}
             for cam in f["observations/images"]:
                 episode[f"observations/images/{cam}"] = f[f"observations/images/{cam}"][()]
         return episode
-    with np.load(path) as f:
-        return {k: f[k] for k in f.files}
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except Exception as e:  # truncated zip, not an .npz, pickled objects, ...
+        raise CommandError(f"cannot read episode {path}: {type(e).__name__}: {first_line(e)}") from e
+
+
+def first_line(exception):
+    return str(exception).splitlines()[0] if str(exception) else ""
 
 
 def episode_files(directory):
@@ -78,8 +87,8 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
     for path in episode_files(out):  # cached episodes must be what this call would record
         length = len(read_episode(path)["action"])
         if length != episode_len:
-            fail(f"{path} has {length} steps, expected episode_len={episode_len} (recorded by an older version?); "
-                 f"delete {out} or choose another --out")
+            raise CommandError(f"{path} has {length} steps, expected episode_len={episode_len} (recorded by an "
+                               f"older version?); delete {out} or choose another --out")
     while have < episodes:
         path = os.path.join(out, f"episode_{seed:06d}.npz")
         if os.path.exists(path):
@@ -117,17 +126,41 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
 # the episode's end (ACT's sampling). Everything is held in memory.
 
 
+def check_episode(path, episode, cameras):
+    """An episode as training needs it, or a one-line error naming the file (and the frame): qpos and
+    action (T, 14) of any real dtype, finite, as float32; each camera's frames (T, H, W, 3) uint8."""
+    out = dict(episode)
+    t = None
+    for key in ("observations/qpos", "action"):
+        if key not in episode:
+            raise CommandError(f"{path} has no {key!r}; expected ACT's layout ({', '.join(sorted(episode))} found)")
+        value = np.asarray(episode[key])
+        if value.ndim != 2 or value.shape[1] != 14 or not np.issubdtype(value.dtype, np.number):
+            raise CommandError(f"{path}: {key} must be (T, 14) numbers, got {value.shape} {value.dtype}")
+        bad = np.flatnonzero(~np.isfinite(value).all(1))
+        if bad.size:
+            raise CommandError(f"{path}: {key} has NaN or inf at frame {bad[0]} ({bad.size} frames in all)")
+        if t is not None and len(value) != t:
+            raise CommandError(f"{path}: action has {len(value)} frames but observations/qpos has {t}")
+        t, out[key] = len(value), value.astype(np.float32)
+    for cam in cameras:
+        key = f"observations/images/{cam}"
+        if key not in episode:
+            present = sorted(k.rsplit("/", 1)[1] for k in episode if k.startswith("observations/images/"))
+            raise CommandError(f"{path} has no images for camera {cam!r}; it has {present}")
+        frames = episode[key]
+        if frames.shape[:1] != (t,) or frames.ndim != 4 or frames.shape[3] != 3 or frames.dtype != np.uint8:
+            raise CommandError(f"{path}: {key} must be ({t}, H, W, 3) uint8, got {frames.shape} {frames.dtype}")
+    return out
+
+
 class EpisodeData:
-    def __init__(self, directory, cameras, chunk_size):
+    def __init__(self, directory, cameras):
         files = episode_files(directory) if os.path.isdir(directory) else []
         if not files:
-            fail(f"no episodes (*.npz or *.hdf5) in {directory!r}; run `python train.py collect` first")
-        self.episodes = [read_episode(f) for f in files]
-        for f, ep in zip(files, self.episodes):
-            missing = [c for c in cameras if f"observations/images/{c}" not in ep]
-            if missing:
-                fail(f"{f} has no images for cameras {missing}")
-        self.cameras, self.chunk_size = cameras, chunk_size
+            raise CommandError(f"no episodes (*.npz or *.hdf5) in {directory!r}; run `python train.py collect` first")
+        self.episodes = [check_episode(f, read_episode(f), cameras) for f in files]
+        self.cameras = cameras
         self.image_size = self.episodes[0][f"observations/images/{cameras[0]}"].shape[1:3]
         qpos = np.concatenate([ep["observations/qpos"] for ep in self.episodes])
         action = np.concatenate([ep["action"] for ep in self.episodes])
@@ -135,10 +168,10 @@ class EpisodeData:
                       "action_mean": action.mean(0), "action_std": np.clip(action.std(0), 1e-2, None)}
         self.lengths = np.array([len(ep["action"]) for ep in self.episodes])
 
-    def sample(self, batch_size, generator):
+    def sample(self, batch_size, chunk_size, generator):
         """A batch: qpos (B, 14), images (B, n_cam, 3, H, W) in [0, 1], actions (B, k, 14), is_pad (B, k);
         qpos and actions not yet normalised."""
-        k = self.chunk_size
+        k = chunk_size
         eps = torch.randint(len(self.episodes), (batch_size,), generator=generator).tolist()
         qpos, images, actions, is_pad = [], [], [], []
         for e in eps:
@@ -172,7 +205,8 @@ def pick_device(name):
 
 def fast_bf16():
     """Whether bfloat16 autocast is a real speed-up here: CUDA, or a CPU with AMX-BF16 (about 1.2-1.5x at
-    the cpu preset on this project's 2-core machine); elsewhere it can be slower than fp32."""
+    the cpu preset on such a 2-core machine); elsewhere it is slower than fp32 (2-2.5x measured on an
+    AVX-512 CPU without AMX)."""
     if torch.cuda.is_available():
         return True
     try:
@@ -180,6 +214,13 @@ def fast_bf16():
             return "amx_bf16" in f.read()
     except OSError:
         return False
+
+
+def use_bf16(precision):
+    """--precision: "fp32", "bf16", or "auto" (bf16 where it is a speed-up, see fast_bf16)."""
+    if precision not in ("auto", "fp32", "bf16"):
+        raise CommandError(f"precision must be auto, fp32 or bf16, got {precision!r}")
+    return precision == "bf16" or (precision == "auto" and fast_bf16())
 
 
 def step_seed(seed, rank, step):
@@ -197,20 +238,23 @@ def build_config(preset, cameras, image_size, no_cls=False, no_cross_segment=Fal
 def load_checkpoint(path):
     """torch.load(weights_only=True) with a one-line error for a missing, corrupt or foreign file."""
     if not os.path.isfile(path):
-        fail(f"checkpoint {path!r} does not exist")
+        raise CommandError(f"checkpoint {path!r} does not exist")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated zip, not a torch file, pickled objects, ...
-        fail(f"cannot read checkpoint {path!r}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+        raise CommandError(f"cannot read checkpoint {path!r}: {type(e).__name__}: {first_line(e)}") from e
     missing = {"config", "policy", "model"} - set(ckpt) if isinstance(ckpt, dict) else {"a dict"}
     if missing:
-        fail(f"{path!r} is not a checkpoint of this project (missing {sorted(missing)})")
+        raise CommandError(f"{path!r} is not a checkpoint of this project (missing {sorted(missing)})")
     return ckpt
 
 
-def train(data, policy_name, out, steps, preset="cpu", seed=0, cameras=("top",), batch_size=None, lr=None,
-          no_cls=False, no_cross_segment=False, no_sync=False, resume=False, save_every=500, log_every=100,
-          device="auto", bf16=False, overrides=None):
+def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset="cpu", seed=0, cameras=("top",),
+          batch_size=None, lr=None, no_cls=False, no_cross_segment=False, no_sync=False, resume=False,
+          save_every=500, log_every=100, device="auto", precision="auto", overrides=None):
+    """Train `policy_name` on the episodes in `data`; writes <out>/checkpoint.pt and <out>/log.jsonl and
+    returns the checkpoint's path. `overrides`: InterACTConfig fields over the preset's."""
+    bf16 = use_bf16(precision)
     rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
     device = pick_device(device)
     if world > 1:
@@ -219,13 +263,20 @@ def train(data, policy_name, out, steps, preset="cpu", seed=0, cameras=("top",),
             torch.cuda.set_device(device)
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if policy_name not in MODELS:
-        fail(f"unknown policy {policy_name!r}, expected one of {sorted(MODELS)}")
-    cfg_probe = InterACTConfig.preset(preset)  # validates the preset name before loading data
-    dataset = EpisodeData(data, tuple(cameras), (overrides or {}).get("chunk_size", cfg_probe.chunk_size))
-    cfg = build_config(preset, cameras, dataset.image_size, no_cls, no_cross_segment, no_sync,
-                       **(overrides or {}))
-    if lr is not None:
-        cfg.lr = cfg.lr_backbone = lr
+        raise CommandError(f"unknown policy {policy_name!r}, expected one of {sorted(MODELS)}")
+    for name, value in (("steps", steps), ("save_every", save_every), ("log_every", log_every)):
+        if not isinstance(value, int) or value < 1:
+            raise CommandError(f"{name} must be a whole number >= 1, got {value!r}")
+    if batch_size is not None and batch_size < 1:
+        raise CommandError(f"batch_size must be >= 1, got {batch_size}")
+    if lr is not None and not (math.isfinite(lr) and lr > 0):
+        raise CommandError(f"lr must be a finite number > 0, got {lr}")
+    dataset = EpisodeData(data, tuple(cameras))
+    try:  # built once, at the data's image size
+        cfg = build_config(preset, cameras, dataset.image_size, no_cls, no_cross_segment, no_sync,
+                           **{**({"lr": lr, "lr_backbone": lr} if lr is not None else {}), **(overrides or {})})
+    except (ValueError, TypeError) as e:
+        raise CommandError(str(e)) from e
     batch_size = batch_size or cfg.batch_size
     os.makedirs(out, exist_ok=True)
     ckpt_path = os.path.join(out, "checkpoint.pt")
@@ -241,7 +292,7 @@ def train(data, policy_name, out, steps, preset="cpu", seed=0, cameras=("top",),
     if resume and os.path.exists(ckpt_path):
         ckpt = load_checkpoint(ckpt_path)
         if ckpt["config"] != cfg.to_dict() or ckpt["policy"] != policy_name:
-            fail(f"{ckpt_path} was trained with another configuration; use another --out or drop --resume")
+            raise CommandError(f"{ckpt_path} was trained with another configuration; use another --out or drop --resume")
         policy.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         start = ckpt["step"]
@@ -265,7 +316,7 @@ def train(data, policy_name, out, steps, preset="cpu", seed=0, cameras=("top",),
     for step in range(start, steps):
         torch.manual_seed(step_seed(seed, rank, step))
         generator = torch.Generator().manual_seed(step_seed(seed, rank, step))
-        qpos, images, actions, is_pad = dataset.sample(batch_size, generator)
+        qpos, images, actions, is_pad = dataset.sample(batch_size, cfg.chunk_size, generator)
         qpos = policy.normalize_qpos(qpos.to(device))
         actions = policy.normalize_actions(actions.to(device))
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
@@ -298,54 +349,68 @@ def train(data, policy_name, out, steps, preset="cpu", seed=0, cameras=("top",),
 # The episodes run as a batch of environments stepped in lockstep, one batched forward pass per step.
 
 
-def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episodes=0, on_end=None):
+def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episodes=0, on_end=None, attention=None):
     """Roll `policy` out in `envs` (one per seed) in lockstep until every episode ended (success or
     episode_len steps); finished episodes leave the batch. Returns one record per episode: its seed,
-    the subtasks it reached, its length, (record_actions) its actions, and (video_episodes) the first
-    camera's frames of the first `video_episodes` episodes."""
+    the subtasks it reached and the step each was first reached at, its length, (record_actions) its
+    actions; and (video_episodes) the first camera's frames of the first `video_episodes` episodes.
+    `attention`: a list to append, for the first episode, the arm decoders' attention mass on each
+    memory group at every step the model is queried (Figure 2; InterACT only)."""
     cam = policy.model.cfg.cameras[0]
     obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
-    records = [{"seed": seed, "subtasks": None, "steps": 0, **({"actions": []} if record_actions else {})}
-               for seed in seeds]
+    records = [{"seed": seed, "subtasks": None, "reached_at": {}, "steps": 0,
+                **({"actions": []} if record_actions else {})} for seed in seeds]
     video = [[o["images"][cam]] for o in obs[:video_episodes]]
     policy.reset(batch_size=len(envs))
     live = list(range(len(envs)))  # the episodes still running, in batch order
-    for t in range(episode_len):
-        qpos = np.stack([obs[i]["qpos"] for i in live])  # (B_live, 14)
-        images = {c: np.stack([obs[i]["images"][c] for i in live]) for c in policy.model.cfg.cameras}
-        actions = policy.select_action(qpos, images)  # (B_live, 14)
-        still = []
-        for row, i in enumerate(live):
-            obs[i], _, terminated, truncated, info = envs[i].step(actions[row])
-            if record_actions:
-                records[i]["actions"].append(actions[row])
-            if terminated or truncated:
-                records[i].update(subtasks=info["subtasks"], steps=t + 1)
-                if on_end:
-                    on_end(records[i])
-            still.append(not (terminated or truncated))
-        for i, frames in enumerate(video):
-            frames.append(obs[i]["images"][cam])  # an ended episode keeps its last frame
-        if not all(still):
-            policy.keep(still)
-            live = [i for i, s in zip(live, still) if s]
-        if not live:
-            break
+    recording = record_attention(policy.model) if attention is not None else contextlib.nullcontext({})
+    with recording as rec:
+        for t in range(episode_len):
+            qpos = np.stack([obs[i]["qpos"] for i in live])  # (B_live, 14)
+            images = {c: np.stack([obs[i]["images"][c] for i in live]) for c in policy.model.cfg.cameras}
+            rec.clear()
+            actions = policy.select_action(qpos, images)  # (B_live, 14)
+            if rec and live[0] == 0:  # in lockstep every live episode is queried at the same steps: row 0
+                attention.append({"t": t, **{arm: {g: round(m[0].mean().item(), 5) for g, m in groups.items()}
+                                             for arm, groups in rec.items()}})
+            still = []
+            for row, i in enumerate(live):
+                obs[i], _, terminated, truncated, info = envs[i].step(actions[row])
+                for name, reached in info["subtasks"].items():
+                    if reached:
+                        records[i]["reached_at"].setdefault(name, t + 1)
+                if record_actions:
+                    records[i]["actions"].append(actions[row])
+                if terminated or truncated:
+                    records[i].update(subtasks=info["subtasks"], steps=t + 1)
+                    if on_end:
+                        on_end(records[i])
+                still.append(not (terminated or truncated))
+            for i, frames in enumerate(video):
+                frames.append(obs[i]["images"][cam])  # an ended episode keeps its last frame
+            if not all(still):
+                policy.keep(still)
+                live = [i for i, s in zip(live, still) if s]
+            if not live:
+                break
     return records, video
 
 
 def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chunk_steps=None, episode_len=400,
-             out=None, save_frames=None, video=None, batch=50, device="cpu", quiet=False, record_actions=False):
+             out=None, save_frames=None, video=None, attention=None, batch=50, device="auto", precision="auto",
+             quiet=False, record_actions=False):
     """`episodes` rollouts on seeds EVAL_SEED_OFFSET + 0, 1, ..., `batch` at a time. Returns (and writes to
     `out`) the success rate of each subtask and every episode's seed and subtasks. `save_frames`: a PNG of
-    the first rollout every 25 steps; `video`: an animated PNG of the first 4 rollouts, in real time."""
+    the first rollout every 25 steps; `video`: an animated PNG of the first 4 rollouts, in real time;
+    `attention`: a JSON file (and a PNG beside it, with matplotlib) of the first rollout's decoder
+    attention on the CLS tokens at every query, with the steps each subtask was reached (Figure 2)."""
     if episodes < 1 or batch < 1 or episode_len < 1:
-        fail(f"episodes, batch and episode_len must be >= 1, got {episodes}, {batch}, {episode_len}")
+        raise CommandError(f"episodes, batch and episode_len must be >= 1, got {episodes}, {batch}, {episode_len}")
     ckpt = load_checkpoint(ckpt_path)
     try:
-        policy = policy_from_checkpoint(ckpt, mode=mode, chunk_steps=chunk_steps).to(device)
+        policy = policy_from_checkpoint(ckpt, mode=mode, chunk_steps=chunk_steps).to(pick_device(device))
     except (RuntimeError, KeyError, ValueError, TypeError) as e:
-        fail(f"checkpoint {ckpt_path!r} does not match this code: {type(e).__name__}: {str(e).splitlines()[0]}")
+        raise CommandError(f"checkpoint {ckpt_path!r} does not match this code: {type(e).__name__}: {first_line(e)}") from e
     cfg = policy.model.cfg
     envs = [sim_aloha.AlohaEnv(task, cameras=cfg.cameras, image_size=cfg.image_size, episode_len=episode_len)
             for _ in range(min(batch, episodes))]
@@ -363,7 +428,15 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
                       f"{elapsed:.0f} s, ETA {elapsed / fraction - elapsed:.0f} s", flush=True)
 
         n_video = (4 if video else 1 if save_frames else 0) if first == 0 else 0
-        wave, frames = rollout(policy, envs[:len(seeds)], seeds, episode_len, record_actions, n_video, progress)
+        if attention and type(policy.model).__name__ != "InterACT":
+            raise CommandError(f"--attention needs an InterACT checkpoint (the multi-arm decoder), {ckpt_path!r} is "
+                               f"{type(policy.model).__name__}")
+        attention_steps = [] if attention and first == 0 else None
+        with torch.autocast(policy.qpos_mean.device.type, dtype=torch.bfloat16, enabled=use_bf16(precision)):
+            wave, frames = rollout(policy, envs[:len(seeds)], seeds, episode_len, record_actions, n_video, progress,
+                                   attention_steps)
+        if attention_steps is not None:
+            write_attention(attention, attention_steps, wave[0], task, mode)
         records += wave
         if first == 0:
             videos = frames
@@ -387,6 +460,35 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
     if record_actions:
         results["actions"] = [np.array(r["actions"]) for r in records]  # (T, 14) each; not in the JSON
     return results
+
+
+def write_attention(path, steps, record, task, mode):
+    """Figure 2 for one rollout: JSON of each arm decoder's attention mass per memory group at every
+    query, and the step each subtask was reached; with matplotlib, a plot of the mass on the CLS tokens."""
+    data = {"task": task, "mode": mode, "seed": record["seed"], "reached_at": record["reached_at"], "steps": steps}
+    atomic_save(json.dumps(data, indent=1).encode(), path, save=_write_bytes)
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print(f"note: {path} written; its plot needs matplotlib (pip install matplotlib)", file=sys.stderr)
+        return
+    fig, ax = plt.subplots(figsize=(7, 2.8))
+    t = [s["t"] for s in steps]
+    for arm, label in (("arm1", "arm1 (left) decoder"), ("arm2", "arm2 (right) decoder")):
+        ax.plot(t, [s[arm].get("other_cls", 0) + s[arm].get("visual_cls", 0) for s in steps], label=label)
+    for name, step in record["reached_at"].items():
+        ax.axvline(step, color="red", alpha=0.4, lw=1)
+        ax.text(step, ax.get_ylim()[1], f" {name}", color="red", fontsize=8, va="top")
+    ax.set_xlabel("control step")
+    ax.set_ylabel("attention on CLS tokens")
+    ax.set_title(f"{task}, seed {record['seed']}: decoder cross-attention mass on CLS tokens (mean of layers, queries)",
+                 fontsize=8)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(os.path.splitext(path)[0] + ".png", dpi=110)
+    plt.close(fig)
 
 
 def frame_grid(frames, cols=4):
@@ -444,31 +546,26 @@ def _write_bytes(data, path):
 # The main job: the reduced Table-1 experiment on Transfer Cube
 
 
-SMOKE_SIZES = dict(d_model=32, n_heads=2, dim_feedforward=64, chunk_size=10, encoder_blocks=1, decoder_layers=2,
-                   sync_after=1, n_cls_arm=2, n_cls_visual=2, act_encoder_layers=1, act_decoder_layers=1,
-                   cvae_encoder_layers=1)  # --smoke: every structural piece, at toy sizes
-
-
-def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_episodes=None, bf16=False,
-             modes=("ensemble", "chunk")):
+def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_episodes=None, precision="auto",
+             device="auto", modes=("ensemble", "chunk")):
     start = time.time()
     task = "transfer_cube"
-    if smoke:  # the same pipeline at toy sizes: checks that everything connects, learns nothing
-        n_demos, steps, n_eval, episode_len = 2, steps or 4, eval_episodes or 2, 60
-        overrides = SMOKE_SIZES
-        image_size, data_dir = (48, 64), os.path.join(out, "data", f"{task}_smoke")
+    bf16 = use_bf16(precision)
+    if smoke:  # the same pipeline with the "tiny" preset: checks that everything connects, learns nothing
+        n_demos, steps, n_eval, episode_len, preset = 2, steps or 4, eval_episodes or 2, 60, "tiny"
+        data_dir = os.path.join(out, "data", f"{task}_smoke")
     else:
-        n_demos, steps, n_eval, episode_len = episodes or 50, steps or 5000, eval_episodes or 50, 400
-        overrides, image_size = {}, InterACTConfig.preset("cpu").image_size
+        n_demos, steps, n_eval, episode_len, preset = episodes or 50, steps or 5000, eval_episodes or 50, 400, "cpu"
         data_dir = os.path.join(out, "data", task)
-    collect(task, n_demos, data_dir, image_size=image_size)  # cached: existing episodes are kept
+    collect(task, n_demos, data_dir, image_size=InterACTConfig.preset(preset).image_size)  # cached if there
     results = {}
     for name in ("act", "interact"):
         run_dir = os.path.join(out, f"{name}_smoke" if smoke else name)
-        ckpt = train(data_dir, name, run_dir, steps, seed=seed, save_every=500, log_every=max(1, min(100, steps // 4)),
-                     bf16=bf16, overrides=overrides)
+        ckpt = train(data_dir, policy_name=name, out=run_dir, steps=steps, preset=preset, seed=seed, save_every=500,
+                     log_every=max(1, min(100, steps // 4)), device=device, precision=precision)
         # both execution modes on the same seeds: temporal ensembling (the paper's) and open-loop chunks
-        results[name] = {mode: evaluate(ckpt, n_eval, task, mode=mode, episode_len=episode_len,
+        results[name] = {mode: evaluate(ckpt, n_eval, task, mode=mode, episode_len=episode_len, device=device,
+                                        precision=precision,
                                         out=os.path.join(run_dir, f"eval_{mode}.json"),
                                         save_frames=os.path.join(run_dir, f"rollout_{mode}.png"),
                                         video=os.path.join(run_dir, f"rollout_{mode}.apng"))
@@ -488,6 +585,168 @@ def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_ep
     print(f"\nresults: {path}; checkpoints and rollout frames: {out}/act*/ and {out}/interact*/; "
           f"{table['minutes']} min in all")
     return table
+
+
+# ----------------------------------------------------------------------------------------------------
+# experiment: the paper's Table 1 and Table 2 at reduced scale, one cell (task, variant, seed) at a time.
+# Each cell's result is a small JSON file; cells with a result are skipped, so a killed run, or one
+# continued on another machine from committed result files, picks up where it stopped.
+
+
+VARIANTS = {  # name: (policy, train() switches); Table 1 rows, Table 2 rows, and InterACT without the CVAE
+    "act": ("act", {}),
+    "interact": ("interact", {}),
+    "no_cls": ("interact", {"no_cls": True}),
+    "no_cross_segment": ("interact", {"no_cross_segment": True}),
+    "no_sync": ("interact", {"no_sync": True}),
+    "no_cvae": ("interact", {"overrides": {"use_cvae": False}}),
+}
+VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no CLS tokens)",
+                  "no_cross_segment": "InterACT (no CS encoder)", "no_sync": "InterACT (no sync block)",
+                  "no_cvae": "InterACT (no CVAE, L1 only)"}
+# The paper's figures (human demonstrations, 480x640, GPU; 3 seeds x 50 episodes), for comparison
+PAPER_TABLE1 = {"act": {"transfer_cube": (82, 60, 50), "peg_insertion": (76, 66, 20), "slot_insertion": (96, 88)},
+                "interact": {"transfer_cube": (98, 88, 82), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
+PAPER_TABLE2 = {"no_cls": {"transfer_cube": (98, 84, 84), "peg_insertion": (70, 68, 22), "slot_insertion": (100, 86)},
+                "no_cross_segment": {"transfer_cube": (80, 72, 72), "peg_insertion": (84, 80, 24), "slot_insertion": (100, 98)},
+                "no_sync": {"transfer_cube": (74, 54, 54), "peg_insertion": (90, 86, 30), "slot_insertion": (100, 100)},
+                "interact": {"transfer_cube": (98, 88, 84), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
+MODES = ("ensemble", "chunk")
+MODE_LABELS = {"ensemble": "temporal ensembling (the paper's)", "chunk": "open-loop chunks"}
+
+
+def result_path(results, task, variant, seed):
+    return os.path.join(results, task, variant, f"seed{seed}.json")
+
+
+def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), steps=3000, results="results", out="runs",
+               demos=50, eval_episodes=50, smoke=False, precision="auto", device="auto"):
+    """Train and evaluate every missing cell, then write the tables from all result files."""
+    unknown = [v for v in variants if v not in VARIANTS] + [t for t in tasks if t not in sim_aloha.TASKS]
+    if unknown:
+        raise CommandError(f"unknown tasks or variants {unknown}; tasks: {list(sim_aloha.TASKS)}, "
+                           f"variants: {list(VARIANTS)}")
+    preset, episode_len = ("tiny", 60) if smoke else ("cpu", 400)
+    cells = [(t, v, s) for t in tasks for v in variants for s in seeds]
+    todo = [c for c in cells if not os.path.exists(result_path(results, *c))]
+    print(f"experiment: {len(cells)} cells, {len(cells) - len(todo)} already have a result in {results}/")
+    for n, (task, variant, seed) in enumerate(todo):
+        start = time.time()
+        data = os.path.join(out, "data", f"{task}_smoke" if smoke else task)
+        collect(task, demos, data, image_size=InterACTConfig.preset(preset).image_size, quiet=True)  # cached
+        policy_name, switches = VARIANTS[variant]
+        run_dir = os.path.join(out, "experiment_smoke" if smoke else "experiment", task, variant, f"seed{seed}")
+        print(f"cell {n + 1}/{len(todo)}: {task} {variant} seed {seed}, {steps} steps", flush=True)
+        ckpt = train(data, policy_name=policy_name, out=run_dir, steps=steps, preset=preset, seed=seed, resume=True,
+                     log_every=max(1, steps // 10), device=device, precision=precision, **switches)
+        trained = time.time()
+        evals = {mode: evaluate(ckpt, eval_episodes, task, mode=mode, episode_len=episode_len, device=device,
+                                precision=precision, quiet=True) for mode in MODES}
+        result = {"task": task, "variant": variant, "seed": seed, "steps": steps, "demos": demos, "preset": preset,
+                  "eval_episodes": eval_episodes, "eval_seeds": evals["ensemble"]["seeds"],
+                  "success": {mode: evals[mode]["success"] for mode in MODES},
+                  "per_episode": {mode: evals[mode]["per_episode"] for mode in MODES},
+                  "train_minutes": round((trained - start) / 60, 1), "eval_minutes": round((time.time() - trained) / 60, 1)}
+        path = result_path(results, task, variant, seed)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        atomic_save(json.dumps(result, indent=1).encode(), path, save=_write_bytes)
+        print(f"  {path}: " + "; ".join(f"{mode} " + " ".join(f"{k} {v:.0f}" for k, v in result["success"][mode].items())
+                                        for mode in MODES) + f" ({(time.time() - start) / 60:.1f} min)", flush=True)
+    return write_tables(results)
+
+
+def load_results(results):
+    """{(task, variant): [result, ...]} from every <results>/<task>/<variant>/seed*.json."""
+    cells = {}
+    for path in sorted(glob.glob(os.path.join(results, "*", "*", "seed*.json"))):
+        with open(path) as f:
+            r = json.load(f)
+        cells.setdefault((r["task"], r["variant"]), []).append(r)
+    return cells
+
+
+def mean_std(values):
+    """Mean and sample standard deviation (0 for a single seed)."""
+    values = np.asarray(values, dtype=float)
+    return values.mean(), values.std(ddof=1) if len(values) > 1 else 0.0
+
+
+def table_markdown(cells, rows, paper, mode, tasks):
+    """One Markdown table: a row per variant (ours as mean ± std over seeds, then the paper's figures),
+    the subtask columns of each task."""
+    header = "| | " + " | ".join(f"{t} {s}" for t in tasks for s in sim_aloha.SUBTASKS[t]) + " |"
+    lines = [header, "|---" * (1 + sum(len(sim_aloha.SUBTASKS[t]) for t in tasks)) + "|"]
+    for variant in rows:
+        ours, theirs = [], []
+        for task in tasks:
+            runs = cells.get((task, variant), [])
+            for i, sub in enumerate(sim_aloha.SUBTASKS[task]):
+                if runs:
+                    m, s = mean_std([r["success"][mode][sub] for r in runs])
+                    ours.append(f"{m:.0f} ± {s:.0f}" if len(runs) > 1 else f"{m:.0f}")
+                else:
+                    ours.append("–")
+                theirs.append(str(paper[variant][task][i]) if variant in paper else "–")
+        n = sorted({len(cells[(t, variant)]) for t in tasks if (t, variant) in cells})
+        lines.append(f"| {VARIANT_LABELS[variant]}, ours (seeds: {'/'.join(map(str, n)) or 0}) | " + " | ".join(ours) + " |")
+        if variant in paper:
+            lines.append(f"| {VARIANT_LABELS[variant]}, paper | " + " | ".join(theirs) + " |")
+    return "\n".join(lines)
+
+
+def write_tables(results):
+    """<results>/table1.md and table2.md (and success.png with matplotlib) from the result files."""
+    cells = load_results(results)
+    tasks = [t for t in sim_aloha.TASKS if any(task == t for task, _ in cells)] or list(sim_aloha.TASKS)
+    seeds = sorted({r["seed"] for runs in cells.values() for r in runs})
+    steps = sorted({r["steps"] for runs in cells.values() for r in runs})
+    episodes = sorted({r["eval_episodes"] for runs in cells.values() for r in runs})
+    intro = (f"Success (%) of each subtask, mean ± sample std over the training seeds {seeds} (a single seed: "
+             f"its value), {'/'.join(map(str, steps))} training steps, {'/'.join(map(str, episodes))} rollouts per "
+             f"cell and mode on unseen seeds. Ours: scripted demonstrations in sim_aloha.py, 120x160 images, "
+             f"a CPU; the paper's: human demonstrations, 480x640, 3 seeds.\n")
+    paths = {}
+    for name, rows, paper, title in (
+            ("table1", ("act", "interact"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
+            ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae"), PAPER_TABLE2,
+             "Table 2: ablations of InterACT")):
+        body = [f"# {title} (built by `python train.py experiment` from {results}/*/*/seed*.json)\n", intro]
+        for mode in MODES:
+            body += [f"\n## {MODE_LABELS[mode]}\n", table_markdown(cells, rows, paper, mode, tasks), ""]
+        paths[name] = os.path.join(results, f"{name}.md")
+        os.makedirs(results, exist_ok=True)
+        atomic_save("\n".join(body).encode(), paths[name], save=_write_bytes)
+    plot_success(cells, tasks, os.path.join(results, "success.png"))
+    return paths
+
+
+def plot_success(cells, tasks, path):
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print(f"note: the plot {path} needs matplotlib (pip install matplotlib); the tables are written", file=sys.stderr)
+        return
+    variants = [v for v in VARIANTS if any((t, v) in cells for t in tasks)]
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        subs = sim_aloha.SUBTASKS[task]
+        for j, variant in enumerate(variants):
+            runs = cells.get((task, variant), [])
+            if runs:
+                stats = [mean_std([r["success"]["ensemble"][s] for r in runs]) for s in subs]
+                ax.bar(np.arange(len(subs)) + j / (len(variants) + 1), [m for m, _ in stats],
+                       1 / (len(variants) + 1), yerr=[s for _, s in stats], label=VARIANT_LABELS[variant])
+        ax.set_xticks(np.arange(len(subs)) + 0.4)
+        ax.set_xticklabels(subs)
+        ax.set_ylim(0, 100)
+        ax.set_title(f"{task} (temporal ensembling)", fontsize=9)
+    axes[0][0].set_ylabel("success (%)")
+    axes[0][-1].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -560,85 +819,160 @@ def benchmark(steps=400):
 # Arguments
 
 
+def positive_int(text):
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text}")
+    return value
+
+
+def positive_float(text):
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with a one-line error (`error: ...`, exit status 2) instead of usage + error."""
+
+    def error(self, message):
+        print(f"error: {self.prog}: {message} (see --help)", file=sys.stderr)
+        sys.exit(2)
+
+
+def add_precision_and_device(parser, dest_prefix=""):
+    """The same two flags, with the same defaults, for the main job, train and eval."""
+    parser.add_argument("--precision", dest=f"{dest_prefix}precision", choices=["auto", "fp32", "bf16"],
+                        default=None if dest_prefix else "auto",
+                        help="auto (default): bfloat16 autocast where it is faster (CUDA, a CPU with AMX-BF16)")
+    parser.add_argument("--device", dest=f"{dest_prefix}device", default=None if dest_prefix else "auto", metavar="DEVICE",
+                        help="auto (default: cuda, then mps, then cpu), cpu, cuda, mps")
+
+
 def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="runs", help="where data, checkpoints and results go (default: runs/)")
-    p.add_argument("--smoke", action="store_true", help="run the main job tiny, in about a minute")
-    p.add_argument("--seed", type=int, default=0, help="training seed of the main job")
-    p.add_argument("--steps", type=int, help="training steps of the main job, per policy (default 5000; smoke 4)")
-    p.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto",
-                   help="main job's training precision; auto: bfloat16 autocast where the CPU has AMX-BF16 or on CUDA")
+    """The main job's flags come before any command; each command has its own. A main-job flag given
+    with a command is refused (argparse would silently let the command's default win)."""
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    main_flags = p.add_argument_group("main job (no command)")
+    main_flags.add_argument("--out", dest="main_out", metavar="DIR", help="where data, checkpoints and results go (default: runs/)")
+    main_flags.add_argument("--smoke", dest="main_smoke", action="store_true", default=None,
+                            help="run the main job tiny, in about a minute")
+    main_flags.add_argument("--seed", dest="main_seed", type=int, metavar="SEED", help="training seed (default 0)")
+    main_flags.add_argument("--steps", dest="main_steps", type=positive_int, metavar="N",
+                            help="training steps per policy (default 5000; smoke 4)")
+    add_precision_and_device(main_flags, dest_prefix="main_")
     sub = p.add_subparsers(dest="command")
 
     c = sub.add_parser("collect", help="scripted demonstrations, successful ones only, one .npz per episode")
     c.add_argument("--task", required=True, help=f"one of {', '.join(sim_aloha.TASKS)}")
-    c.add_argument("--episodes", type=int, default=50, help="how many successful episodes to keep")
+    c.add_argument("--episodes", type=positive_int, default=50, help="how many successful episodes to keep")
     c.add_argument("--out", required=True, help="directory for the episode files")
-    c.add_argument("--cameras", nargs="+", default=["top"], help=f"cameras to record, of {', '.join(sim_aloha.CAMERAS)}")
-    c.add_argument("--image-size", nargs=2, type=int, default=list(InterACTConfig.preset("cpu").image_size),
+    c.add_argument("--cameras", nargs="+", default=["top"], choices=sim_aloha.CAMERAS, help="cameras to record")
+    c.add_argument("--image-size", nargs=2, type=positive_int, default=list(InterACTConfig.preset("cpu").image_size),
                    metavar=("H", "W"), help="recorded image size (default: the cpu preset's)")
+    c.add_argument("--episode-len", type=positive_int, default=400, help="control steps per episode (ACT's 400)")
     c.add_argument("--noise", type=float, default=0.0,
                    help="std (m) of the scripted waypoint jitter; default 0: only object poses vary, as in ACT")
 
     t = sub.add_parser("train", help="train a policy on a directory of episodes")
+    add_precision_and_device(t)
     t.add_argument("--data", required=True, help="directory of .npz (or ACT .hdf5) episodes")
     t.add_argument("--policy", choices=sorted(MODELS), default="interact", help="InterACT or the ACT baseline")
     t.add_argument("--no-cls", action="store_true", help="Table 2 ablation: no CLS tokens to the decoder")
     t.add_argument("--no-cross-segment", action="store_true", help="Table 2 ablation: no cross-segment encoder")
     t.add_argument("--no-sync", action="store_true", help="Table 2 ablation: no synchronization block")
-    t.add_argument("--preset", choices=["cpu", "paper"], default="cpu", help="model size (interact.py presets)")
-    t.add_argument("--steps", type=int, default=3000, help="total optimiser steps")
+    t.add_argument("--preset", choices=["cpu", "paper", "tiny"], default="cpu", help="model size (interact.py presets)")
+    t.add_argument("--steps", type=positive_int, default=3000, help="total optimiser steps")
     t.add_argument("--seed", type=int, default=0, help="seed of initialisation, batches and noise")
-    t.add_argument("--batch-size", type=int, help="per process (default: the preset's, 8)")
-    t.add_argument("--lr", type=float, help="learning rate of every parameter (default: the preset's)")
+    t.add_argument("--batch-size", type=positive_int, help="per process (default: the preset's, 8)")
+    t.add_argument("--lr", type=positive_float, help="learning rate of every parameter (default: the preset's)")
     t.add_argument("--cameras", nargs="+", default=["top"], help="cameras the policy sees")
     t.add_argument("--out", default="runs/train", help="directory for checkpoint.pt and log.jsonl")
     t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
-    t.add_argument("--save-every", type=int, default=500, help="checkpoint every N steps (and at the end)")
-    t.add_argument("--log-every", type=int, default=100, help="progress line every N steps")
-    t.add_argument("--device", default="auto", help="auto (cuda, then mps, then cpu), cpu, cuda, mps")
-    t.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
+    t.add_argument("--save-every", type=positive_int, default=500, help="checkpoint every N steps (and at the end)")
+    t.add_argument("--log-every", type=positive_int, default=100, help="progress line every N steps")
 
-    e = sub.add_parser("eval", help="roll a checkpoint out in the sim; success rate of each subtask")
+    e = sub.add_parser("eval", help="roll a checkpoint out in the sim; success of each subtask")
+    add_precision_and_device(e)
     e.add_argument("--ckpt", required=True, help="a checkpoint.pt written by train")
-    e.add_argument("--episodes", type=int, default=50, help="rollouts, on seeds never used for demonstrations")
+    e.add_argument("--episodes", type=positive_int, default=50, help="rollouts, on seeds never used for demonstrations")
     e.add_argument("--task", choices=sim_aloha.TASKS, default="transfer_cube", help="sim task")
     mode = e.add_mutually_exclusive_group()
     mode.add_argument("--temporal-ensemble", action="store_true", help="query every step, ensemble (default)")
     mode.add_argument("--chunk-exec", action="store_true", help="execute each chunk open loop, then query again")
-    e.add_argument("--chunk-steps", type=int, help="with --chunk-exec: actions executed per chunk (default: all)")
-    e.add_argument("--episode-len", type=int, default=400, help="control steps per rollout")
+    e.add_argument("--chunk-steps", type=positive_int, help="with --chunk-exec: actions executed per chunk (default: all)")
+    e.add_argument("--episode-len", type=positive_int, default=400, help="control steps per rollout")
+    e.add_argument("--batch", type=positive_int, default=50, help="episodes rolled out together, one forward pass a step")
     e.add_argument("--json", help="write the results here (default: eval.json beside the checkpoint)")
     e.add_argument("--frames", help="write a PNG of the first rollout's frames here")
     e.add_argument("--video", help="write the first 4 rollouts here as an animated PNG (a browser plays it)")
-    e.add_argument("--batch", type=int, default=50, help="episodes rolled out together, one forward pass a step")
-    e.add_argument("--device", default="cpu", help="cpu or cuda")
+    e.add_argument("--attention", help="write the first rollout's decoder attention on the CLS tokens here "
+                                       "(JSON, and a PNG beside it with matplotlib): the paper's Figure 2")
+
+    x = sub.add_parser("experiment", help="Table 1 and Table 2 at reduced scale, cell by cell, resumable")
+    x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
+    x.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
+                   help="act, interact, Table 2's ablations no_cls / no_cross_segment / no_sync, and no_cvae")
+    x.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (the paper: 3)")
+    x.add_argument("--steps", type=positive_int, help="training steps per cell (default 3000; smoke 4)")
+    x.add_argument("--demos", type=positive_int, help="scripted demonstrations per task (default 50; smoke 2)")
+    x.add_argument("--eval-episodes", type=positive_int, help="rollouts per cell and mode (default 50; smoke 2)")
+    x.add_argument("--results", help="result files and tables (default: results/ beside train.py; smoke: "
+                                     "<out>/results_smoke)")
+    x.add_argument("--out", default="runs", help="demonstrations and checkpoints (default: runs/)")
+    x.add_argument("--smoke", action="store_true", help="every cell at toy size (tiny preset), in a few minutes")
+    x.add_argument("--tables-only", action="store_true", help="only rebuild the tables from the result files")
+    add_precision_and_device(x)
 
     sub.add_parser("benchmark", help="sim steps per second and model step times on this machine")
     args = p.parse_args(argv)
     if getattr(args, "task", None) not in (None, *sim_aloha.TASKS):
-        fail(f"unknown task {args.task!r}, expected one of {', '.join(sim_aloha.TASKS)}")
+        p.error(f"unknown task {args.task!r}, expected one of {', '.join(sim_aloha.TASKS)}")
+    given = [f"--{name[5:]}" for name, value in vars(args).items() if name.startswith("main_") and value is not None]
+    if args.command and given:
+        p.error(f"{', '.join(given)} before the command {args.command!r} would be ignored; "
+                f"put {'it' if len(given) == 1 else 'them'} after {args.command!r}")
     return args
 
 
 def main(argv=None):
-    args = parse_args(sys.argv[1:] if argv is None else argv)
-    if args.command == "collect":
-        collect(args.task, args.episodes, args.out, tuple(args.cameras), tuple(args.image_size), args.noise)
-    elif args.command == "train":
-        train(args.data, args.policy, args.out, args.steps, args.preset, args.seed, args.cameras, args.batch_size,
-              args.lr, args.no_cls, args.no_cross_segment, args.no_sync, args.resume, args.save_every,
-              args.log_every, args.device, args.bf16)
-    elif args.command == "eval":
-        mode = "chunk" if args.chunk_exec else "ensemble"
-        evaluate(args.ckpt, args.episodes, args.task, mode, args.chunk_steps, args.episode_len,
-                 out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"), save_frames=args.frames,
-                 video=args.video, batch=args.batch, device=args.device)
-    elif args.command == "benchmark":
-        benchmark()
-    else:
-        bf16 = args.precision == "bf16" or (args.precision == "auto" and fast_bf16())
-        main_job(args.out, args.smoke, args.seed, args.steps, bf16=bf16)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parse_args(argv)
+    try:
+        if args.command == "collect":
+            collect(args.task, args.episodes, args.out, tuple(args.cameras), tuple(args.image_size), args.noise,
+                    episode_len=args.episode_len)
+        elif args.command == "train":
+            train(args.data, policy_name=args.policy, out=args.out, steps=args.steps, preset=args.preset,
+                  seed=args.seed, cameras=args.cameras, batch_size=args.batch_size, lr=args.lr, no_cls=args.no_cls,
+                  no_cross_segment=args.no_cross_segment, no_sync=args.no_sync, resume=args.resume,
+                  save_every=args.save_every, log_every=args.log_every, device=args.device, precision=args.precision)
+        elif args.command == "eval":
+            evaluate(args.ckpt, args.episodes, args.task, "chunk" if args.chunk_exec else "ensemble", args.chunk_steps,
+                     args.episode_len, out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"),
+                     save_frames=args.frames, video=args.video, attention=args.attention, batch=args.batch,
+                     device=args.device,
+                     precision=args.precision)
+        elif args.command == "experiment":
+            small = args.smoke
+            results = args.results or (os.path.join(args.out, "results_smoke") if small else
+                                       os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+            if args.tables_only:
+                paths = write_tables(results)
+            else:
+                paths = experiment(args.tasks, args.variants, args.seeds, args.steps or (4 if small else 3000), results,
+                                   args.out, args.demos or (2 if small else 50),
+                                   args.eval_episodes or (2 if small else 50), small, args.precision, args.device)
+            print("tables: " + ", ".join(paths.values()))
+        elif args.command == "benchmark":
+            benchmark()
+        else:
+            main_job(args.main_out or "runs", bool(args.main_smoke), args.main_seed or 0, args.main_steps,
+                     precision=args.main_precision or "auto", device=args.main_device or "auto")
+    except CommandError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -144,16 +144,21 @@ def sinusoid_1d(n, d):
 
 def sinusoid_2d(h, w, d):
     """2-D sinusoidal positions of a feature map, as DETR/ACT: half the channels encode the row, half
-    the column. Row i of h sits at (i + 1) / h * 2 pi (DETR's normalisation), so in the fastest channel
-    (one cycle across the map) no two rows share an encoding. Returns (h * w, d), row-major like
-    flatten(2)."""
+    the column, each over [0, 2 pi] (linspace), with every frequency scaled by 10. Returns (h * w, d),
+    row-major like flatten(2).
+
+    The x10 is ours. DETR's own normalisation ((i + 1) / n * 2 pi, no factor) leaves most channels
+    nearly constant across the cpu preset's 4x5 feature map, and measured worse: ACT trained 5000 steps on
+    the main job's data grasped the cube in 10% of 50 rollouts with it, 38% with x10 (README, "What we
+    tried"). The price: in the fastest channel the first and last row (and column) coincide; the
+    slower channels still tell them apart (test_sinusoid_2d_tells_every_position_apart)."""
     half = d // 2
-    y = ((torch.arange(h, dtype=torch.float32) + 1) / h * 2 * math.pi)[:, None].expand(h, w)  # (h, w)
-    x = ((torch.arange(w, dtype=torch.float32) + 1) / w * 2 * math.pi)[None, :].expand(h, w)  # (h, w)
+    y = torch.linspace(0, 2 * math.pi, h)[:, None].expand(h, w)  # (h, w)
+    x = torch.linspace(0, 2 * math.pi, w)[None, :].expand(h, w)  # (h, w)
     freq = 10000.0 ** (-torch.arange(0, half, 2, dtype=torch.float32) / half)  # (half/2,)
 
     def encode(v):
-        angles = v[..., None] * freq  # (h, w, half/2)
+        angles = v[..., None] * freq * 10  # (h, w, half/2)
         return torch.stack([angles.sin(), angles.cos()], dim=-1).flatten(-2)  # (h, w, half)
 
     return torch.cat([encode(y), encode(x)], dim=-1).flatten(0, 1)  # (h * w, d)

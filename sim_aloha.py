@@ -42,6 +42,7 @@ are real and shared with the sim.
 
 Imports only mujoco, numpy and the standard library.
 """
+import collections
 import os
 import time
 
@@ -341,14 +342,8 @@ class AlohaEnv:
         return self._observe(), self._info()
 
     def _place_objects(self):
-        """Sample the task's object positions (module docstring ranges); returns {name: (x, y)}."""
-        u = self.rng.uniform
-        if self.task == "transfer_cube":
-            poses = {"cube": (u(0.0, 0.2), u(0.4, 0.6))}
-        elif self.task == "peg_insertion":
-            poses = {"peg": (u(0.1, 0.2), u(0.4, 0.6)), "socket": (u(-0.2, -0.1), u(0.4, 0.6))}
-        else:
-            poses = {"beam": (u(-0.03, 0.03), u(0.42, 0.48)), "slot": (u(-0.03, 0.03), u(0.60, 0.66))}
+        """Sample the task's object positions (module docstring ranges) and put them there; {name: (x, y)}."""
+        poses = TASK_OBJECTS[self.task](self.rng.uniform)
         for name, (x, y) in poses.items():
             if name == "slot":  # fixed to the table: move the body itself
                 self.model.body_pos[self.slot_body, :2] = (x, y)
@@ -357,6 +352,11 @@ class AlohaEnv:
                 self.data.qpos[adr:adr + 2] = (x, y)
                 self.data.qpos[adr + 3:adr + 7] = (1, 0, 0, 0)
         return poses
+
+    def object_pose(self, name):
+        """Position (3,) and quaternion (4,) of a free object ("cube", "peg", "socket", "beam")."""
+        adr = self.object_qadr[name]
+        return self.data.qpos[adr:adr + 3], self.data.qpos[adr + 3:adr + 7]
 
     def _apply(self, action):
         joints, grippers = split_action(action)
@@ -404,35 +404,7 @@ class AlohaEnv:
         return {frozenset(p) for p in pairs}
 
     def _update_subtasks(self):
-        c = self.contacts()
-        touching = lambda a, b: frozenset((a, b)) in c
-        touched_by = lambda obj, side: touching(obj, f"{side}/finger_a") or touching(obj, f"{side}/finger_b")
-        held_by = lambda obj, side: touching(obj, f"{side}/finger_a") and touching(obj, f"{side}/finger_b")
-        on_table = lambda obj: touching(obj, "table")
-        now = {}
-        if self.task == "transfer_cube":
-            z = self.data.qpos[self.object_qadr["cube"] + 2]
-            in_air = not on_table("cube") and z > 0.04
-            now["touch"] = touched_by("cube", "right")
-            now["lift"] = in_air and touched_by("cube", "right")
-            handed_over = in_air and held_by("cube", "left") and not touched_by("cube", "right")
-            self.hold_count = self.hold_count + 1 if handed_over else 0
-            now["transfer"] = self.hold_count >= HOLD_STEPS
-        elif self.task == "peg_insertion":
-            in_air = not on_table("peg") and not on_table("socket")
-            now["grasp"] = in_air and held_by("peg", "right") and held_by("socket", "left")
-            now["contact"] = in_air and (touching("peg", "socket") or touching("peg", "pin"))
-            now["insert"] = in_air and touching("peg", "pin")
-        else:
-            adr = self.object_qadr["beam"]
-            pos, quat = self.data.qpos[adr:adr + 3], self.data.qpos[adr + 3:adr + 7]
-            tilt = np.arccos(np.clip(1 - 2 * (quat[1] ** 2 + quat[2] ** 2), -1, 1))  # angle of body z from world z
-            slot = self.model.body_pos[self.slot_body]
-            now["lift"] = (not on_table("beam") and held_by("beam", "left") and held_by("beam", "right")
-                           and tilt < 0.1 and pos[2] > 0.04)
-            released = not any(touched_by("beam", s) for s in ARMS)
-            now["insert"] = (released and on_table("beam") and abs(pos[1] - slot[1]) < 0.02
-                             and abs(pos[0] - slot[0]) < 0.05 and pos[2] < 0.02 and tilt < 0.1)
+        now = TASK_SUBTASKS[self.task](self, Contacts(self.contacts()))  # {subtask: holds at this step}
         for name, value in now.items():
             self.reached[name] = self.reached[name] or bool(value)
         # a later subtask implies the earlier ones were reached (e.g. contact without a "grasp" frame)
@@ -440,6 +412,25 @@ class AlohaEnv:
         for i in range(len(names) - 1, 0, -1):
             if self.reached[names[i]]:
                 self.reached[names[i - 1]] = True
+
+
+class Contacts:
+    """The geom pairs in contact at this step, and the predicates the subtask checks are written in."""
+
+    def __init__(self, pairs):
+        self.pairs = pairs
+
+    def touching(self, a, b):
+        return frozenset((a, b)) in self.pairs
+
+    def touched_by(self, obj, side):  # either finger of that arm's gripper
+        return self.touching(obj, f"{side}/finger_a") or self.touching(obj, f"{side}/finger_b")
+
+    def held_by(self, obj, side):  # both fingers
+        return self.touching(obj, f"{side}/finger_a") and self.touching(obj, f"{side}/finger_b")
+
+    def on_table(self, obj):
+        return self.touching(obj, "table")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -550,56 +541,133 @@ def scripted_policy(env, noise=0.0, seed=None):
     jitter = lambda: rng.normal(0, noise, 3) if noise > 0 else np.zeros(3)
     ik = {side: ArmIK(env, side) for side in ARMS}
     home = {side: ik[side].forward(ARM_START[:6]) for side in ARMS}
-    down = {side: gripper_orientation(side, np.pi / 2) for side in ARMS}
-    level = {side: gripper_orientation(side, 0.0) for side in ARMS}
-    obj = {name: np.array([x, y]) for name, (x, y) in env.object_poses.items()}
-    wp = lambda t, pos, quat, grip: (t, np.asarray(pos, dtype=float), quat, float(grip))
-    start = {side: wp(0, home[side][0], home[side][1], 1) for side in ARMS}
-    xyz = lambda xy, z: np.array([xy[0], xy[1], z])
-
-    if env.task == "transfer_cube":
-        cube = xyz(obj["cube"], 0.02)
-        meet = np.array([0.0, 0.5, 0.22]) + jitter()
-        above = cube + [0, 0, 0.12] + jitter()
-        grasp = cube + [0, 0, 0.015]  # finger tips 5 mm above the cube's centre: the top half
-        right = [start["right"], wp(50, above, down["right"], 1), wp(90, grasp, down["right"], 1),
-                 wp(110, grasp, down["right"], 0), wp(170, meet + [0, 0, 0.015], down["right"], 0),
-                 wp(235, meet + [0, 0, 0.015], down["right"], 0), wp(255, meet + [0, 0, 0.015], down["right"], 1),
-                 wp(300, meet + [0, 0, 0.12], down["right"], 1)]
-        # the left gripper comes in level from -x, its pads under the right's finger tips
-        left_grasp = meet + [0.012, 0, -0.009]
-        left = [start["left"], wp(130, meet + [-0.12, 0, -0.009], level["left"], 1),
-                wp(190, left_grasp, level["left"], 1), wp(215, left_grasp, level["left"], 0),
-                wp(260, left_grasp, level["left"], 0), wp(310, left_grasp + [-0.05, 0, 0.03], level["left"], 0)]
-    elif env.task == "peg_insertion":
-        peg, socket = xyz(obj["peg"], 0.01), xyz(obj["socket"], 0.02)
-        socket_air = np.array([-0.10, 0.5, 0.20]) + jitter()
-        grasp_socket = [-0.025, 0, 0.015]  # left grasps the socket's back half from above
-        grasp_peg = [0.035, 0, 0.01]  # right grasps the peg's outer end from above
-        left = [start["left"], wp(50, socket + grasp_socket + [0, 0, 0.1], down["left"], 1),
-                wp(90, socket + grasp_socket, down["left"], 1), wp(110, socket + grasp_socket, down["left"], 0),
-                wp(170, socket_air + grasp_socket, down["left"], 0)]
-        peg_out = socket_air + [0.11, 0, 0]  # peg tip 1 cm outside the socket's opening
-        peg_in = socket_air + [0.035, 0, 0]  # peg tip 5 mm past the pin's face
-        right = [start["right"], wp(50, peg + grasp_peg + [0, 0, 0.1], down["right"], 1),
-                 wp(90, peg + grasp_peg, down["right"], 1), wp(110, peg + grasp_peg, down["right"], 0),
-                 wp(170, peg_out + grasp_peg, down["right"], 0), wp(190, peg_out + grasp_peg, down["right"], 0),
-                 wp(260, peg_in + grasp_peg, down["right"], 0)]
-    else:
-        beam = xyz(obj["beam"], 0.015)
-        slot = xyz(obj["slot"], 0.015)
-        lift_z = 0.15 + jitter()[2]
-        plans = {}
-        for side, dx in (("left", -0.15), ("right", 0.15)):
-            grasp = beam + [dx, 0, 0.012]
-            over_slot = xyz(slot[:2] + [dx, 0], lift_z)
-            into_slot = slot + [dx, 0, 0.015]
-            plans[side] = [start[side], wp(50, grasp + [0, 0, 0.1], down[side], 1), wp(90, grasp, down[side], 1),
-                           wp(110, grasp, down[side], 0), wp(160, xyz(grasp[:2], lift_z), down[side], 0),
-                           wp(220, over_slot, down[side], 0), wp(270, into_slot, down[side], 0),
-                           wp(290, into_slot, down[side], 1), wp(330, into_slot + [0, 0, 0.1], down[side], 1)]
-        left, right = plans["left"], plans["right"]
+    poses = Poses(start={side: _wp(0, home[side][0], home[side][1], 1) for side in ARMS},
+                  down={side: gripper_orientation(side, np.pi / 2) for side in ARMS},
+                  level={side: gripper_orientation(side, 0.0) for side in ARMS})
+    objects = {name: np.array([x, y]) for name, (x, y) in env.object_poses.items()}
+    left, right = TASK_WAYPOINTS[env.task](objects, poses, jitter)
     return WaypointPolicy(env, {"left": left, "right": right})
+
+
+Poses = collections.namedtuple("Poses", "start down level")  # per arm: start waypoint, gripper down / level
+
+
+def _wp(t, pos, quat, grip):
+    """A waypoint: at control step t, tool at pos (3,) with orientation quat (4,), gripper 0..1."""
+    return t, np.asarray(pos, dtype=float), quat, float(grip)
+
+
+def _xyz(xy, z):
+    return np.array([xy[0], xy[1], z])
+
+
+# ----------------------------------------------------------------------------------------------------
+# The tasks: for each, where its objects start, its subtasks (Table 1's columns), its scripted waypoints
+
+
+def transfer_cube_objects(u):
+    return {"cube": (u(0.0, 0.2), u(0.4, 0.6))}  # ACT's ranges
+
+
+def transfer_cube_subtasks(env, c):
+    """touch: the right gripper touches the cube; lift: the cube in the air, touched by the right
+    gripper; transfer: held by both left fingers, in the air, not touched by the right, HOLD_STEPS steps."""
+    in_air = not c.on_table("cube") and env.object_pose("cube")[0][2] > 0.04
+    handed_over = in_air and c.held_by("cube", "left") and not c.touched_by("cube", "right")
+    env.hold_count = env.hold_count + 1 if handed_over else 0
+    return {"touch": c.touched_by("cube", "right"), "lift": in_air and c.touched_by("cube", "right"),
+            "transfer": env.hold_count >= HOLD_STEPS}
+
+
+def transfer_cube_waypoints(obj, p, jitter):
+    """The right arm picks the cube from above and lifts it to a meeting point; the left comes in level
+    from -x, closes under the right's finger tips; the right lets go and moves up."""
+    cube = _xyz(obj["cube"], 0.02)
+    meet = np.array([0.0, 0.5, 0.22]) + jitter()
+    above = cube + [0, 0, 0.12] + jitter()
+    grasp = cube + [0, 0, 0.015]  # finger tips 5 mm above the cube's centre: the top half
+    down, level = p.down["right"], p.level["left"]
+    right = [p.start["right"], _wp(50, above, down, 1), _wp(90, grasp, down, 1), _wp(110, grasp, down, 0),
+             _wp(170, meet + [0, 0, 0.015], down, 0), _wp(235, meet + [0, 0, 0.015], down, 0),
+             _wp(255, meet + [0, 0, 0.015], down, 1), _wp(300, meet + [0, 0, 0.12], down, 1)]
+    left_grasp = meet + [0.012, 0, -0.009]  # the left pads under the right's finger tips
+    left = [p.start["left"], _wp(130, meet + [-0.12, 0, -0.009], level, 1), _wp(190, left_grasp, level, 1),
+            _wp(215, left_grasp, level, 0), _wp(260, left_grasp, level, 0),
+            _wp(310, left_grasp + [-0.05, 0, 0.03], level, 0)]
+    return left, right
+
+
+def peg_insertion_objects(u):
+    return {"peg": (u(0.1, 0.2), u(0.4, 0.6)), "socket": (u(-0.2, -0.1), u(0.4, 0.6))}  # ACT's ranges
+
+
+def peg_insertion_subtasks(env, c):
+    """grasp: each object held by its gripper, both in the air; contact: the peg touches the socket in
+    the air; insert: the peg touches the pin inside the socket, in the air."""
+    in_air = not c.on_table("peg") and not c.on_table("socket")
+    return {"grasp": in_air and c.held_by("peg", "right") and c.held_by("socket", "left"),
+            "contact": in_air and (c.touching("peg", "socket") or c.touching("peg", "pin")),
+            "insert": in_air and c.touching("peg", "pin")}
+
+
+def peg_insertion_waypoints(obj, p, jitter):
+    """Each arm picks its object from above and lifts it; the right pushes the peg into the socket."""
+    peg, socket = _xyz(obj["peg"], 0.01), _xyz(obj["socket"], 0.02)
+    socket_air = np.array([-0.10, 0.5, 0.20]) + jitter()
+    grasp_socket = [-0.025, 0, 0.015]  # left grasps the socket's back half from above
+    grasp_peg = [0.035, 0, 0.01]  # right grasps the peg's outer end from above
+    down_l, down_r = p.down["left"], p.down["right"]
+    left = [p.start["left"], _wp(50, socket + grasp_socket + [0, 0, 0.1], down_l, 1),
+            _wp(90, socket + grasp_socket, down_l, 1), _wp(110, socket + grasp_socket, down_l, 0),
+            _wp(170, socket_air + grasp_socket, down_l, 0)]
+    peg_out = socket_air + [0.11, 0, 0]  # peg tip 1 cm outside the socket's opening
+    peg_in = socket_air + [0.035, 0, 0]  # peg tip 5 mm past the pin's face
+    right = [p.start["right"], _wp(50, peg + grasp_peg + [0, 0, 0.1], down_r, 1), _wp(90, peg + grasp_peg, down_r, 1),
+             _wp(110, peg + grasp_peg, down_r, 0), _wp(170, peg_out + grasp_peg, down_r, 0),
+             _wp(190, peg_out + grasp_peg, down_r, 0), _wp(260, peg_in + grasp_peg, down_r, 0)]
+    return left, right
+
+
+def slot_insertion_objects(u):
+    return {"beam": (u(-0.03, 0.03), u(0.42, 0.48)), "slot": (u(-0.03, 0.03), u(0.60, 0.66))}
+
+
+def slot_insertion_subtasks(env, c):
+    """lift: the beam held by both grippers, in the air, tilted less than 0.1 rad; insert: the beam
+    between the slot's rails, resting on the table, released by both."""
+    pos, quat = env.object_pose("beam")
+    tilt = np.arccos(np.clip(1 - 2 * (quat[1] ** 2 + quat[2] ** 2), -1, 1))  # angle of body z from world z
+    slot = env.model.body_pos[env.slot_body]
+    released = not any(c.touched_by("beam", s) for s in ARMS)
+    return {"lift": (not c.on_table("beam") and c.held_by("beam", "left") and c.held_by("beam", "right")
+                     and tilt < 0.1 and pos[2] > 0.04),
+            "insert": (released and c.on_table("beam") and abs(pos[1] - slot[1]) < 0.02
+                       and abs(pos[0] - slot[0]) < 0.05 and pos[2] < 0.02 and tilt < 0.1)}
+
+
+def slot_insertion_waypoints(obj, p, jitter):
+    """Both arms grasp the beam 15 cm either side of its centre, lift it together, carry it over the
+    slot, lower it in, let go and move up."""
+    beam, slot = _xyz(obj["beam"], 0.015), _xyz(obj["slot"], 0.015)
+    lift_z = 0.15 + jitter()[2]
+    plans = {}
+    for side, dx in (("left", -0.15), ("right", 0.15)):
+        grasp, down = beam + [dx, 0, 0.012], p.down[side]
+        over_slot = _xyz(slot[:2] + [dx, 0], lift_z)
+        into_slot = slot + [dx, 0, 0.015]
+        plans[side] = [p.start[side], _wp(50, grasp + [0, 0, 0.1], down, 1), _wp(90, grasp, down, 1),
+                       _wp(110, grasp, down, 0), _wp(160, _xyz(grasp[:2], lift_z), down, 0),
+                       _wp(220, over_slot, down, 0), _wp(270, into_slot, down, 0), _wp(290, into_slot, down, 1),
+                       _wp(330, into_slot + [0, 0, 0.1], down, 1)]
+    return plans["left"], plans["right"]
+
+
+TASK_OBJECTS = {"transfer_cube": transfer_cube_objects, "peg_insertion": peg_insertion_objects,
+                "slot_insertion": slot_insertion_objects}
+TASK_SUBTASKS = {"transfer_cube": transfer_cube_subtasks, "peg_insertion": peg_insertion_subtasks,
+                 "slot_insertion": slot_insertion_subtasks}
+TASK_WAYPOINTS = {"transfer_cube": transfer_cube_waypoints, "peg_insertion": peg_insertion_waypoints,
+                  "slot_insertion": slot_insertion_waypoints}
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -200,18 +200,19 @@ def test_record_attention_groups_sum_to_one_and_change_nothing(ablations, groups
             pass
 
 
-def test_sinusoid_2d_is_detrs_and_never_aliases():
+def test_sinusoid_2d_tells_every_position_apart():
     from interact import sinusoid_2d
     pos = sinusoid_2d(4, 5, 8).view(4, 5, 8)  # channels: row (sin f0, cos f0, sin f1, cos f1), then column
     f1 = 10000.0 ** (-2 / 4)
     for i in range(4):
         for j in range(5):
-            y, x = (i + 1) / 4 * 2 * math.pi, (j + 1) / 5 * 2 * math.pi  # DETR: (i + 1) / n * 2 pi
+            y, x = i / 3 * 2 * math.pi * 10, j / 4 * 2 * math.pi * 10  # linspace(0, 2 pi, n), x10
             want = [math.sin(y), math.cos(y), math.sin(y * f1), math.cos(y * f1),
                     math.sin(x), math.cos(x), math.sin(x * f1), math.cos(x * f1)]
-            np.testing.assert_allclose(pos[i, j].numpy(), want, atol=1e-5)
-    fastest = pos[..., :2].reshape(-1, 2)[::5]  # (rows, 2): the fastest row channels of column 0
-    assert torch.cdist(fastest, fastest).add(torch.eye(4) * 9).min() > 0.5  # first and last row differ too
+            np.testing.assert_allclose(pos[i, j].numpy(), want, atol=1e-4)
+    flat = sinusoid_2d(4, 5, 128)  # the cpu preset's map and width
+    distances = torch.cdist(flat, flat) + torch.eye(20) * 99
+    assert distances.min() > 0.5  # no two of the 20 positions share an encoding
 
 
 def test_kl_closed_form():
@@ -984,3 +985,13 @@ def test_ddp_two_processes_gloo(tmp_path, demo_dir):
     ckpt = torch.load(tmp_path / "ddp" / "checkpoint.pt", weights_only=True)
     assert ckpt["step"] == 2 and not any(k.startswith("module.") for k in ckpt["model"])
     assert "batch 8 x 2" in proc.stdout  # two ranks
+
+
+def test_readme_python_blocks_run(tmp_path, monkeypatch):
+    import re
+    here = os.path.dirname(os.path.abspath(__file__))
+    blocks = re.findall(r"```python\n(.*?)```", open(os.path.join(here, "README.md")).read(), re.S)
+    assert blocks, "README.md has no ```python block"
+    monkeypatch.chdir(tmp_path)  # a block that writes files writes them here
+    for i, block in enumerate(blocks):
+        exec(compile(block, f"README.md, python block {i + 1}", "exec"), {})

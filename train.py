@@ -235,6 +235,15 @@ def build_config(preset, cameras, image_size, no_cls=False, no_cross_segment=Fal
                                  **overrides)
 
 
+def make_optimizer(model, cfg):
+    """AdamW (ACT's), the backbone at its own learning rate. fused: one kernel for all parameters, 4x faster
+    than the per-parameter loop on a CPU, the same maths."""
+    backbone = [p for n, p in model.named_parameters() if "backbone" in n]
+    others = [p for n, p in model.named_parameters() if "backbone" not in n]
+    return torch.optim.AdamW([{"params": others, "lr": cfg.lr}, {"params": backbone, "lr": cfg.lr_backbone}],
+                             weight_decay=cfg.weight_decay, fused=True)
+
+
 def load_checkpoint(path):
     """torch.load(weights_only=True) with a one-line error for a missing, corrupt or foreign file."""
     if not os.path.isfile(path):
@@ -283,11 +292,7 @@ def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset=
 
     torch.manual_seed(seed)
     policy = Policy(MODELS[policy_name](cfg), dataset.stats).to(device)
-    backbone = [p for n, p in policy.model.named_parameters() if "backbone" in n]
-    others = [p for n, p in policy.model.named_parameters() if "backbone" not in n]
-    # fused: one kernel for all parameters (4x faster than the per-parameter loop on a CPU, same maths)
-    optimizer = torch.optim.AdamW([{"params": others, "lr": cfg.lr}, {"params": backbone, "lr": cfg.lr_backbone}],
-                                  weight_decay=cfg.weight_decay, fused=True)
+    optimizer = make_optimizer(policy.model, cfg)
     start = 0
     if resume and os.path.exists(ckpt_path):
         ckpt = load_checkpoint(ckpt_path)
@@ -753,66 +758,138 @@ def plot_success(cells, tasks, path):
 # benchmark: sim and model speed on this machine
 
 
-def benchmark(steps=400):
-    torch.set_num_threads(os.cpu_count() or 1)
-    cpu_size = InterACTConfig.preset("cpu").image_size
-    for cameras, size in [((), None), (("top",), cpu_size), (("top",), (480, 640))]:
-        env = sim_aloha.AlohaEnv("transfer_cube", cameras=cameras, image_size=size or (480, 640))
+def median_ms(fn, repeats, warmup=2):
+    """Median wall time of fn() in ms, after `warmup` untimed calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return round(float(np.median(times)) * 1000, 1)
+
+
+def benchmark_sim(steps=400):
+    report = {}
+    for cameras, size in [((), (120, 160)), (("top",), InterACTConfig.preset("cpu").image_size), (("top",), (480, 640))]:
+        env = sim_aloha.AlohaEnv("transfer_cube", cameras=cameras, image_size=size)
         env.reset(seed=0)
-        action = sim_aloha.START_POSE
         t = time.perf_counter()
         for _ in range(steps):
-            env.step(action)
-        dt = time.perf_counter() - t
+            env.step(sim_aloha.START_POSE)
         label = f"top camera {size[0]}x{size[1]}" if cameras else "physics only"
-        print(f"sim {label:24s}: {steps / dt:7.0f} control steps/s")
+        report[label] = round(steps / (time.perf_counter() - t))
         if not cameras:  # how much the wrapper adds over MuJoCo's own mj_step
             import mujoco
             t = time.perf_counter()
             for _ in range(steps):
                 mujoco.mj_step(env.model, env.data, nstep=sim_aloha.SUBSTEPS)
-            raw = time.perf_counter() - t
-            print(f"sim {'raw mj_step x10':24s}: {steps / raw:7.0f} control steps/s (wrapper adds {100 * (dt / raw - 1):.0f}%)")
+            report["raw mj_step x10"] = round(steps / (time.perf_counter() - t))
         env.close()
-    for task in sim_aloha.TASKS:  # scripted demonstrations: success rate and time, collect's seeds and noise
+    for label, rate in report.items():
+        print(f"sim {label:24s}: {rate:7d} control steps/s")
+    for task in sim_aloha.TASKS:  # scripted demonstrations: success rate and time, collect's seeds, 1 cm jitter
         env = sim_aloha.AlohaEnv(task, cameras=(), episode_len=400)
         t, successes = time.perf_counter(), 0
         for seed in range(20):
             obs, _ = env.reset(seed=seed)
             policy = sim_aloha.scripted_policy(env, noise=0.01, seed=seed)
             for _ in range(400):
-                obs, _, terminated, truncated, info = env.step(policy(obs))
-                if terminated or truncated:
-                    break
+                obs, _, _, _, info = env.step(policy(obs))
             successes += info["success"]
-        print(f"scripted {task:15s}: {successes}/20 seeds succeed, {(time.perf_counter() - t) / 20 * 1000:.0f} ms "
-              f"an episode (no camera)")
-    for name in ("interact", "act"):
-        print(f"{name:8s} paper config: {sum(p.numel() for p in MODELS[name](InterACTConfig()).parameters()) / 1e6:.1f}M "
-              f"parameters; cpu preset: {sum(p.numel() for p in MODELS[name](InterACTConfig.preset('cpu')).parameters()) / 1e6:.1f}M")
+        ms = (time.perf_counter() - t) / 20 * 1000
+        report[f"scripted {task}"] = {"successes_of_20": int(successes), "ms_per_episode": round(ms)}
+        print(f"scripted {task:15s}: {successes}/20 seeds succeed, {ms:.0f} ms an episode of 400 steps (no camera)")
+    return report
+
+
+def benchmark_model(precisions):
+    """Per policy at the cpu preset, batch 8, 120x160: the training step as train() runs it, its parts, the
+    backbone's forward + backward alone (the physical reference), and inference / policy latency."""
+    report = {}
     for name in ("interact", "act"):
         cfg = InterACTConfig.preset("cpu")
-        model = MODELS[name](cfg)
-        b, (h, w) = cfg.batch_size, cfg.image_size
-        batch = (torch.randn(b, 14), torch.rand(b, 1, 3, h, w), torch.randn(b, cfg.chunk_size, 14),
-                 torch.zeros(b, cfg.chunk_size, dtype=torch.bool))
-        opt = torch.optim.AdamW(model.parameters(), cfg.lr)
-        times = []
-        for _ in range(7):
-            t = time.perf_counter()
-            _, losses = model(*batch)
-            opt.zero_grad()
-            losses["loss"].backward()
-            opt.step()
-            times.append(time.perf_counter() - t)
-        model.eval()
-        with torch.no_grad():
-            t = time.perf_counter()
-            for _ in range(10):
-                model(batch[0][:1], batch[1][:1])
-            infer = (time.perf_counter() - t) / 10
-        print(f"{name:8s} cpu preset: forward+backward+AdamW batch {b} at {h}x{w}: {np.median(times[2:]) * 1000:.0f} ms; "
-              f"inference batch 1: {infer * 1000:.1f} ms")
+        r = report[name] = {"parameters_paper_M": round(sum(p.numel() for p in MODELS[name](InterACTConfig()).parameters()) / 1e6, 1),
+                            "parameters_cpu_M": round(sum(p.numel() for p in MODELS[name](cfg).parameters()) / 1e6, 1)}
+        torch.manual_seed(0)
+        policy = Policy(MODELS[name](cfg))
+        model, optimizer = policy.model, make_optimizer(policy.model, cfg)
+        b, (h, w), k = cfg.batch_size, cfg.image_size, cfg.chunk_size
+        batch = (torch.randn(b, 14), torch.rand(b, 1, 3, h, w), torch.randn(b, k, 14), torch.zeros(b, k, dtype=torch.bool))
+        images = batch[1].flatten(0, 1).contiguous(memory_format=torch.channels_last)
+        for precision in precisions:
+            bf16 = precision == "bf16"
+
+            def forward_backward():
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    _, losses = model(*batch)
+                optimizer.zero_grad(set_to_none=True)
+                losses["loss"].backward()
+
+            def step():
+                forward_backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+                optimizer.step()
+
+            def backbone():
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    out = model.visual.backbone(images)
+                out.float().sum().backward()
+
+            model.train()
+            r[f"train_step_ms_{precision}"] = median_ms(step, 7)
+            r[f"forward_backward_ms_{precision}"] = median_ms(forward_backward, 5)
+            r[f"backbone_forward_backward_ms_{precision}"] = median_ms(backbone, 5)
+            model.eval()
+            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                r[f"inference_b1_ms_{precision}"] = median_ms(lambda: model(batch[0][:1], batch[1][:1]), 20)
+                r[f"inference_b50_ms_{precision}"] = median_ms(
+                    lambda: model(batch[0][:1].expand(50, -1), batch[1][:1].expand(50, -1, -1, -1, -1)), 3)
+        r["optimizer_step_ms"] = round(r["train_step_ms_fp32"] - r["forward_backward_ms_fp32"], 1)  # + clipping
+        # what a 50 Hz robot waits for each control step, batch 1, fp32
+        image, qpos = {"top": np.zeros((h, w, 3), np.uint8)}, np.zeros(14, np.float32)
+        for mode in ("ensemble", "chunk"):
+            policy = Policy(model, mode=mode).eval()
+            policy.reset()
+            r[f"policy_step_ms_{mode}"] = round(median_ms(lambda: [policy.select_action(qpos, image) for _ in range(50)],
+                                                          3, warmup=1) / 50, 2)
+        print(f"{name:8s} {r['parameters_paper_M']}M parameters (paper config), {r['parameters_cpu_M']}M (cpu preset); "
+              + "; ".join(f"{key} {value}" for key, value in r.items() if key.endswith(("ms", "_fp32", "_bf16", "chunk", "ensemble"))))
+    return report
+
+
+def benchmark_eval(episodes=50):
+    """Rollouts of a fresh (untrained) cpu-preset InterACT: every episode runs its full 400 steps, the
+    slowest case; a trained policy ends its successful episodes early."""
+    report, tmp = {}, os.path.join("runs", "benchmark")
+    os.makedirs(tmp, exist_ok=True)
+    cfg = InterACTConfig.preset("cpu")
+    torch.manual_seed(0)
+    ckpt = {"config": cfg.to_dict(), "policy": "interact", "model": Policy(InterACT(cfg)).state_dict()}
+    torch.save(ckpt, os.path.join(tmp, "untrained.pt"))
+    for mode in ("ensemble", "chunk"):
+        r = evaluate(os.path.join(tmp, "untrained.pt"), episodes, mode=mode, quiet=True, precision="fp32")
+        report[f"{episodes}_rollouts_400_steps_{mode}_s"] = r["seconds"]
+        print(f"eval {episodes} rollouts of 400 steps, {mode}, batch 50: {r['seconds']:.0f} s")
+    return report
+
+
+def benchmark(parts=("sim", "model", "eval"), json_path=os.path.join("runs", "benchmark.json")):
+    """Sim, model and evaluation speed on this machine; printed and written to `json_path`."""
+    torch.set_num_threads(os.cpu_count() or 1)
+    precisions = ("fp32", "bf16") if fast_bf16() else ("fp32",)
+    report = {"machine": {"cores": os.cpu_count(), "torch": torch.__version__, "amx_bf16": fast_bf16()}}
+    if "sim" in parts:
+        report["sim"] = benchmark_sim()
+    if "model" in parts:
+        report["model"] = benchmark_model(precisions)
+    if "eval" in parts:
+        report["eval"] = benchmark_eval()
+    os.makedirs(os.path.dirname(json_path) or ".", exist_ok=True)
+    atomic_save(json.dumps(report, indent=1).encode(), json_path, save=_write_bytes)
+    print(f"benchmark: {json_path}")
+    return report
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -925,7 +1002,10 @@ def parse_args(argv):
     x.add_argument("--tables-only", action="store_true", help="only rebuild the tables from the result files")
     add_precision_and_device(x)
 
-    sub.add_parser("benchmark", help="sim steps per second and model step times on this machine")
+    bm = sub.add_parser("benchmark", help="sim, model and evaluation speed on this machine (printed and JSON)")
+    bm.add_argument("--parts", nargs="+", choices=["sim", "model", "eval"], default=["sim", "model", "eval"],
+                    help="what to measure (default: all)")
+    bm.add_argument("--json", default=os.path.join("runs", "benchmark.json"), help="where the figures go")
     args = p.parse_args(argv)
     if getattr(args, "task", None) not in (None, *sim_aloha.TASKS):
         p.error(f"unknown task {args.task!r}, expected one of {', '.join(sim_aloha.TASKS)}")
@@ -966,7 +1046,7 @@ def main(argv=None):
                                    args.eval_episodes or (2 if small else 50), small, args.precision, args.device)
             print("tables: " + ", ".join(paths.values()))
         elif args.command == "benchmark":
-            benchmark()
+            benchmark(args.parts, args.json)
         else:
             main_job(args.main_out or "runs", bool(args.main_smoke), args.main_seed or 0, args.main_steps,
                      precision=args.main_precision or "auto", device=args.main_device or "auto")

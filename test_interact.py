@@ -781,6 +781,22 @@ def test_batched_rollouts_equal_one_at_a_time(tmp_path, demo_dir, mode):
     assert all(set(d["subtasks"]) == {"touch", "lift", "transfer"} and d["steps"] == 25 for d in detail)
 
 
+def test_eval_records_figure2_attention_for_one_rollout(tmp_path, demo_dir):
+    ckpt = train_py.train(data=demo_dir, policy_name="interact", out=str(tmp_path / "m"), steps=1, preset="tiny")
+    path = str(tmp_path / "attention.json")
+    train_py.evaluate(ckpt, episodes=2, mode="ensemble", episode_len=12, attention=path, quiet=True)
+    data = json.load(open(path))
+    assert [s["t"] for s in data["steps"]] == list(range(12))  # every step of the first rollout (ensembling)
+    for step in data["steps"]:
+        for arm in ("arm1", "arm2"):
+            assert set(step[arm]) == {"latent", "own_joints", "other_cls", "visual_cls", "visual"}
+            assert sum(step[arm].values()) == pytest.approx(1, abs=1e-3)
+    assert data["seed"] == train_py.EVAL_SEED_OFFSET and isinstance(data["reached_at"], dict)
+    act = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "a"), steps=1, preset="tiny")
+    with pytest.raises(train_py.CommandError, match="needs an InterACT checkpoint"):
+        train_py.evaluate(act, episodes=1, episode_len=5, attention=path, quiet=True)
+
+
 def test_animated_png_holds_every_frame(tmp_path):
     import struct
     import zlib

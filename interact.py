@@ -440,8 +440,8 @@ class MultiArmDecoder(nn.Module):
         return out
 
     def forward(self, enc, latent):
-        """enc: the encoder's outputs (ENCODER_OUTPUTS); latent (B, 1, D) the projected CVAE latent z.
-        Returns the chunk (B, k, A): arm1's J values, then arm2's, for each of the k steps."""
+        """enc: the encoder's outputs (ENCODER_OUTPUTS); latent (B, 1, D) the projected CVAE latent z, or
+        None without the CVAE. Returns the chunk (B, k, A): arm1's J values, then arm2's, for each step."""
         memories = self.memories(enc, latent)
         b = enc["visual"][0].shape[0]
         query_pos = [self.target_tokens[a].expand(b, -1, -1) for a in range(2)]  # 2 x (B, k, D)

@@ -457,8 +457,7 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
                "seconds": round(time.time() - start, 1),
                "per_episode": [{k: v for k, v in r.items() if k != "actions"} for r in records]}
     if out:
-        with open(out, "w") as f:
-            json.dump(results, f, indent=2)
+        write_json(out, results)
     if not quiet:
         print(f"eval {ckpt_path} on {task}, {episodes} episodes, {mode}: " +
               "  ".join(f"{k} {v:.0f}%" for k, v in results["success"].items()) + f" ({results['seconds']:.0f} s)")
@@ -471,7 +470,7 @@ def write_attention(path, steps, record, task, mode):
     """Figure 2 for one rollout: JSON of each arm decoder's attention mass per memory group at every
     query, and the step each subtask was reached; with matplotlib, a plot of the mass on the CLS tokens."""
     data = {"task": task, "mode": mode, "seed": record["seed"], "reached_at": record["reached_at"], "steps": steps}
-    atomic_save(json.dumps(data, indent=1).encode(), path, save=_write_bytes)
+    write_json(path, data)
     try:
         import matplotlib
         matplotlib.use("Agg")
@@ -547,6 +546,11 @@ def _write_bytes(data, path):
         f.write(data)
 
 
+def write_json(path, obj):
+    """obj as indented JSON, written atomically (a crash leaves the old file or none, never half of one)."""
+    atomic_save(json.dumps(obj, indent=1).encode(), path, save=_write_bytes)
+
+
 # ----------------------------------------------------------------------------------------------------
 # The main job: the reduced Table-1 experiment on Transfer Cube
 
@@ -585,8 +589,7 @@ def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_ep
     table = {"task": task, "demos": n_demos, "steps": steps, "seed": seed, "bf16": bf16, "results": results,
              "minutes": round((time.time() - start) / 60, 1)}
     path = os.path.join(out, "table1_smoke.json" if smoke else "table1.json")
-    with open(path, "w") as f:
-        json.dump(table, f, indent=2)
+    write_json(path, table)
     print(f"\nresults: {path}; checkpoints and rollout frames: {out}/act*/ and {out}/interact*/; "
           f"{table['minutes']} min in all")
     return table
@@ -654,7 +657,7 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
                   "train_minutes": round((trained - start) / 60, 1), "eval_minutes": round((time.time() - trained) / 60, 1)}
         path = result_path(results, task, variant, seed)
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        atomic_save(json.dumps(result, indent=1).encode(), path, save=_write_bytes)
+        write_json(path, result)
         print(f"  {path}: " + "; ".join(f"{mode} " + " ".join(f"{k} {v:.0f}" for k, v in result["success"][mode].items())
                                         for mode in MODES) + f" ({(time.time() - start) / 60:.1f} min)", flush=True)
     return write_tables(results)
@@ -887,7 +890,7 @@ def benchmark(parts=("sim", "model", "eval"), json_path=os.path.join("runs", "be
     if "eval" in parts:
         report["eval"] = benchmark_eval()
     os.makedirs(os.path.dirname(json_path) or ".", exist_ok=True)
-    atomic_save(json.dumps(report, indent=1).encode(), json_path, save=_write_bytes)
+    write_json(json_path, report)
     print(f"benchmark: {json_path}")
     return report
 

@@ -1,15 +1,18 @@
-"""Collect scripted demonstrations, train InterACT or ACT, evaluate them, and run the paper's Table-1
-experiment reduced to what a 2-core CPU does in under an hour.
+"""Collect scripted demonstrations, train InterACT or ACT, evaluate them, run the main job (the paper's
+Table 1 on Transfer Cube, reduced to about an hour on a 2-core CPU) and the full experiment (Table 1 on
+three tasks, Table 2's ablations), and benchmark.
 
-    python train.py                  # main job: Transfer Cube, 50 demos, InterACT vs ACT, 50 rollouts each
+    python train.py                  # main job: Transfer Cube, 50 demos, InterACT vs ACT, both execution modes
     python train.py --smoke          # the same pipeline, tiny, in about a minute
     python train.py collect --task transfer_cube --episodes 50 --out runs/data/transfer_cube
     python train.py train --data runs/data/transfer_cube --policy interact --steps 3000 --out runs/interact
     python train.py eval --ckpt runs/interact/checkpoint.pt --episodes 50 [--temporal-ensemble | --chunk-exec]
-    python train.py benchmark        # sim and model speed on this machine
+    python train.py experiment [--tasks ...] [--variants ...] [--seeds ...]   # results/<task>/<variant>/seed<S>.json
+    python train.py benchmark        # sim, model and evaluation speed on this machine
     torchrun --nproc_per_node=2 train.py train ...   # DistributedDataParallel (gloo on CPU, nccl on GPU)
 
-Read top to bottom: episode files, collect, data, train, eval, the main job, benchmark, arguments.
+Read top to bottom: episode files, collect, data, train, eval, the main job, the experiment, benchmark,
+arguments. Functions raise CommandError on bad input; only main() turns it into an exit status.
 """
 import argparse
 import contextlib

@@ -419,10 +419,11 @@ class MultiArmDecoder(nn.Module):
         self.heads = nn.ModuleList([nn.Linear(d, cfg.arm_dim) for _ in range(2)])
         self.recording = None  # a dict while record_attention is on
 
-    # Algorithm 2 lines 8 and 13, by the encoder's output names (ENCODER_OUTPUTS): arm1 sees {S_arm1,
-    # CLS_arm2, CLS_visual, S_visual}, arm2 the mirror; the no-CLS ablation (Table 2) drops CLS_GROUPS
-    ARM_MEMORY = {"arm1": ("arm1", "cls_arm2", "cls_visual", "visual"),
-                  "arm2": ("cls_arm1", "arm2", "cls_visual", "visual")}
+    # Algorithm 2 lines 8 and 13, by the encoder's output names (ENCODER_OUTPUTS), in memory order: arm1
+    # sees {S_arm1, CLS_arm2, CLS_visual, S_visual}, arm2 the mirror; the no-CLS ablation (Table 2) drops
+    # CLS_GROUPS. Each name maps to its kind of token for record_attention (Figure 2).
+    ARM_MEMORY = {"arm1": {"arm1": "own_joints", "cls_arm2": "other_cls", "cls_visual": "visual_cls", "visual": "visual"},
+                  "arm2": {"cls_arm1": "other_cls", "arm2": "own_joints", "cls_visual": "visual_cls", "visual": "visual"}}
 
     def memory_groups(self, arm):
         """The names of the groups in `arm`'s memory, in order, after the latent token."""
@@ -457,18 +458,12 @@ class MultiArmDecoder(nn.Module):
             self.record(enc, latent, attention)
         return torch.cat([self.heads[a](self.norms[a](x[a])) for a in range(2)], -1)  # (B, k, 2J): arm1, arm2
 
-    # Figure 2: how much of each arm decoder's cross-attention goes to each kind of memory token
-    FIGURE2_GROUPS = {"arm1": {"arm1": "own_joints", "cls_arm2": "other_cls", "cls_visual": "visual_cls",
-                               "visual": "visual"},
-                      "arm2": {"arm2": "own_joints", "cls_arm1": "other_cls", "cls_visual": "visual_cls",
-                               "visual": "visual"}}
-
-    def record(self, enc, latent, attention):
+    def record(self, enc, latent, attention):  # Figure 2: attention per kind of memory token
         """Into self.recording: {arm: {group: (B, decoder_layers, k) attention mass on its tokens}}."""
         for a, arm in enumerate(("arm1", "arm2")):
             weights = torch.stack(attention[a], 1).detach().float()  # (B, layers, k, S)
             names = ([("latent", 1)] if latent is not None else []) + [
-                (self.FIGURE2_GROUPS[arm][n], enc[n][0].shape[1]) for n in self.memory_groups(arm)]
+                (self.ARM_MEMORY[arm][n], enc[n][0].shape[1]) for n in self.memory_groups(arm)]
             masses = weights.split([size for _, size in names], dim=-1)  # per group (B, layers, k, size)
             self.recording[arm] = {name: m.sum(-1) for (name, _), m in zip(names, masses)}
 
@@ -700,9 +695,8 @@ class TemporalEnsembler:
         if self.average is None or not bool((self.count[:, 0] > 0).all()):
             raise RuntimeError("TemporalEnsembler.next: no chunk covers the current step of every episode; add one first")
         action = self.average[:, 0]  # (B, A)
-        self.average = torch.cat([self.average[:, 1:], torch.zeros_like(self.average[:, :1])], 1)
-        self.weight = torch.cat([self.weight[:, 1:], torch.zeros_like(self.weight[:, :1])], 1)
-        self.count = torch.cat([self.count[:, 1:], torch.zeros_like(self.count[:, :1])], 1)
+        shift = lambda t: torch.cat([t[:, 1:], torch.zeros_like(t[:, :1])], 1)  # step j + 1 becomes step j
+        self.average, self.weight, self.count = shift(self.average), shift(self.weight), shift(self.count)
         return action
 
     def keep(self, rows):

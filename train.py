@@ -27,9 +27,11 @@ import numpy as np
 import torch
 
 import sim_aloha
-from interact import MODELS, InterACTConfig, Policy, atomic_save, policy_from_checkpoint, record_attention
+from interact import MODELS, InterACT, InterACTConfig, Policy, atomic_save, policy_from_checkpoint, record_attention
 
 EVAL_SEED_OFFSET = 1_000_000  # evaluation seeds start here; demonstrations use seeds 0, 1, 2, ...
+MODES = ("ensemble", "chunk")  # execution modes: Policy(mode=...), eval, the main job, the experiment
+MODE_LABELS = {"ensemble": "temporal ensembling (the paper's)", "chunk": "open-loop chunks"}
 
 
 class CommandError(Exception):
@@ -71,6 +73,17 @@ def read_episode(path):
         raise CommandError(f"cannot read episode {path}: {type(e).__name__}: {first_line(e)}") from e
 
 
+def episode_length(path):
+    """Control steps of an episode file, reading only its actions."""
+    if path.endswith(".hdf5"):
+        return len(read_episode(path)["action"])
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return len(f["action"])
+    except Exception as e:
+        raise CommandError(f"cannot read episode {path}: {type(e).__name__}: {first_line(e)}") from e
+
+
 def first_line(exception):
     return str(exception).splitlines()[0] if str(exception) else ""
 
@@ -88,7 +101,7 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
     env = sim_aloha.AlohaEnv(task, cameras=cameras, image_size=image_size, episode_len=episode_len)
     have, seed, failures, start = len(episode_files(out)), 0, 0, time.time()
     for path in episode_files(out):  # cached episodes must be what this call would record
-        length = len(read_episode(path)["action"])
+        length = episode_length(path)
         if length != episode_len:
             raise CommandError(f"{path} has {length} steps, expected episode_len={episode_len} (recorded by an "
                                f"older version?); delete {out} or choose another --out")
@@ -419,6 +432,9 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
         policy = policy_from_checkpoint(ckpt, mode=mode, chunk_steps=chunk_steps).to(pick_device(device))
     except (RuntimeError, KeyError, ValueError, TypeError) as e:
         raise CommandError(f"checkpoint {ckpt_path!r} does not match this code: {type(e).__name__}: {first_line(e)}") from e
+    if attention and not isinstance(policy.model, InterACT):
+        raise CommandError(f"--attention needs an InterACT checkpoint (the multi-arm decoder), {ckpt_path!r} is "
+                           f"{type(policy.model).__name__}")
     cfg = policy.model.cfg
     envs = [sim_aloha.AlohaEnv(task, cameras=cfg.cameras, image_size=cfg.image_size, episode_len=episode_len)
             for _ in range(min(batch, episodes))]
@@ -436,9 +452,6 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
                       f"{elapsed:.0f} s, ETA {elapsed / fraction - elapsed:.0f} s", flush=True)
 
         n_video = (4 if video else 1 if save_frames else 0) if first == 0 else 0
-        if attention and type(policy.model).__name__ != "InterACT":
-            raise CommandError(f"--attention needs an InterACT checkpoint (the multi-arm decoder), {ckpt_path!r} is "
-                               f"{type(policy.model).__name__}")
         attention_steps = [] if attention and first == 0 else None
         with torch.autocast(policy.qpos_mean.device.type, dtype=torch.bfloat16, enabled=use_bf16(precision)):
             wave, frames = rollout(policy, envs[:len(seeds)], seeds, episode_len, record_actions, n_video, progress,
@@ -469,17 +482,25 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
     return results
 
 
-def write_attention(path, steps, record, task, mode):
-    """Figure 2 for one rollout: JSON of each arm decoder's attention mass per memory group at every
-    query, and the step each subtask was reached; with matplotlib, a plot of the mass on the CLS tokens."""
-    data = {"task": task, "mode": mode, "seed": record["seed"], "reached_at": record["reached_at"], "steps": steps}
-    write_json(path, data)
+def pyplot(what):
+    """matplotlib.pyplot (optional dependency, headless), or None after a note that `what` needs it."""
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        print(f"note: {path} written; its plot needs matplotlib (pip install matplotlib)", file=sys.stderr)
+        print(f"note: {what} needs matplotlib (pip install matplotlib)", file=sys.stderr)
+        return None
+    return plt
+
+
+def write_attention(path, steps, record, task, mode):
+    """Figure 2 for one rollout: JSON of each arm decoder's attention mass per memory group at every
+    query, and the step each subtask was reached; with matplotlib, a plot of the mass on the CLS tokens."""
+    data = {"task": task, "mode": mode, "seed": record["seed"], "reached_at": record["reached_at"], "steps": steps}
+    write_json(path, data)
+    plt = pyplot(f"{path} written; its plot")
+    if plt is None:
         return
     fig, ax = plt.subplots(figsize=(7, 2.8))
     t = [s["t"] for s in steps]
@@ -559,7 +580,7 @@ def write_json(path, obj):
 
 
 def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_episodes=None, precision="auto",
-             device="auto", modes=("ensemble", "chunk")):
+             device="auto", modes=MODES):
     start = time.time()
     task = "transfer_cube"
     bf16 = use_bf16(precision)
@@ -622,8 +643,6 @@ PAPER_TABLE2 = {"no_cls": {"transfer_cube": (98, 84, 84), "peg_insertion": (70, 
                 "no_cross_segment": {"transfer_cube": (80, 72, 72), "peg_insertion": (84, 80, 24), "slot_insertion": (100, 98)},
                 "no_sync": {"transfer_cube": (74, 54, 54), "peg_insertion": (90, 86, 30), "slot_insertion": (100, 100)},
                 "interact": {"transfer_cube": (98, 88, 84), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
-MODES = ("ensemble", "chunk")
-MODE_LABELS = {"ensemble": "temporal ensembling (the paper's)", "chunk": "open-loop chunks"}
 
 
 def result_path(results, task, variant, seed):
@@ -732,12 +751,8 @@ def write_tables(results):
 
 
 def plot_success(cells, tasks, path):
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print(f"note: the plot {path} needs matplotlib (pip install matplotlib); the tables are written", file=sys.stderr)
+    plt = pyplot(f"the tables are written; the plot {path}")
+    if plt is None:
         return
     variants = [v for v in VARIANTS if any((t, v) in cells for t in tasks)]
     fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3), squeeze=False)
@@ -855,7 +870,7 @@ def benchmark_model(precisions):
         r["optimizer_step_ms"] = round(r["train_step_ms_fp32"] - r["forward_backward_ms_fp32"], 1)  # + clipping
         # what a 50 Hz robot waits for each control step, batch 1, fp32
         image, qpos = {"top": np.zeros((h, w, 3), np.uint8)}, np.zeros(14, np.float32)
-        for mode in ("ensemble", "chunk"):
+        for mode in MODES:
             policy = Policy(model, mode=mode).eval()
             policy.reset()
             r[f"policy_step_ms_{mode}"] = round(median_ms(lambda: [policy.select_action(qpos, image) for _ in range(50)],
@@ -874,7 +889,7 @@ def benchmark_eval(episodes=50):
     torch.manual_seed(0)
     ckpt = {"config": cfg.to_dict(), "policy": "interact", "model": Policy(InterACT(cfg)).state_dict()}
     torch.save(ckpt, os.path.join(tmp, "untrained.pt"))
-    for mode in ("ensemble", "chunk"):
+    for mode in MODES:
         r = evaluate(os.path.join(tmp, "untrained.pt"), episodes, mode=mode, quiet=True, precision="fp32")
         report[f"{episodes}_rollouts_400_steps_{mode}_s"] = r["seconds"]
         print(f"eval {episodes} rollouts of 400 steps, {mode}, batch 50: {r['seconds']:.0f} s")

@@ -70,13 +70,29 @@ ARM_BASE_Y = 0.5
 # ViperX 300 joint ranges (rad), per arm; the gripper entry is the normalised 0..1
 JOINT_LOWER = np.array([-np.pi, -1.85, -1.76, -np.pi, -1.87, -np.pi, 0.0] * 2)
 JOINT_UPPER = np.array([np.pi, 1.26, 1.61, np.pi, 2.23, np.pi, 1.0] * 2)
-START_POSE = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 1.0] * 2)  # ACT's start pose, grippers open
 GRIPPER_INDICES = (6, 13)
 
-# Fingers: each slides 0 (closed, inner faces meet) .. SIM_FINGER_OPEN from the gripper's centre plane.
-SIM_FINGER_OPEN, SIM_FINGER_CLOSED = 0.04, 0.0
-# The real ALOHA gripper's finger positions (m), for AlohaHardware.
+# Gripper fingers, in the real ALOHA's units: a finger position (m) that the robot reports and takes,
+# normalised as (x - closed) / (open - closed). The sim's finger slide joints use the same positions:
+# the inner faces of the pads meet at FINGER_TOUCH and are (x - FINGER_TOUCH) from the gripper's centre
+# plane, so a 4 cm cube held reads about 0.60 (0.61 in ACT's scene). A "closed" target lies below
+# FINGER_TOUCH: the actuator then squeezes whatever is between the fingers.
 ALOHA_FINGER_OPEN, ALOHA_FINGER_CLOSED = 0.0580, 0.01844
+FINGER_TOUCH = 0.0222
+START_FINGER = 0.02239  # ACT's start pose: grippers nearly closed
+
+# ViperX 300 link masses (kg), roughly the Interbotix model's; no gravity compensation
+LINK_MASS = {"shoulder_link": 0.8, "upper_arm_link": 0.8, "upper_forearm_link": 0.32,
+             "lower_forearm_link": 0.41, "wrist_link": 0.12, "gripper_link": 0.4, "finger": 0.02}
+# Position servos, per joint in ARM_JOINTS order: kp (N m/rad), stiff enough to hold the arm against
+# gravity within a few millimetres at the tool; light damping (N m s/rad), since a damper also resists
+# the commanded motion; torque limits (N m) of the ViperX 300's Dynamixel servos (XM540: 10.6, two of
+# them at the shoulder and elbow; XM430 at the wrist rotate); gearbox inertia as armature (kg m^2).
+SERVO_KP = (800, 2000, 1000, 150, 300, 60)
+SERVO_DAMPING = (5, 8, 5, 1, 1.5, 0.5)
+SERVO_TORQUE = (10.6, 21, 21, 10.6, 10.6, 4.1)
+SERVO_ARMATURE = 0.1
+FINGER_KP, FINGER_DAMPING = 400, 60  # time constant 0.15 s: about 0.35 s from open to closed
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -91,6 +107,9 @@ def normalize_gripper(position, open_pos=ALOHA_FINGER_OPEN, closed_pos=ALOHA_FIN
 def unnormalize_gripper(value, open_pos=ALOHA_FINGER_OPEN, closed_pos=ALOHA_FINGER_CLOSED):
     """Normalised gripper value -> finger position (m)."""
     return closed_pos + np.asarray(value, dtype=float) * (open_pos - closed_pos)
+
+
+START_POSE = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, float(normalize_gripper(START_FINGER))] * 2)  # ACT's
 
 
 def split_action(action):
@@ -164,39 +183,42 @@ def _look_at(pos, target, up=(0, 0, 1)):
 
 
 def _arm_xml(side):
-    """One ViperX-300-like arm. Link offsets are REFERENCE.md sec. 3's; only the fingers collide."""
+    """One ViperX-300-like arm. Link offsets are REFERENCE.md sec. 3's. Every link collides (MuJoCo skips
+    a body's parent and child); the two fingers of a gripper are excluded from each other."""
     x, yaw = (-ARM_BASE_X, 0) if side == "left" else (ARM_BASE_X, np.pi)
-    r = "3.14159"
+    r, mass, damping = "3.14159", LINK_MASS, dict(zip(ARM_JOINTS, SERVO_DAMPING))
+    wrist_cam = _look_at((0.05, 0, 0.16), (0.15, 0, 0), up=(1, 0, 0))  # ACT's: 10 cm behind, 16 cm above
     return f"""
     <body name="{side}/base" pos="{x} {ARM_BASE_Y} 0" euler="0 0 {yaw}" childclass="arm">
-      <geom type="cylinder" size=".06 .02" pos="0 0 .02" rgba=".15 .15 .15 1"/>
-      <body name="{side}/shoulder_link" pos="0 0 0.079" gravcomp="1">
-        <joint name="{side}/waist" axis="0 0 1" range="-{r} {r}"/>
-        <geom type="cylinder" size=".04 .03"/>
-        <body name="{side}/upper_arm_link" pos="0 0 0.048" gravcomp="1">
-          <joint name="{side}/shoulder" axis="0 1 0" range="-1.85 1.26"/>
-          <geom type="capsule" fromto="0 0 0 0.06 0 0.3" size=".025"/>
-          <body name="{side}/upper_forearm_link" pos="0.06 0 0.3" gravcomp="1">
-            <joint name="{side}/elbow" axis="0 1 0" range="-1.76 1.61"/>
-            <geom type="capsule" fromto="0 0 0 0.2 0 0" size=".022"/>
-            <body name="{side}/lower_forearm_link" pos="0.2 0 0" gravcomp="1">
-              <joint name="{side}/forearm_roll" axis="1 0 0" range="-{r} {r}"/>
-              <geom type="capsule" fromto="0 0 0 0.1 0 0" size=".02"/>
-              <body name="{side}/wrist_link" pos="0.1 0 0" gravcomp="1">
-                <joint name="{side}/wrist_angle" axis="0 1 0" range="-1.87 2.23"/>
-                <geom type="capsule" fromto="0 0 0 0.07 0 0" size=".018"/>
-                <body name="{side}/gripper_link" pos="0.07 0 0" gravcomp="1">
-                  <joint name="{side}/wrist_rotate" axis="1 0 0" range="-{r} {r}"/>
-                  <geom type="box" pos=".05 0 0" size=".035 .05 .012" rgba=".25 .25 .25 1"/>
-                  <site name="{side}/tool" pos="0.13 0 0"/>
-                  <camera name="{side}_wrist" pos="0.03 0 0.05" xyaxes="0 -1 0 0.5 0 0.866" fovy="75"/>
-                  <body name="{side}/finger_a" gravcomp="1">
-                    <joint name="{side}/finger_a" type="slide" axis="0 1 0" range="0 {SIM_FINGER_OPEN}" class="finger"/>
-                    <geom type="box" pos=".115 .004 0" size=".025 .004 .006" class="pad"/>
+      <geom type="box" size=".07 .07 .01" pos="0 0 .01" class="motor"/>
+      <body name="{side}/shoulder_link" pos="0 0 0.079">
+        <joint name="{side}/waist" damping="{damping['waist']}" axis="0 0 1" range="-{r} {r}"/>
+        <geom type="cylinder" size=".045 .03" mass="{mass['shoulder_link']}" class="motor"/>
+        <body name="{side}/upper_arm_link" pos="0 0 0.048">
+          <joint name="{side}/shoulder" damping="{damping['shoulder']}" axis="0 1 0" range="-1.85 1.26"/>
+          <geom type="box" fromto="0 0 0.02 0.06 0 0.28" size=".03 .025" mass="{mass['upper_arm_link']}"/>
+          <body name="{side}/upper_forearm_link" pos="0.06 0 0.3">
+            <joint name="{side}/elbow" damping="{damping['elbow']}" axis="0 1 0" range="-1.76 1.61"/>
+            <geom type="cylinder" fromto="0 -.03 0 0 .03 0" size=".03" class="motor"/>
+            <geom type="box" fromto="0.03 0 0 0.2 0 0" size=".025 .02" mass="{mass['upper_forearm_link']}"/>
+            <body name="{side}/lower_forearm_link" pos="0.2 0 0">
+              <joint name="{side}/forearm_roll" damping="{damping['forearm_roll']}" axis="1 0 0" range="-{r} {r}"/>
+              <geom type="box" fromto="0 0 0 0.09 0 0" size=".022 .018" mass="{mass['lower_forearm_link']}"/>
+              <body name="{side}/wrist_link" pos="0.1 0 0">
+                <joint name="{side}/wrist_angle" damping="{damping['wrist_angle']}" axis="0 1 0" range="-1.87 2.23"/>
+                <geom type="cylinder" fromto="0 -.025 0 0 .025 0" size=".022" mass="{mass['wrist_link']}" class="motor"/>
+                <body name="{side}/gripper_link" pos="0.07 0 0">
+                  <joint name="{side}/wrist_rotate" damping="{damping['wrist_rotate']}" axis="1 0 0" range="-{r} {r}"/>
+                  <geom type="box" pos=".05 0 0" size=".035 .05 .012" mass="{mass['gripper_link']}"/>
+                  <site name="{side}/tool" pos="0.13 0 0" group="5"/>
+                  <camera name="{side}_wrist" pos="0.05 0 0.16" xyaxes="{wrist_cam}" fovy="20"/>
+                  <body name="{side}/finger_a">
+                    <joint name="{side}/finger_a" type="slide" axis="0 1 0" ref="{FINGER_TOUCH}" range="{FINGER_TOUCH} {ALOHA_FINGER_OPEN}" class="finger"/>
+                    <geom type="box" pos=".115 .004 0" size=".025 .004 .006" mass="{mass['finger']}" class="pad"/>
                   </body>
-                  <body name="{side}/finger_b" gravcomp="1">
-                    <joint name="{side}/finger_b" type="slide" axis="0 -1 0" range="0 {SIM_FINGER_OPEN}" class="finger"/>
-                    <geom type="box" pos=".115 -.004 0" size=".025 .004 .006" class="pad"/>
+                  <body name="{side}/finger_b">
+                    <joint name="{side}/finger_b" type="slide" axis="0 -1 0" ref="{FINGER_TOUCH}" range="{FINGER_TOUCH} {ALOHA_FINGER_OPEN}" class="finger"/>
+                    <geom type="box" pos=".115 -.004 0" size=".025 .004 .006" mass="{mass['finger']}" class="pad"/>
                   </body>
                 </body>
               </body>
@@ -235,35 +257,39 @@ def _task_xml(task):
 
 
 def build_mjcf(task, image_size=(480, 640)):
+    """The scene as ACT's (REFERENCE.md sec. 3): a dark 1.22 x 0.76 m table centred at (0, 0.6), black
+    background, three directional lights, cameras placed and aimed as there."""
     h, w = image_size
     arm_actuators = "".join(
-        f'<position name="{s}/{j}" joint="{s}/{j}" kp="{kp}" ctrlrange="{lo} {hi}"/>'
-        for s in ARMS for j, kp, lo, hi in zip(ARM_JOINTS, (300, 400, 400, 100, 150, 60), JOINT_LOWER[:6], JOINT_UPPER[:6]))
+        f'<position name="{s}/{j}" joint="{s}/{j}" kp="{kp}" forcerange="-{f} {f}" ctrlrange="{lo} {hi}"/>'
+        for s in ARMS for j, kp, f, lo, hi in zip(ARM_JOINTS, SERVO_KP, SERVO_TORQUE, JOINT_LOWER[:6], JOINT_UPPER[:6]))
     finger_actuators = "".join(
-        f'<position name="{s}/{f}" joint="{s}/{f}" kp="400" ctrlrange="0 {SIM_FINGER_OPEN}"/>'
+        f'<position name="{s}/{f}" joint="{s}/{f}" kp="{FINGER_KP}" ctrlrange="{ALOHA_FINGER_CLOSED} {ALOHA_FINGER_OPEN}"/>'
         for s in ARMS for f in ("finger_a", "finger_b"))
+    table_centre = (0, 0.6, 0)
+    lights = "".join(f'<light directional="true" pos="{x} {y} 1" dir="{-x} {0.6 - y} -1" castshadow="false" '
+                     f'diffuse=".5 .5 .5" specular="0 0 0"/>' for x, y in ((0, 1.2), (-1, 0), (1, 0)))
     return f"""
 <mujoco model="aloha_{task}">
   <compiler angle="radian"/>
   <option timestep="{PHYSICS_DT}" cone="elliptic" impratio="10" integrator="implicitfast"/>
-  <visual><quality shadowsize="0" offsamples="0"/><headlight ambient=".35 .35 .35" diffuse=".4 .4 .4" specular="0 0 0"/><global offwidth="{max(w, 640)}" offheight="{max(h, 480)}"/></visual>
+  <visual><quality shadowsize="0" offsamples="0"/><headlight ambient=".25 .25 .25" diffuse="0 0 0" specular="0 0 0"/><global offwidth="{max(w, 640)}" offheight="{max(h, 480)}"/></visual>
   <default>
     <default class="arm">
-      <joint damping="2" armature="0.05"/>
-      <geom contype="0" conaffinity="0" density="500" rgba=".4 .4 .45 1"/>
-      <default class="finger"><joint damping="5" armature="0.01"/></default>
-      <default class="pad"><geom contype="1" conaffinity="1" condim="4" friction="1.5 0.005 0.0001"
-                                 solref="0.01 1" density="1000" rgba=".1 .1 .1 1"/></default>
+      <joint armature="{SERVO_ARMATURE}"/>
+      <geom condim="3" friction="0.5" rgba=".12 .12 .12 1"/>
+      <default class="motor"><geom rgba=".3 .3 .32 1"/></default>
+      <default class="finger"><joint damping="{FINGER_DAMPING}" armature="0.01"/></default>
+      <default class="pad"><geom condim="4" friction="1.5 0.005 0.0001" solref="0.01 1" rgba=".5 .5 .5 1"/></default>
     </default>
     <default class="object"><geom condim="4" friction="1 0.005 0.0001" solref="0.01 1"/></default>
   </default>
   <worldbody>
-    <light directional="true" pos="0 0 2" dir="0 0.2 -1" castshadow="false" diffuse=".6 .6 .6" specular="0 0 0"/>
-    <geom name="floor" type="plane" pos="0 0.5 -0.75" size="2 2 .1" rgba=".3 .3 .3 1"/>
-    <geom name="table" type="box" pos="0 0.5 -0.02" size="0.7 0.45 0.02" rgba=".75 .65 .5 1"
+    {lights}
+    <geom name="table" type="box" pos="0 0.6 -0.02" size="0.61 0.38 0.02" rgba=".22 .22 .22 1"
           condim="4" friction="1 0.005 0.0001"/>
-    <camera name="top" pos="0 0.5 0.8" xyaxes="1 0 0 0 1 0" fovy="40"/>
-    <camera name="angle" pos="0 -0.1 0.55" xyaxes="{_look_at((0, -0.1, 0.55), (0, 0.5, 0.05))}" fovy="50"/>
+    <camera name="top" pos="0 0.6 0.8" xyaxes="1 0 0 0 1 0" fovy="78"/>
+    <camera name="angle" pos="0 0 0.6" xyaxes="{_look_at((0, 0, 0.6), table_centre)}" fovy="78"/>
     {_arm_xml("left")}{_arm_xml("right")}{_task_xml(task)}
   </worldbody>
   <contact>
@@ -332,7 +358,7 @@ class AlohaEnv:
             self.rng = np.random.default_rng(seed)
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self.arm_qadr] = ARM_START
-        self.data.qpos[self.finger_qadr] = SIM_FINGER_OPEN
+        self.data.qpos[self.finger_qadr] = START_FINGER
         self.object_poses = self._place_objects()
         self._apply(START_POSE)
         mujoco.mj_forward(self.model, self.data)
@@ -361,7 +387,7 @@ class AlohaEnv:
     def _apply(self, action):
         joints, grippers = split_action(action)
         self.data.ctrl[self.arm_ctrl] = joints
-        fingers = unnormalize_gripper(grippers, SIM_FINGER_OPEN, SIM_FINGER_CLOSED)  # (2,)
+        fingers = unnormalize_gripper(grippers)  # (2,) finger positions (m), ALOHA's
         self.data.ctrl[self.finger_ctrl] = fingers[:, None]
 
     def step(self, action):
@@ -377,8 +403,8 @@ class AlohaEnv:
     def _observe(self):
         d = self.data
         finger, finger_vel = d.qpos[self.finger_qadr[:, 0]], d.qvel[self.finger_dadr[:, 0]]  # (2,): finger a of each arm
-        qpos = join_qpos(d.qpos[self.arm_qadr], normalize_gripper(finger, SIM_FINGER_OPEN, SIM_FINGER_CLOSED))
-        qvel = join_qpos(d.qvel[self.arm_dadr], finger_vel / (SIM_FINGER_OPEN - SIM_FINGER_CLOSED))
+        qpos = join_qpos(d.qpos[self.arm_qadr], normalize_gripper(finger))
+        qvel = join_qpos(d.qvel[self.arm_dadr], finger_vel / (ALOHA_FINGER_OPEN - ALOHA_FINGER_CLOSED))
         return {"qpos": qpos, "qvel": qvel, "images": self.render()}
 
     def render(self):
@@ -505,22 +531,34 @@ class ArmIK:
         return q
 
 
+def minimum_jerk(s):
+    """Time scaling 0..1 -> 0..1 with zero velocity and acceleration at both ends (10s^3 - 15s^4 + 6s^5)."""
+    return s ** 3 * (10 - 15 * s + 6 * s ** 2)
+
+
 class WaypointPolicy:
-    """Follows per-arm end-effector waypoints [(t, pos, quat, gripper)], linearly interpolated in time
-    (slerp for orientation), through IK warm-started at the previous solution."""
+    """Follows per-arm end-effector waypoints [(t, pos, quat, gripper)] with minimum-jerk timing between
+    them. The first move, from the start pose to the first waypoint, is planned in joint space (to IK's
+    solution there): a Cartesian path from the start pose would take the wrist through its singularity
+    (forearm roll and wrist rotate aligned) and flip it. Later moves are straight Cartesian lines (slerp
+    for orientation) through IK warm-started at the previous step's solution."""
 
     def __init__(self, env, waypoints):
         self.waypoints = waypoints
         self.ik = {side: ArmIK(env, side) for side in ARMS}
-        self.q = {side: ARM_START[:6].copy() for side in ARMS}
+        start = {"left": ARM_START[:6], "right": ARM_START[6:]}
+        self.first = {side: self.ik[side].solve(start[side], *waypoints[side][1][1:3], iters=300) for side in ARMS}
+        self.q = dict(start)
+        self.start = start
         self.t = 0
 
     def target(self, side, t):
+        """Tool position, orientation and gripper value at control step t, by minimum-jerk interpolation."""
         wps = self.waypoints[side]
         t = min(max(t, wps[0][0]), wps[-1][0])
         for (t0, p0, q0, g0), (t1, p1, q1, g1) in zip(wps, wps[1:]):
             if t0 <= t <= t1:
-                s = (t - t0) / max(t1 - t0, 1)
+                s = minimum_jerk((t - t0) / max(t1 - t0, 1))
                 return p0 + s * (p1 - p0), _slerp(q0, q1, s), g0 + s * (g1 - g0)
         return wps[-1][1:]
 
@@ -529,7 +567,12 @@ class WaypointPolicy:
         action = []
         for side in ARMS:
             pos, quat, grip = self.target(side, self.t)
-            self.q[side] = self.ik[side].solve(self.q[side], pos, quat)
+            t0, t1 = self.waypoints[side][0][0], self.waypoints[side][1][0]
+            if self.t <= t1:  # first move: joint space
+                s = minimum_jerk((self.t - t0) / max(t1 - t0, 1))
+                self.q[side] = self.start[side] + s * (self.first[side] - self.start[side])
+            else:
+                self.q[side] = self.ik[side].solve(self.q[side], pos, quat)
             action += [*self.q[side], grip]
         return np.array(action)
 
@@ -589,7 +632,7 @@ def transfer_cube_waypoints(obj, p, jitter):
     down, level = p.down["right"], p.level["left"]
     right = [p.start["right"], _wp(50, above, down, 1), _wp(90, grasp, down, 1), _wp(110, grasp, down, 0),
              _wp(170, meet + [0, 0, 0.015], down, 0), _wp(235, meet + [0, 0, 0.015], down, 0),
-             _wp(255, meet + [0, 0, 0.015], down, 1), _wp(300, meet + [0, 0, 0.12], down, 1)]
+             _wp(255, meet + [0, 0, 0.015], down, 1), _wp(320, meet + [0, 0, 0.12], down, 1)]
     left_grasp = meet + [0.012, 0, -0.009]  # the left pads under the right's finger tips
     left = [p.start["left"], _wp(130, meet + [-0.12, 0, -0.009], level, 1), _wp(190, left_grasp, level, 1),
             _wp(215, left_grasp, level, 0), _wp(260, left_grasp, level, 0),

@@ -19,6 +19,8 @@ from interact import (ACT, ChunkExecutor, InterACT, InterACTConfig, Policy, ResN
 from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, LoopTimer, SafetyFilter, normalize_gripper, scripted_policy,
                        unnormalize_gripper)
 
+mujoco = sim_aloha.mujoco  # imported by sim_aloha, after it set MUJOCO_GL for headless rendering
+
 torch.set_num_threads(2)
 
 
@@ -487,7 +489,7 @@ def test_observation_layout_and_no_cameras():
     env = AlohaEnv("transfer_cube", cameras=())
     obs, info = env.reset(seed=0)
     assert obs["images"] == {} and obs["qpos"].shape == (14,) and obs["qvel"].shape == (14,)
-    np.testing.assert_allclose(obs["qpos"], sim_aloha.START_POSE, atol=1e-9)  # grippers open = 1
+    np.testing.assert_allclose(obs["qpos"], sim_aloha.START_POSE, atol=1e-9)  # grippers nearly closed, 0.10
     assert info["subtasks"] == {"touch": False, "lift": False, "transfer": False} and env.max_reward == 3
 
 
@@ -627,7 +629,120 @@ def test_sim_bad_inputs_and_clipping(envs):
     action[1], action[6] = 10.0, -3.0  # shoulder far past 1.26; gripper below 0
     env.step(action)
     assert env.data.ctrl[env.arm_ctrl[1]] == pytest.approx(1.26)
-    assert env.data.ctrl[env.finger_ctrl[0, 0]] == pytest.approx(sim_aloha.SIM_FINGER_CLOSED)
+    assert env.data.ctrl[env.finger_ctrl[0, 0]] == pytest.approx(sim_aloha.ALOHA_FINGER_CLOSED)
+
+
+def project(env, camera, point):
+    """Pixel (row, col) of a world point in a camera's image (MuJoCo cameras look along their -z)."""
+    cam = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    v = env.data.cam_xmat[cam].reshape(3, 3).T @ (np.asarray(point) - env.data.cam_xpos[cam])
+    h, w = env.image_size
+    f = (h / 2) / np.tan(np.radians(env.model.cam_fovy[cam]) / 2)
+    return h / 2 - f * v[1] / -v[2], w / 2 + f * v[0] / -v[2]
+
+
+def test_top_camera_sees_both_grippers_and_no_markers():
+    env = AlohaEnv("transfer_cube", cameras=("top",), image_size=(120, 160))
+    obs, _ = env.reset(seed=0)
+    image = obs["images"]["top"].astype(int)
+    table = image[60, 80]  # the centre of the table (no cube there at seed 0)
+    cols = {}
+    for side in sim_aloha.ARMS:
+        body = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, f"{side}/gripper_link")
+        palm = env.data.geom_xpos[np.flatnonzero(env.model.geom_bodyid == body)[0]]
+        row, col = project(env, "top", palm)
+        assert 0 <= row < 120 and 0 <= col < 160, f"{side} gripper outside the top image at {(row, col)}"
+        assert np.abs(image[int(row), int(col)] - table).sum() > 30  # the gripper is drawn there, not the table
+        cols[side] = col
+    assert cols["left"] < 80 < cols["right"]  # left arm on the image's left, as in ACT's top view
+    # no drawn markers: every site is in a group the renderer does not draw by default
+    assert all(g >= 3 for g in env.model.site_group) and not mujoco.MjvOption().sitegroup[3:].any()
+    env.close()
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_scripted_actions_pass_the_safety_filter_unchanged(envs, task):
+    safety = SafetyFilter()  # 0.1 rad per 20 ms step, what the real robot is sent through
+    for seed in range(5):
+        env = envs[task]
+        obs, _ = env.reset(seed=seed)
+        policy, previous = scripted_policy(env, noise=0.01, seed=seed), sim_aloha.START_POSE
+        for t in range(env.episode_len):
+            action = policy(obs)
+            np.testing.assert_allclose(safety(action, previous), action, atol=1e-12, err_msg=f"{task} seed {seed} step {t}")
+            previous = action
+            obs, *_ = env.step(action)
+
+
+def test_a_link_driven_into_the_table_stops_at_it(envs):
+    env = envs["transfer_cube"]
+    m = env.model
+    wrist = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "left/wrist_link")
+    target = np.array([0, 1.2, 0.3, 0, -1.8, 0])  # shoulder forward, gripper pointing up: the forearm leads
+    free = mujoco.MjData(m)
+    free.qpos[env.arm_qadr[:6]] = target
+    mujoco.mj_kinematics(m, free)
+    assert free.xpos[wrist][2] < -0.1  # the commanded pose puts the wrist 10 cm under the table top
+    env.reset(seed=0)
+    action = sim_aloha.START_POSE.copy()
+    action[:6] = target
+    for _ in range(100):
+        env.step(action)
+    assert 0.015 < env.data.xpos[wrist][2] < 0.03  # it rests on the table (link radius 2.2 cm)
+    table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
+    arm_geoms = {g for g in range(m.ngeom) if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]) or "").startswith("left/")}
+    assert any({g1, g2} & arm_geoms and table in (g1, g2) for g1, g2 in env.data.contact.geom[:env.data.ncon])
+
+
+def test_arms_have_mass_and_servos_hold_them(envs):
+    env = envs["transfer_cube"]
+    m = env.model
+    assert not m.body_gravcomp.any()
+    arm_mass = sum(m.body_mass[b] for b in range(m.nbody) if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith("left/"))
+    assert 2.5 < arm_mass < 4.0  # a ViperX 300 arm is about 3 kg
+    obs, _ = env.reset(seed=0)
+    ik = sim_aloha.ArmIK(env, "left")
+    tool_commanded = ik.forward(sim_aloha.ARM_START[:6])[0]
+    for _ in range(50):
+        obs, *_ = env.step(sim_aloha.START_POSE)
+    tool = env.data.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "left/tool")]
+    assert 0.0005 < np.linalg.norm(tool - tool_commanded) < 0.005  # it sags under gravity, by millimetres
+
+
+def test_sim_gripper_reads_as_aloha(envs):
+    env = envs["transfer_cube"]
+    env.reset(seed=0)
+    m, d = env.model, env.data
+    pads = [np.flatnonzero(m.geom_bodyid == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"left/{f}"))[0] for f in ("finger_a", "finger_b")]
+    for position in (sim_aloha.FINGER_TOUCH, 0.03, 0.045, sim_aloha.ALOHA_FINGER_OPEN):
+        d.qpos[env.finger_qadr[0]] = position
+        mujoco.mj_forward(m, d)
+        gap = np.linalg.norm(d.geom_xpos[pads[0]] - d.geom_xpos[pads[1]]) - 2 * m.geom_size[pads[0]][1]
+        assert gap == pytest.approx(2 * (position - sim_aloha.FINGER_TOUCH), abs=1e-9)  # pads meet at FINGER_TOUCH
+        assert env._observe()["qpos"][6] == pytest.approx((position - 0.01844) / (0.0580 - 0.01844))  # ALOHA's formula
+    # the 4 cm cube held by the right gripper reads about 0.60 (0.61 in ACT's scene); start pose 0.10 as ACT's
+    obs, _ = env.reset(seed=0)
+    assert obs["qpos"][6] == pytest.approx(0.10, abs=0.002)
+    policy = scripted_policy(env)
+    for _ in range(130):
+        obs, *_ = env.step(policy(obs))
+    assert 0.57 < obs["qpos"][13] < 0.63
+
+
+def test_gripper_takes_a_realistic_time_to_close(envs):
+    env = envs["transfer_cube"]
+    obs, _ = env.reset(seed=0)
+    action = sim_aloha.START_POSE.copy()
+    action[[6, 13]] = 1.0
+    for _ in range(50):
+        obs, *_ = env.step(action)
+    assert obs["qpos"][6] > 0.99
+    action[[6, 13]] = 0.0
+    steps = 0
+    while obs["qpos"][6] > 0.1 + 0.1 * 0.9:  # 90% of the way to the pads touching (0.095)
+        obs, *_ = env.step(action)
+        steps += 1
+    assert 10 <= steps <= 30  # 0.2..0.6 s at 50 Hz; a real ALOHA gripper closes in about half a second
 
 
 # ---------------------------------------------------------------------------------------------------

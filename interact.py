@@ -164,6 +164,51 @@ def sinusoid_2d(h, w, d):
     return torch.cat([encode(y), encode(x)], dim=-1).flatten(0, 1)  # (h * w, d)
 
 
+class Dropout(nn.Dropout):
+    """nn.Dropout with a cheaper random mask. On a CPU torch draws random numbers one at a time (about
+    4 ns each): at the cpu preset, nn.Dropout was half the time of the transformer layers. Here one 64-bit
+    draw gives the 16-bit numbers of four elements; an element is kept when its number is at or above p's
+    quantile, so P(keep) = 1 - p to within 1/65536, and kept elements are scaled by 1 / (1 - p)."""
+
+    def forward(self, x):
+        if not self.training or self.p == 0:
+            return x
+        n = x.numel()
+        draws = torch.randint(-2 ** 63, 2 ** 63 - 1, ((n + 3) // 4,), dtype=torch.int64, device=x.device)
+        keep = draws.view(torch.int16)[:n].view(x.shape) >= round(-2 ** 15 + self.p * 2 ** 16)  # (x.shape) bool
+        return x * (keep.to(x.dtype) / (1 - self.p))  # the scaled mask needs no gradient: one op to backpropagate
+
+
+class Attention(nn.Module):
+    """Multi-head attention, softmax(Q K^T / sqrt(d_head)) V, with dropout on the attention weights.
+    The same computation and parameter names as nn.MultiheadAttention(batch_first=True), so its weights
+    load here (tested equal), with the cheaper Dropout."""
+
+    def __init__(self, d_model, n_heads, dropout):
+        super().__init__()
+        self.n_heads = n_heads
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * d_model, d_model))  # W_q, W_k, W_v stacked
+        self.in_proj_bias = nn.Parameter(torch.zeros(3 * d_model))
+        self.out_proj = nn.Linear(d_model, d_model)
+        self.dropout = Dropout(dropout)
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def forward(self, query, key, value, key_padding_mask=None, need_weights=False):
+        """query (B, S_q, D), key and value (B, S_k, D); key_padding_mask (B, S_k), True = ignore.
+        Returns the output (B, S_q, D) and, if need_weights, the weights averaged over heads (B, S_q, S_k)."""
+        b, d, h = query.shape[0], query.shape[-1], self.n_heads
+        w, bias = self.in_proj_weight.chunk(3), self.in_proj_bias.chunk(3)
+        q, k, v = [F.linear(x, w[i], bias[i]).view(b, -1, h, d // h).transpose(1, 2)  # (B, heads, S, D/heads)
+                   for i, x in enumerate((query, key, value))]
+        scores = q @ k.transpose(-2, -1) / math.sqrt(d // h)  # (B, heads, S_q, S_k)
+        if key_padding_mask is not None:
+            scores = scores.masked_fill(key_padding_mask[:, None, None], float("-inf"))
+        weights = scores.softmax(-1)  # (B, heads, S_q, S_k)
+        out = (self.dropout(weights) @ v).transpose(1, 2).reshape(b, -1, d)  # (B, S_q, D)
+        return self.out_proj(out), (weights.mean(1) if need_weights else None)
+
+
 class EncoderLayer(nn.Module):
     """Pre-norm transformer layer: self-attention + feed-forward. Positions are added to queries and
     keys at every layer (DETR/ACT style), not to values. Pre-norm trains from scratch more stably at
@@ -172,15 +217,15 @@ class EncoderLayer(nn.Module):
     def __init__(self, cfg):
         super().__init__()
         self.norm1 = nn.LayerNorm(cfg.d_model)
-        self.attn = nn.MultiheadAttention(cfg.d_model, cfg.n_heads, dropout=cfg.dropout, batch_first=True)
+        self.attn = Attention(cfg.d_model, cfg.n_heads, cfg.dropout)
         self.norm2 = nn.LayerNorm(cfg.d_model)
-        self.ff = nn.Sequential(nn.Linear(cfg.d_model, cfg.dim_feedforward), nn.ReLU(), nn.Dropout(cfg.dropout),
+        self.ff = nn.Sequential(nn.Linear(cfg.d_model, cfg.dim_feedforward), nn.ReLU(), Dropout(cfg.dropout),
                                 nn.Linear(cfg.dim_feedforward, cfg.d_model))
-        self.dropout = nn.Dropout(cfg.dropout)
+        self.dropout = Dropout(cfg.dropout)
 
     def forward(self, x, pos, key_padding_mask=None):  # x, pos: (B, S, D); mask: (B, S) True = ignore
         h = self.norm1(x)
-        x = x + self.dropout(self.attn(h + pos, h + pos, h, key_padding_mask=key_padding_mask, need_weights=False)[0])
+        x = x + self.dropout(self.attn(h + pos, h + pos, h, key_padding_mask=key_padding_mask)[0])
         return x + self.dropout(self.ff(self.norm2(x)))  # (B, S, D)
 
 
@@ -192,17 +237,17 @@ class DecoderLayer(nn.Module):
         super().__init__()
         d = cfg.d_model
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
-        self.self_attn = nn.MultiheadAttention(d, cfg.n_heads, dropout=cfg.dropout, batch_first=True)
-        self.cross_attn = nn.MultiheadAttention(d, cfg.n_heads, dropout=cfg.dropout, batch_first=True)
-        self.ff = nn.Sequential(nn.Linear(d, cfg.dim_feedforward), nn.ReLU(), nn.Dropout(cfg.dropout),
+        self.self_attn = Attention(d, cfg.n_heads, cfg.dropout)
+        self.cross_attn = Attention(d, cfg.n_heads, cfg.dropout)
+        self.ff = nn.Sequential(nn.Linear(d, cfg.dim_feedforward), nn.ReLU(), Dropout(cfg.dropout),
                                 nn.Linear(cfg.dim_feedforward, d))
-        self.dropout = nn.Dropout(cfg.dropout)
+        self.dropout = Dropout(cfg.dropout)
 
     def forward(self, x, query_pos, memory, memory_pos, attention=None):
         """x, query_pos (B, k, D); memory, memory_pos (B, S, D). `attention`: a list to append the
         cross-attention weights to, (B, k, S) averaged over heads (for record_attention)."""
         h = self.norm1(x)
-        x = x + self.dropout(self.self_attn(h + query_pos, h + query_pos, h, need_weights=False)[0])
+        x = x + self.dropout(self.self_attn(h + query_pos, h + query_pos, h)[0])
         h = self.norm2(x)
         out, weights = self.cross_attn(h + query_pos, memory + memory_pos, memory, need_weights=attention is not None)
         if attention is not None:

@@ -14,8 +14,8 @@ import torch
 
 import sim_aloha
 import train as train_py
-from interact import (ACT, ChunkExecutor, InterACT, InterACTConfig, Policy, ResNet18, TemporalEnsembler,
-                      kl_divergence, load_policy, load_torchvision_resnet18, save_policy)
+from interact import (ACT, Attention, ChunkExecutor, Dropout, InterACT, InterACTConfig, Policy, ResNet18,
+                      TemporalEnsembler, kl_divergence, load_policy, load_torchvision_resnet18, save_policy)
 from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, LoopTimer, SafetyFilter, normalize_gripper, scripted_policy,
                        unnormalize_gripper)
 
@@ -215,6 +215,39 @@ def test_sinusoid_2d_tells_every_position_apart():
     flat = sinusoid_2d(4, 5, 128)  # the cpu preset's map and width
     distances = torch.cdist(flat, flat) + torch.eye(20) * 99
     assert distances.min() > 0.5  # no two of the 20 positions share an encoding
+
+
+def test_attention_equals_torch_multihead_attention():
+    # the same weights in nn.MultiheadAttention and our Attention give the same outputs and weights
+    torch.manual_seed(0)
+    ref = torch.nn.MultiheadAttention(32, 4, batch_first=True).eval()
+    ours = Attention(32, 4, dropout=0.1).eval()
+    ours.load_state_dict(ref.state_dict())
+    q, kv = torch.randn(3, 5, 32), torch.randn(3, 9, 32)
+    mask = torch.zeros(3, 9, dtype=torch.bool)
+    mask[1, 6:] = True  # the last three keys of item 1 are padding
+    out_ref, w_ref = ref(q, kv, kv, key_padding_mask=mask, need_weights=True)
+    out, w = ours(q, kv, kv, key_padding_mask=mask, need_weights=True)
+    torch.testing.assert_close(out, out_ref, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(w, w_ref, atol=1e-6, rtol=1e-5)
+    assert w[1, :, 6:].abs().max() == 0 and ours(q, kv, kv)[1] is None
+
+
+def test_dropout_keeps_1_minus_p_and_scales_the_kept():
+    drop = Dropout(0.1)
+    x = torch.ones(200_000, requires_grad=True)
+    torch.manual_seed(0)
+    y = drop(x)
+    kept = y != 0
+    assert abs(kept.float().mean().item() - 0.9) < 0.003  # 600 draws of standard error 0.00067 would be 0.003
+    torch.testing.assert_close(y[kept], torch.full_like(y[kept], 1 / 0.9))
+    y.sum().backward()
+    torch.testing.assert_close(x.grad, kept.float() / 0.9)  # the gradient goes through the kept elements only
+    a, b = Dropout(0.1)(torch.ones(1000)), Dropout(0.1)(torch.ones(1000))
+    assert not torch.equal(a, b)  # a new mask every call
+    drop.eval()
+    assert drop(x) is x  # the identity at inference
+    assert Dropout(0.5)(torch.ones(100_000)).eq(0).float().mean().item() == pytest.approx(0.5, abs=0.01)
 
 
 def test_kl_closed_form():

@@ -330,6 +330,18 @@ def load_torchvision_resnet18(backbone, path):
     backbone.load_state_dict(state, strict=True)
 
 
+def resize_images(images, size):
+    """(..., 3, H, W) float images -> (..., 3, *size), by area averaging (each output pixel the mean of
+    the input pixels it covers: antialiased). Training data and Policy's camera frames go through it, so
+    a checkpoint sees frames of its training size from recordings, sim or robot cameras of any size."""
+    size = tuple(size)
+    if tuple(images.shape[-2:]) == size:
+        return images
+    lead = images.shape[:-3]
+    out = F.interpolate(images.reshape(-1, *images.shape[-3:]), size=size, mode="area")  # (n, 3, *size)
+    return out.reshape(*lead, 3, *size)
+
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -860,7 +872,8 @@ class Policy(nn.Module):
         return actions * self.action_std + self.action_mean
 
     def images_to_tensor(self, images, batch_size):
-        """dict camera -> (B, H, W, 3) uint8 -> (B, n_cam, 3, H, W) float in [0, 1], in config order."""
+        """dict camera -> (B, H, W, 3) uint8 of any size -> (B, n_cam, 3, H, W) float in [0, 1] at the
+        config's image size (resize_images, as the training data was), in config order."""
         missing = [c for c in self.model.cfg.cameras if c not in images]
         if missing:
             raise ValueError(f"images lacks cameras {missing}; got {sorted(images)}")
@@ -870,8 +883,9 @@ class Policy(nn.Module):
             if img.ndim != 4 or img.shape[0] != batch_size or img.shape[3] != 3 or img.dtype != np.uint8:
                 raise ValueError(f"images[{cam!r}] must be (H, W, 3) uint8, or (B={batch_size}, H, W, 3) with "
                                  f"a batch of qpos, got {img.shape} {img.dtype}")
-            frames.append(torch.from_numpy(np.ascontiguousarray(img)).permute(0, 3, 1, 2))  # (B, 3, H, W)
-        return torch.stack(frames, 1).float().div(255).to(self.qpos_mean.device)  # (B, n_cam, 3, H, W)
+            frame = torch.from_numpy(np.ascontiguousarray(img)).permute(0, 3, 1, 2).float().div(255)  # (B, 3, h, w)
+            frames.append(resize_images(frame, self.model.cfg.image_size))  # (B, 3, H, W)
+        return torch.stack(frames, 1).to(self.qpos_mean.device)  # (B, n_cam, 3, H, W)
 
     @torch.no_grad()
     def select_action(self, qpos, images):

@@ -5,6 +5,7 @@ Every test asserts a property that could be false; all are deterministic on a CP
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 
@@ -15,7 +16,8 @@ import torch
 import sim_aloha
 import train as train_py
 from interact import (ACT, Attention, ChunkExecutor, Dropout, InterACT, InterACTConfig, Policy, ResNet18,
-                      TemporalEnsembler, kl_divergence, load_policy, load_torchvision_resnet18, save_policy)
+                      TemporalEnsembler, kl_divergence, load_policy, load_torchvision_resnet18, resize_images,
+                      save_policy)
 from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, LoopTimer, SafetyFilter, normalize_gripper, scripted_policy,
                        unnormalize_gripper)
 
@@ -379,7 +381,7 @@ def test_policy_unnormalizes_and_executes_chunks():
     policy = make_policy("chunk", chunk_steps=3)
     cfg = policy.model.cfg
     qpos = np.linspace(-1, 1, 14)
-    image = (np.arange(64 * 64 * 3) % 251).astype(np.uint8).reshape(64, 64, 3)
+    image = (np.arange(48 * 64 * 3) % 251).astype(np.uint8).reshape(48, 64, 3)  # the config's image size
     # the expected chunk, computed by hand from the model's normalised output
     with torch.no_grad():
         q = (torch.tensor(qpos, dtype=torch.float32) - 0.5) / 2.0
@@ -827,10 +829,13 @@ def test_collect_refuses_cached_episodes_of_another_length(demo_dir):
 
 def test_episode_file_roundtrip(tmp_path, demo_dir):
     ep = train_py.read_episode(train_py.episode_files(demo_dir)[0])
-    path = str(tmp_path / "copy.npz")
+    path = str(tmp_path / "copy")
     train_py.write_episode(path, ep)
+    assert os.path.isfile(os.path.join(path, "observations", "images", "top.npy"))  # ACT's tree, as folders
     back = train_py.read_episode(path)
-    assert set(back) == set(ep) and all(np.array_equal(back[k], ep[k]) for k in ep)
+    assert set(back) == set(ep) and all(np.array_equal(back[k], ep[k]) and back[k].dtype == ep[k].dtype for k in ep)
+    lazy = train_py.open_episode(path)
+    np.testing.assert_array_equal(lazy.read("observations/images/top", 7, 9), ep["observations/images/top"][7:9])
 
 
 def test_act_hdf5_episode_reads_back_identically(tmp_path, demo_dir):
@@ -852,15 +857,22 @@ def test_hdf5_without_h5py_says_so(tmp_path, monkeypatch):
 
 
 def test_no_partial_file_after_a_crash(tmp_path, monkeypatch):
-    def crash_midway(f, **arrays):
-        f.write(b"PK\x03\x04 half an archive")
-        raise KeyboardInterrupt  # the process is killed while writing
+    real_save, saved = np.save, []
 
-    monkeypatch.setattr(np, "savez_compressed", crash_midway)
+    def crash_midway(file, value):
+        if saved:
+            raise KeyboardInterrupt  # the process is killed while writing the second array
+        saved.append(file)
+        real_save(file, value)
+
+    monkeypatch.setattr(np, "save", crash_midway)
     with pytest.raises(KeyboardInterrupt):
-        train_py.write_episode(str(tmp_path / "episode_000000.npz"), {"action": np.zeros((3, 14))})
-    assert os.listdir(tmp_path) == []
+        train_py.write_episode(str(tmp_path / "episode_000000"), {"action": np.zeros((3, 14)), "observations/qpos": np.zeros((3, 14))})
+    assert train_py.episode_files(str(tmp_path)) == []  # the half-written episode is not an episode
     monkeypatch.undo()
+    train_py.write_episode(str(tmp_path / "episode_000000"), {"action": np.zeros((3, 14))})  # a retry replaces it
+    assert train_py.episode_files(str(tmp_path)) == [str(tmp_path / "episode_000000")]
+    shutil.rmtree(tmp_path / "episode_000000")
     # a checkpoint being overwritten: the old one survives a crash intact
     from interact import atomic_save
     ckpt = tmp_path / "checkpoint.pt"
@@ -1018,16 +1030,21 @@ def test_flags_after_the_command_are_honoured():
 
 def test_bad_episode_files_are_named(tmp_path, demo_dir, capsys):
     corrupt = tmp_path / "corrupt"
-    corrupt.mkdir()
-    (corrupt / "episode_000000.npz").write_bytes(b"PK\x03\x04 not really a zip")
-    with pytest.raises(train_py.CommandError, match=r"cannot read episode .*episode_000000.npz"):
+    (corrupt / "episode_000000").mkdir(parents=True)
+    (corrupt / "episode_000000" / "action.npy").write_bytes(b"\x93NUMPY not really an array")
+    with pytest.raises(train_py.CommandError, match=r"cannot read episode .*episode_000000"):
         train_py.EpisodeData(str(corrupt), ("top",))
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "episode_000000.npz").write_bytes(b"PK")
+    with pytest.raises(train_py.CommandError, match=r"holds .npz episodes, written by an older version of collect"):
+        train_py.EpisodeData(str(old), ("top",))
     nan = tmp_path / "nan"
     nan.mkdir()
     ep = train_py.read_episode(train_py.episode_files(demo_dir)[0])
     ep["observations/qpos"][7, 3] = np.nan
-    train_py.write_episode(str(nan / "episode_000000.npz"), ep)
-    with pytest.raises(train_py.CommandError, match=r"episode_000000.npz: observations/qpos has NaN or inf at frame 7"):
+    train_py.write_episode(str(nan / "episode_000000"), ep)
+    with pytest.raises(train_py.CommandError, match=r"episode_000000: observations/qpos has NaN or inf at frame 7"):
         train_py.EpisodeData(str(nan), ("top",))
     with pytest.raises(train_py.CommandError, match=r"has no images for camera 'angle'; it has \['top'\]"):
         train_py.EpisodeData(demo_dir, ("angle",))
@@ -1047,6 +1064,166 @@ def test_float64_episodes_train(tmp_path, demo_dir):
         train_py.write_episode(str(data / os.path.basename(f)), ep)
     ckpt = train_py.train(str(data), policy_name="act", out=str(tmp_path / "o"), steps=1, preset="tiny")
     assert torch.load(ckpt, weights_only=True)["step"] == 1
+
+
+ALOHA_CAMERAS = ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")
+
+
+def aloha_frames(length, size, seed):
+    """Smooth synthetic camera frames (T, H, W, 3) uint8: JPEG keeps them within a few levels."""
+    h, w = size
+    y, x = np.mgrid[0:h, 0:w] / max(h, w)
+    phase = np.random.default_rng(seed).uniform(0, 6, (length, 1, 1, 3))
+    return (127 + 100 * np.sin(4 * x[None, ..., None] + 3 * y[None, ..., None] + phase)).astype(np.uint8)
+
+
+def write_aloha_recording(path, length, size=(48, 64), compress=False, seed=0):
+    """An episode in real ALOHA's layout: float64 arrays, four cameras, raw or JPEG-compressed frames
+    zero-padded to one length with compress_len. Returns the raw frames {camera: (T, H, W, 3)}."""
+    h5py = pytest.importorskip("h5py")  # optional dependency
+    cv2 = pytest.importorskip("cv2") if compress else None  # optional dependency, OpenCV
+    rng = np.random.default_rng(seed)
+    frames = {cam: aloha_frames(length, size, seed * 10 + i) for i, cam in enumerate(ALOHA_CAMERAS)}
+    with h5py.File(path, "w") as f:
+        f.attrs["sim"], f.attrs["compress"] = False, compress
+        for name in ("observations/qpos", "observations/qvel", "observations/effort", "action"):
+            f[name] = rng.normal(size=(length, 14))  # float64, as many converters write
+        if compress:
+            encoded = {cam: [cv2.imencode(".jpg", frame)[1].ravel() for frame in frames[cam]] for cam in ALOHA_CAMERAS}
+            padded = max(len(b) for bs in encoded.values() for b in bs)
+            for cam, bs in encoded.items():
+                f[f"observations/images/{cam}"] = np.stack([np.pad(b, (0, padded - len(b))) for b in bs])  # (T, L)
+            f["compress_len"] = np.array([[len(b) for b in encoded[cam]] for cam in ALOHA_CAMERAS], np.float32)
+        else:
+            for cam in ALOHA_CAMERAS:
+                f[f"observations/images/{cam}"] = frames[cam]  # (T, H, W, 3) uint8
+    return frames
+
+
+def eager_item(path, cameras, t, k, size):
+    """What a training item must hold, from the whole episode read at once (the reference for lazy reads)."""
+    ep = train_py.read_episode(path)
+    frames = np.stack([train_py.decode_frame(ep[f"observations/images/{c}"][t], path) for c in cameras])
+    images = resize_images(torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255, size)
+    n = min(k, len(ep["action"]) - t)
+    actions = np.zeros((k, 14), np.float32)
+    actions[:n] = ep["action"][t:t + n]
+    return torch.from_numpy(ep["observations/qpos"][t].astype(np.float32)), images, torch.from_numpy(actions)
+
+
+@pytest.mark.parametrize("compress", [False, True], ids=["raw", "jpeg"])
+def test_aloha_recordings_read_lazily_at_any_size(tmp_path, compress):
+    data = tmp_path / "aloha"
+    data.mkdir()
+    raw = [write_aloha_recording(str(data / f"episode_{i}.hdf5"), length, (48, 64), compress, seed=i)
+           for i, length in enumerate((30, 45))]  # two lengths
+    cams = ("cam_high", "cam_right_wrist")
+    dataset = train_py.EpisodeData(str(data), cams, chunk_size=10, image_size=(24, 32))
+    assert dataset.recorded_size == (48, 64) and list(dataset.lengths) == [30, 45]
+    assert all(a.dtype == np.float32 for a in dataset.qpos + dataset.actions)  # from float64
+    for e, t in [(0, 0), (0, 25), (1, 44)]:  # 25 and 44: chunks running past the episode's end
+        qpos, images, actions, is_pad = dataset[(e, t)]
+        ref_qpos, ref_images, ref_actions = eager_item(dataset.files[e], cams, t, 10, (24, 32))
+        assert images.shape == (2, 3, 24, 32)
+        torch.testing.assert_close(qpos, ref_qpos)
+        torch.testing.assert_close(images, ref_images)
+        torch.testing.assert_close(actions, ref_actions)
+        assert is_pad.tolist() == [t + i >= dataset.lengths[e] for i in range(10)]
+    # the frames are the recorded ones: JPEG within a few levels, raw exactly
+    frame = dataset.frame(1, "cam_right_wrist", 44).astype(int)
+    assert np.abs(frame - raw[1]["cam_right_wrist"][44]).mean() < (3 if compress else 1e-9)
+    with pytest.raises(train_py.CommandError, match=r"no images for camera 'top'; it has \['cam_high', 'cam_left_wrist'"):
+        train_py.EpisodeData(str(data), ("top",))
+
+
+def test_jpeg_frames_without_opencv_say_so(monkeypatch):
+    monkeypatch.setitem(sys.modules, "cv2", None)  # import cv2 now fails
+    with pytest.raises(train_py.CommandError, match=r"rec.hdf5 holds JPEG-compressed frames; .*pip install opencv-python-headless"):
+        train_py.decode_frame(np.zeros(100, np.uint8), "rec.hdf5")
+
+
+def test_training_items_read_only_their_own_frames(demo_dir, monkeypatch):
+    reads = []
+    real_read = train_py.NpyEpisode.read
+    monkeypatch.setattr(train_py.NpyEpisode, "read", lambda self, name, start=None, stop=None: (
+        reads.append((name, start, stop)), real_read(self, name, start, stop))[1])
+    dataset = train_py.EpisodeData(demo_dir, ("top",), chunk_size=50)
+    assert all(not n.startswith("observations/images") or (stop - start) == 1 for n, start, stop in reads)
+    reads.clear()
+    batch = dataset.sample(4, torch.Generator().manual_seed(0))
+    assert len(reads) == 4 and all(n == "observations/images/top" and stop == start + 1 for n, start, stop in reads)
+    # and equal what reading whole episodes gives
+    items = dataset.sample_items(4, torch.Generator().manual_seed(0))
+    for row, (e, t) in enumerate(items):
+        ref_qpos, ref_images, ref_actions = eager_item(dataset.files[e], ("top",), t, 50, dataset.image_size)
+        torch.testing.assert_close(batch[1][row], ref_images)
+        torch.testing.assert_close(batch[2][row], ref_actions)
+
+
+def test_loader_workers_give_the_same_batches(demo_dir):
+    dataset = train_py.EpisodeData(demo_dir, ("top",), chunk_size=20, image_size=(24, 32))
+    alone = list(train_py.batches(dataset, 3, seed=5, rank=0, start=2, steps=6, workers=0))
+    workers = list(train_py.batches(dataset, 3, seed=5, rank=0, start=2, steps=6, workers=2))
+    assert len(alone) == len(workers) == 4
+    for a, b in zip(alone, workers):
+        for x, y in zip(a, b):
+            assert torch.equal(x, y)
+    assert not torch.equal(alone[0][0], alone[1][0])  # each step its own batch
+
+
+def test_streaming_stats_equal_numpy():
+    rng = np.random.default_rng(0)
+    parts = [rng.normal(3, 2, size=(n, 14)) for n in (5, 40, 17)]
+    stats = train_py.RunningStats()
+    for p in parts:
+        stats.add(p)
+    mean, std = stats.mean_std()
+    allx = np.concatenate(parts)
+    np.testing.assert_allclose(mean, allx.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(std, allx.std(0), rtol=1e-5)
+
+
+def test_resize_images_is_area_averaging():
+    x = torch.arange(16.0).reshape(1, 1, 4, 4).expand(2, 3, 4, 4)  # (B, 3, 4, 4)
+    out = resize_images(x, (2, 2))
+    torch.testing.assert_close(out[0, 0], torch.tensor([[2.5, 4.5], [10.5, 12.5]]))  # the 2x2 block means
+    assert resize_images(x, (4, 4)) is x
+
+
+def test_checkpoint_image_size_and_policy_resizes_camera_frames(tmp_path, demo_dir):
+    ckpt = train_py.train(demo_dir, policy_name="act", out=str(tmp_path / "o"), steps=1, preset="tiny", image_size=(24, 32))
+    loaded = torch.load(ckpt, weights_only=True)
+    assert tuple(loaded["config"]["image_size"]) == (24, 32)
+    policy = load_policy(ckpt).eval()
+    frame = aloha_frames(1, (48, 64), 0)[0]  # a camera frame at the recorded size
+    small = resize_images(torch.from_numpy(frame).permute(2, 0, 1)[None].float() / 255, (24, 32))
+    small = (small[0].permute(1, 2, 0) * 255).round().clamp(0, 255).byte().numpy()
+    policy.reset()
+    a = policy.select_action(np.zeros(14), {"top": frame})
+    policy.reset()
+    b = policy.select_action(np.zeros(14), {"top": small})
+    np.testing.assert_allclose(a, b, atol=0.05)  # the same picture, at either size (b lost some rounding)
+    with pytest.raises(train_py.CommandError, match="image_size must be"):
+        train_py.train(demo_dir, out=str(tmp_path / "p"), steps=1, preset="tiny", image_size=(0, 32))
+
+
+def test_backbone_weights_are_loaded_before_training(tmp_path, demo_dir):
+    torch.manual_seed(123)
+    pretrained = ResNet18().state_dict()
+    pretrained["fc.weight"] = torch.zeros(1000, 512)  # torchvision files have a classifier: dropped
+    pretrained["bn1.num_batches_tracked"] = torch.tensor(0)
+    path = tmp_path / "resnet18.pth"
+    torch.save(pretrained, path)
+    ckpt = train_py.train(demo_dir, policy_name="act", out=str(tmp_path / "o"), steps=1, preset="tiny",
+                          backbone_weights=str(path))
+    state = torch.load(ckpt, weights_only=True)["model"]
+    w, w0 = state["model.visual.backbone.layer1.0.conv1.weight"], pretrained["layer1.0.conv1.weight"]
+    assert (w - w0).abs().max() < 1e-3 < (ResNet18().layer1[0].conv1.weight - w0).abs().max()  # one step from the file's
+    torch.save({"conv1.weight": torch.zeros(3)}, tmp_path / "bad.pth")
+    with pytest.raises(train_py.CommandError, match="cannot load backbone weights .*bad.pth"):
+        train_py.train(demo_dir, out=str(tmp_path / "p"), steps=1, preset="tiny", backbone_weights=str(tmp_path / "bad.pth"))
+    with pytest.raises(train_py.CommandError, match="backbone weights .*missing.pth.* do not exist"):
+        train_py.train(demo_dir, out=str(tmp_path / "p"), steps=1, preset="tiny", backbone_weights=str(tmp_path / "missing.pth"))
 
 
 def write_result(results, task, variant, seed, ensemble, chunk=None):

@@ -20,6 +20,8 @@ import glob
 import json
 import math
 import os
+import shutil
+import subprocess
 import sys
 import time
 
@@ -27,7 +29,8 @@ import numpy as np
 import torch
 
 import sim_aloha
-from interact import MODELS, InterACT, InterACTConfig, Policy, atomic_save, policy_from_checkpoint, record_attention
+from interact import (MODELS, InterACT, InterACTConfig, Policy, atomic_save, load_torchvision_resnet18,
+                      policy_from_checkpoint, record_attention, resize_images)
 
 EVAL_SEED_OFFSET = 1_000_000  # evaluation seeds start here; demonstrations use seeds 0, 1, 2, ...
 MODES = ("ensemble", "chunk")  # execution modes: Policy(mode=...), eval, the main job, the experiment
@@ -41,47 +44,133 @@ class CommandError(Exception):
 
 
 # ----------------------------------------------------------------------------------------------------
-# Episode files. One .npz per episode with the array names of ACT's HDF5 layout:
-#   observations/qpos (T, 14), observations/qvel (T, 14), observations/images/<cam> (T, H, W, 3) uint8,
-#   action (T, 14), sim () bool. ACT/ALOHA .hdf5 episodes (real-robot recordings) are read too.
+# Episode files, in ACT's HDF5 layout (real ALOHA recordings use it too):
+#   observations/qpos (T, 14), observations/qvel (T, 14), action (T, 14) of any real dtype,
+#   observations/images/<cam> (T, H, W, 3) uint8, or, in a recording made with compression, (T, L) uint8:
+#   one JPEG byte string per frame, zero-padded to one length L, sim () bool.
+# Two containers: `.hdf5` files (ACT, ALOHA; read with the optional h5py), and what `collect` writes, the
+# same tree as a directory of .npy files (episode_000000/observations/images/top.npy, ...). Both are read
+# lazily: opening an episode reads no frame; a training item reads its own frames only.
 
 
 def write_episode(path, episode):
-    """Written atomically, so a killed run leaves no partial file."""
-    def savez(arrays, tmp):
-        with open(tmp, "wb") as f:  # a file object: given a name, numpy would append ".npz" to it
-            np.savez_compressed(f, **arrays)
-    atomic_save(episode, path, save=savez)
+    """episode {name: array} -> the directory `path`, one name.npy per array ("/" in a name: a folder).
+    Written into path.tmp and renamed, so a killed run leaves no partial episode."""
+    tmp = path + ".tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    for name, value in episode.items():
+        file = os.path.join(tmp, *name.split("/")) + ".npy"
+        os.makedirs(os.path.dirname(file), exist_ok=True)
+        np.save(file, np.asarray(value))
+    os.rename(tmp, path)
 
 
-def read_episode(path):
-    if path.endswith(".hdf5"):
+class NpyEpisode:
+    """A directory episode. Each array's header is read once; rows are read with one seek and one read,
+    not memory-mapped, so memory holds what was asked for and nothing more."""
+
+    def __init__(self, path):
+        self.path, self.arrays = path, {}  # name -> (file, dtype, shape, byte offset of row 0)
+        for file in sorted(glob.glob(os.path.join(path, "**", "*.npy"), recursive=True)):
+            header = np.load(file, mmap_mode="r")  # reads the header; dropped at once
+            name = os.path.relpath(file, path)[:-len(".npy")].replace(os.sep, "/")
+            self.arrays[name] = (file, header.dtype, header.shape, header.offset)
+            del header
+
+    def names(self):
+        return list(self.arrays)
+
+    def shape(self, name):
+        return self.arrays[name][2]
+
+    def read(self, name, start=None, stop=None):
+        file, dtype, shape, offset = self.arrays[name]
+        if not shape:
+            return np.fromfile(file, dtype, count=1, offset=offset).reshape(())
+        start, stop = start or 0, shape[0] if stop is None else stop
+        row = int(np.prod(shape[1:], dtype=np.int64))
+        data = np.fromfile(file, dtype, count=(stop - start) * row, offset=offset + start * row * dtype.itemsize)
+        return data.reshape(stop - start, *shape[1:])
+
+
+class HDF5Episode:
+    """An ACT/ALOHA .hdf5 episode, read with h5py by slicing its datasets. The file is opened in the
+    process that reads it (loader workers are separate processes, and an h5py handle cannot cross a fork
+    or be pickled)."""
+
+    def __init__(self, path):
+        h5py = self.h5py(path)
+        self.path, self.handle, self.pid, self.shapes, self.sim = path, None, None, {}, None
+        with h5py.File(path, "r") as f:
+            f.visititems(lambda name, item: self.shapes.__setitem__(name, item.shape)
+                         if isinstance(item, h5py.Dataset) else None)
+            if "sim" not in self.shapes:  # ACT keeps it as an attribute
+                self.shapes["sim"], self.sim = (), np.array(bool(f.attrs.get("sim", False)))
+
+    @staticmethod
+    def h5py(path):
         try:
             import h5py
         except ImportError:
             raise CommandError(f"{path} is an HDF5 episode; reading it needs h5py (pip install h5py)")
-        with h5py.File(path, "r") as f:
-            episode = {"observations/qpos": f["observations/qpos"][()], "observations/qvel": f["observations/qvel"][()],
-                       "action": f["action"][()], "sim": np.array(bool(f.attrs.get("sim", False)))}
-            for cam in f["observations/images"]:
-                episode[f"observations/images/{cam}"] = f[f"observations/images/{cam}"][()]
-        return episode
+        return h5py
+
+    def __getstate__(self):  # to a loader process: without the open file
+        return {**self.__dict__, "handle": None, "pid": None}
+
+    def file(self):
+        if self.pid != os.getpid():
+            self.handle, self.pid = self.h5py(self.path).File(self.path, "r"), os.getpid()
+        return self.handle
+
+    def names(self):
+        return list(self.shapes)
+
+    def shape(self, name):
+        return self.shapes[name]
+
+    def read(self, name, start=None, stop=None):
+        if name == "sim" and self.sim is not None:
+            return self.sim
+        dataset = self.file()[name]
+        return dataset[()] if not dataset.shape else dataset[start:stop]
+
+
+def open_episode(path):
+    """An episode file or directory -> an object with names(), shape(name) and read(name, start, stop)."""
     try:
-        with np.load(path, allow_pickle=False) as f:
-            return {k: f[k] for k in f.files}
-    except Exception as e:  # truncated zip, not an .npz, pickled objects, ...
+        return HDF5Episode(path) if path.endswith(".hdf5") else NpyEpisode(path)
+    except CommandError:
+        raise
+    except Exception as e:  # truncated or foreign files
         raise CommandError(f"cannot read episode {path}: {type(e).__name__}: {first_line(e)}") from e
+
+
+def read_episode(path):
+    """The whole episode as {name: array} (for tests and small tools; training reads lazily)."""
+    episode = open_episode(path)
+    return {name: episode.read(name) for name in episode.names()}
+
+
+def decode_frame(frame, path):
+    """One stored frame -> (H, W, 3) uint8: as is, or decoded from zero-padded JPEG bytes (ALOHA's
+    compressed recordings) with OpenCV, the library ALOHA's own tools use, if it is installed."""
+    if frame.ndim == 3:
+        return frame
+    try:
+        import cv2
+    except ImportError:
+        raise CommandError(f"{path} holds JPEG-compressed frames; decoding them needs OpenCV "
+                           f"(pip install opencv-python-headless)")
+    image = cv2.imdecode(frame, cv2.IMREAD_COLOR)  # trailing zero padding is ignored by the decoder
+    if image is None:
+        raise CommandError(f"{path}: a compressed frame is not a JPEG image")
+    return image  # channels in the order they were encoded in, as ALOHA's own loader
 
 
 def episode_length(path):
-    """Control steps of an episode file, reading only its actions."""
-    if path.endswith(".hdf5"):
-        return len(read_episode(path)["action"])
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            return len(f["action"])
-    except Exception as e:
-        raise CommandError(f"cannot read episode {path}: {type(e).__name__}: {first_line(e)}") from e
+    """Control steps of an episode, from its actions' shape."""
+    return open_episode(path).shape("action")[0]
 
 
 def first_line(exception):
@@ -89,7 +178,13 @@ def first_line(exception):
 
 
 def episode_files(directory):
-    return sorted(glob.glob(os.path.join(directory, "*.npz")) + glob.glob(os.path.join(directory, "*.hdf5")))
+    """The episodes in `directory`: sub-directories holding action.npy, and .hdf5 files."""
+    if glob.glob(os.path.join(directory, "*.npz")):
+        raise CommandError(f"{directory} holds .npz episodes, written by an older version of collect; they cannot "
+                           f"be read lazily: delete them and collect again")
+    dirs = [d for d in glob.glob(os.path.join(directory, "*"))  # (a .tmp one is an episode a crash cut short)
+            if not d.endswith(".tmp") and os.path.isfile(os.path.join(d, "action.npy"))]
+    return sorted(dirs + glob.glob(os.path.join(directory, "*.hdf5")))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -106,7 +201,7 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
             raise CommandError(f"{path} has {length} steps, expected episode_len={episode_len} (recorded by an "
                                f"older version?); delete {out} or choose another --out")
     while have < episodes:
-        path = os.path.join(out, f"episode_{seed:06d}.npz")
+        path = os.path.join(out, f"episode_{seed:06d}")
         if os.path.exists(path):
             seed += 1
             continue
@@ -139,70 +234,140 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
 
 # ----------------------------------------------------------------------------------------------------
 # Data: every item is an episode and a uniformly random start step, with the next k actions padded past
-# the episode's end (ACT's sampling). Everything is held in memory.
+# the episode's end (ACT's sampling). Only the low-dimensional arrays (qpos, actions: 112 bytes a step)
+# are held in memory; each item reads its own frames from disk, and resizes them to the training size.
 
 
 def check_episode(path, episode, cameras):
-    """An episode as training needs it, or a one-line error naming the file (and the frame): qpos and
-    action (T, 14) of any real dtype, finite, as float32; each camera's frames (T, H, W, 3) uint8."""
-    out = dict(episode)
-    t = None
+    """Reads an episode's qpos and action (T, 14) of any real dtype, finite, as float32, and checks that
+    each camera has T frames, (T, H, W, 3) uint8 or (T, L) uint8 JPEG bytes, without reading them. A
+    one-line error names the file (and the frame)."""
+    names, arrays = episode.names(), {}
     for key in ("observations/qpos", "action"):
-        if key not in episode:
-            raise CommandError(f"{path} has no {key!r}; expected ACT's layout ({', '.join(sorted(episode))} found)")
-        value = np.asarray(episode[key])
+        if key not in names:
+            raise CommandError(f"{path} has no {key!r}; expected ACT's layout ({', '.join(sorted(names))} found)")
+        value = episode.read(key)
         if value.ndim != 2 or value.shape[1] != 14 or not np.issubdtype(value.dtype, np.number):
             raise CommandError(f"{path}: {key} must be (T, 14) numbers, got {value.shape} {value.dtype}")
         bad = np.flatnonzero(~np.isfinite(value).all(1))
         if bad.size:
             raise CommandError(f"{path}: {key} has NaN or inf at frame {bad[0]} ({bad.size} frames in all)")
-        if t is not None and len(value) != t:
-            raise CommandError(f"{path}: action has {len(value)} frames but observations/qpos has {t}")
-        t, out[key] = len(value), value.astype(np.float32)
+        if arrays and len(value) != len(arrays["observations/qpos"]):
+            raise CommandError(f"{path}: action has {len(value)} frames but observations/qpos has {len(arrays['observations/qpos'])}")
+        arrays[key] = value.astype(np.float32)
+    t = len(arrays["action"])
     for cam in cameras:
         key = f"observations/images/{cam}"
-        if key not in episode:
-            present = sorted(k.rsplit("/", 1)[1] for k in episode if k.startswith("observations/images/"))
+        if key not in names:
+            present = sorted(n.rsplit("/", 1)[1] for n in names if n.startswith("observations/images/"))
             raise CommandError(f"{path} has no images for camera {cam!r}; it has {present}")
-        frames = episode[key]
-        if frames.shape[:1] != (t,) or frames.ndim != 4 or frames.shape[3] != 3 or frames.dtype != np.uint8:
-            raise CommandError(f"{path}: {key} must be ({t}, H, W, 3) uint8, got {frames.shape} {frames.dtype}")
-    return out
+        shape = episode.shape(key)
+        if shape[:1] != (t,) or len(shape) not in (2, 4) or (len(shape) == 4 and shape[3] != 3):
+            raise CommandError(f"{path}: {key} must be ({t}, H, W, 3) uint8 frames or ({t}, L) JPEG bytes, got {shape}")
+    return arrays
 
 
-class EpisodeData:
-    def __init__(self, directory, cameras):
+class RunningStats:
+    """Per-dimension mean and std over all frames, accumulated an episode at a time (float64 sums)."""
+
+    def __init__(self):
+        self.n, self.sum, self.sum_sq = 0, 0.0, 0.0
+
+    def add(self, x):  # (T, A)
+        x = x.astype(np.float64)
+        self.n, self.sum, self.sum_sq = self.n + len(x), self.sum + x.sum(0), self.sum_sq + (x * x).sum(0)
+
+    def mean_std(self):
+        mean = self.sum / self.n
+        return mean.astype(np.float32), np.sqrt(np.maximum(self.sum_sq / self.n - mean ** 2, 0)).astype(np.float32)
+
+
+class EpisodeData(torch.utils.data.Dataset):
+    """The episodes of a directory. An item (episode, t) -> qpos (14,), images (n_cam, 3, H, W) in [0, 1]
+    at `image_size` (default: as recorded), actions (k, 14) and is_pad (k,); qpos and actions not yet
+    normalised. Frames are read when an item asks for them, and resized by area averaging."""
+
+    def __init__(self, directory, cameras, chunk_size=50, image_size=None):
         files = episode_files(directory) if os.path.isdir(directory) else []
         if not files:
-            raise CommandError(f"no episodes (*.npz or *.hdf5) in {directory!r}; run `python train.py collect` first")
-        self.episodes = [check_episode(f, read_episode(f), cameras) for f in files]
-        self.cameras = cameras
-        self.image_size = self.episodes[0][f"observations/images/{cameras[0]}"].shape[1:3]
-        qpos = np.concatenate([ep["observations/qpos"] for ep in self.episodes])
-        action = np.concatenate([ep["action"] for ep in self.episodes])
-        self.stats = {"qpos_mean": qpos.mean(0), "qpos_std": np.clip(qpos.std(0), 1e-2, None),
-                      "action_mean": action.mean(0), "action_std": np.clip(action.std(0), 1e-2, None)}
-        self.lengths = np.array([len(ep["action"]) for ep in self.episodes])
+            raise CommandError(f"no episodes (episode directories or *.hdf5) in {directory!r}; run `python train.py collect` first")
+        self.files, self.cameras, self.chunk_size = files, tuple(cameras), chunk_size
+        self.episodes = [open_episode(f) for f in files]
+        qpos_stats, action_stats = RunningStats(), RunningStats()
+        self.qpos, self.actions = [], []
+        for path, episode in zip(files, self.episodes):
+            arrays = check_episode(path, episode, self.cameras)
+            self.qpos.append(arrays["observations/qpos"])
+            self.actions.append(arrays["action"])
+            qpos_stats.add(arrays["observations/qpos"])
+            action_stats.add(arrays["action"])
+        (qpos_mean, qpos_std), (action_mean, action_std) = qpos_stats.mean_std(), action_stats.mean_std()
+        self.stats = {"qpos_mean": qpos_mean, "qpos_std": np.clip(qpos_std, 1e-2, None),
+                      "action_mean": action_mean, "action_std": np.clip(action_std, 1e-2, None)}
+        self.lengths = np.array([len(a) for a in self.actions])
+        first = self.frame(0, self.cameras[0], 0)
+        self.recorded_size = first.shape[:2]
+        self.image_size = tuple(image_size or self.recorded_size)
 
-    def sample(self, batch_size, chunk_size, generator):
-        """A batch: qpos (B, 14), images (B, n_cam, 3, H, W) in [0, 1], actions (B, k, 14), is_pad (B, k);
-        qpos and actions not yet normalised."""
-        k = chunk_size
+    def frame(self, e, cam, t):  # (H, W, 3) uint8 as recorded
+        return decode_frame(self.episodes[e].read(f"observations/images/{cam}", t, t + 1)[0], self.files[e])
+
+    def __len__(self):
+        return len(self.files)
+
+    def __getitem__(self, item):
+        e, t = item
+        k, length = self.chunk_size, self.lengths[e]
+        chunk = np.zeros((k, 14), np.float32)
+        n = min(k, length - t)
+        chunk[:n] = self.actions[e][t:t + n]
+        frames = np.stack([self.frame(e, cam, t) for cam in self.cameras])  # (n_cam, H, W, 3)
+        images = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255)  # (n_cam, 3, H, W)
+        return (torch.from_numpy(self.qpos[e][t]), resize_images(images, self.image_size), torch.from_numpy(chunk),
+                torch.from_numpy(np.arange(k) >= n))
+
+    def sample_items(self, batch_size, generator):
+        """batch_size uniformly random (episode, start step) pairs."""
         eps = torch.randint(len(self.episodes), (batch_size,), generator=generator).tolist()
-        qpos, images, actions, is_pad = [], [], [], []
-        for e in eps:
-            ep, length = self.episodes[e], self.lengths[e]
-            t = int(torch.randint(length, (1,), generator=generator))
-            chunk = np.zeros((k, ep["action"].shape[1]), np.float32)
-            n = min(k, length - t)
-            chunk[:n] = ep["action"][t:t + n]
-            qpos.append(ep["observations/qpos"][t])
-            images.append(np.stack([ep[f"observations/images/{c}"][t] for c in self.cameras]))
-            actions.append(chunk)
-            is_pad.append(np.arange(k) >= n)
-        images = torch.from_numpy(np.stack(images)).permute(0, 1, 4, 2, 3).float().div_(255)  # (B, n_cam, 3, H, W)
-        return (torch.from_numpy(np.stack(qpos)), images, torch.from_numpy(np.stack(actions)),
-                torch.from_numpy(np.stack(is_pad)))
+        return [(e, int(torch.randint(int(self.lengths[e]), (1,), generator=generator))) for e in eps]
+
+    def sample(self, batch_size, generator):
+        """A batch, read in this process: qpos (B, 14), images (B, n_cam, 3, H, W), actions (B, k, 14), is_pad (B, k)."""
+        return collate_items([self[item] for item in self.sample_items(batch_size, generator)])
+
+
+def collate_items(items):
+    return tuple(torch.stack(column) for column in zip(*items))
+
+
+class StepBatches(torch.utils.data.Sampler):
+    """The items of each training step from `start` to `steps`, drawn from that step's own generator
+    (step_seed), so the batches do not depend on --workers and a resumed run draws what it would have."""
+
+    def __init__(self, dataset, batch_size, seed, rank, start, steps):
+        self.dataset, self.batch_size, self.seed, self.rank, self.start, self.steps = dataset, batch_size, seed, rank, start, steps
+
+    def __len__(self):
+        return self.steps - self.start
+
+    def __iter__(self):
+        for step in range(self.start, self.steps):
+            yield self.dataset.sample_items(self.batch_size, torch.Generator().manual_seed(step_seed(self.seed, self.rank, step)))
+
+
+def loader_worker_init(_):
+    """A loader process reads and resizes frames with ONE thread: torch's thread pool in each worker
+    would fight the trainer's for the same cores (measured: a second 2-thread torch process beside a
+    2-core training made it 10x slower)."""
+    torch.set_num_threads(1)
+
+
+def batches(dataset, batch_size, seed, rank, start, steps, workers=0):
+    """Each step's batch, in step order: read in this process (workers=0) or by `workers` loader
+    processes ahead of the trainer."""
+    return iter(torch.utils.data.DataLoader(
+        dataset, batch_sampler=StepBatches(dataset, batch_size, seed, rank, start, steps), num_workers=workers,
+        collate_fn=collate_items, worker_init_fn=loader_worker_init, prefetch_factor=2 if workers else None))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -276,9 +441,13 @@ def load_checkpoint(path):
 
 def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset="cpu", seed=0, cameras=("top",),
           batch_size=None, lr=None, no_cls=False, no_cross_segment=False, no_sync=False, resume=False,
-          save_every=500, log_every=100, device="auto", precision="auto", overrides=None):
+          save_every=500, log_every=100, device="auto", precision="auto", overrides=None, image_size=None, workers=0,
+          backbone_weights=None):
     """Train `policy_name` on the episodes in `data`; writes <out>/checkpoint.pt and <out>/log.jsonl and
-    returns the checkpoint's path. `overrides`: InterACTConfig fields over the preset's."""
+    returns the checkpoint's path. `overrides`: InterACTConfig fields over the preset's. `image_size`
+    (H, W): frames are resized to it on load (default: as recorded); it is stored in the checkpoint and
+    Policy resizes camera frames to it at run time. `workers`: loader processes reading frames ahead.
+    `backbone_weights`: a torchvision ResNet18 state-dict file loaded into the backbone before step 0."""
     bf16 = use_bf16(precision)
     rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
     device = pick_device(device)
@@ -296,18 +465,30 @@ def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset=
         raise CommandError(f"batch_size must be >= 1, got {batch_size}")
     if lr is not None and not (math.isfinite(lr) and lr > 0):
         raise CommandError(f"lr must be a finite number > 0, got {lr}")
-    dataset = EpisodeData(data, tuple(cameras))
-    try:  # built once, at the data's image size
+    if not isinstance(workers, int) or workers < 0:
+        raise CommandError(f"workers must be a whole number >= 0, got {workers!r}")
+    if image_size is not None and (len(image_size) != 2 or min(image_size) < 1):
+        raise CommandError(f"image_size must be (H, W) with H, W >= 1, got {image_size}")
+    if backbone_weights is not None and not os.path.isfile(backbone_weights):
+        raise CommandError(f"backbone weights {backbone_weights!r} do not exist")
+    dataset = EpisodeData(data, tuple(cameras), image_size=image_size)
+    try:  # built once, at the training image size
         cfg = build_config(preset, cameras, dataset.image_size, no_cls, no_cross_segment, no_sync,
                            **{**({"lr": lr, "lr_backbone": lr} if lr is not None else {}), **(overrides or {})})
     except (ValueError, TypeError) as e:
         raise CommandError(str(e)) from e
     batch_size = batch_size or cfg.batch_size
+    dataset.chunk_size = cfg.chunk_size  # the targets' length, known once the config is
     os.makedirs(out, exist_ok=True)
     ckpt_path = os.path.join(out, "checkpoint.pt")
 
     torch.manual_seed(seed)
     policy = Policy(MODELS[policy_name](cfg), dataset.stats).to(device)
+    if backbone_weights is not None and not (resume and os.path.exists(ckpt_path)):
+        try:
+            load_torchvision_resnet18(policy.model.visual.backbone, backbone_weights)
+        except Exception as e:  # not a state dict, or not a ResNet18's
+            raise CommandError(f"cannot load backbone weights {backbone_weights!r}: {type(e).__name__}: {first_line(e)}") from e
     optimizer = make_optimizer(policy.model, cfg)
     start = 0
     if resume and os.path.exists(ckpt_path):
@@ -333,11 +514,12 @@ def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset=
     t0, n_params = time.time(), sum(p.numel() for p in policy.model.parameters())
     if rank == 0:
         print(f"train {policy_name}: {n_params / 1e6:.1f}M parameters, {len(dataset.episodes)} episodes, "
-              f"images {tuple(dataset.image_size)}, steps {start}..{steps}, batch {batch_size} x {world}, {device}")
+              f"images {tuple(dataset.image_size)} (recorded {tuple(dataset.recorded_size)}), steps {start}..{steps}, "
+              f"batch {batch_size} x {world}, {device}, {workers} loader workers")
+    loader = batches(dataset, batch_size, seed, rank, start, steps, workers)
     for step in range(start, steps):
-        torch.manual_seed(step_seed(seed, rank, step))
-        generator = torch.Generator().manual_seed(step_seed(seed, rank, step))
-        qpos, images, actions, is_pad = dataset.sample(batch_size, cfg.chunk_size, generator)
+        torch.manual_seed(step_seed(seed, rank, step))  # dropout and CVAE noise; the batch has its own generator
+        qpos, images, actions, is_pad = next(loader)
         qpos = policy.normalize_qpos(qpos.to(device))
         actions = policy.normalize_actions(actions.to(device))
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
@@ -896,8 +1078,66 @@ def benchmark_eval(episodes=50):
     return report
 
 
+def tree_rss_mb(pid):
+    """Resident memory (MiB) of a process and all its descendants, from /proc (Linux). Pages shared
+    after fork (torch's libraries) count once per process, so this overstates the total."""
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            with open(f"/proc/{p}/status") as f:
+                total += next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+            with open(f"/proc/{p}/task/{p}/children") as f:
+                todo += [int(c) for c in f.read().split()]
+        except (OSError, StopIteration):
+            pass  # ended meanwhile
+    return total / 1024
+
+
+def benchmark_data(gigabytes=6.0, steps=40, directory=os.path.join("runs", "benchmark_data"), length=400):
+    """Training at 120x160 from a synthetic recording of four 480x640 cameras several times larger than
+    the trainer's memory: peak resident memory (trainer and loader processes together) and ms per step,
+    with --workers 0 and 2. The dataset is written to `directory` (about `gigabytes` GB) and deleted after."""
+    cams = ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")
+    n_episodes = max(1, round(gigabytes * 1e9 / (length * len(cams) * 480 * 640 * 3)))
+    shutil.rmtree(directory, ignore_errors=True)
+    os.makedirs(directory)
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 256, (480 + length, 640, 3), dtype=np.uint8)  # each step a shifted window of it
+    start = time.time()
+    for e in range(n_episodes):
+        frames = np.stack([base[t:t + 480] for t in range(length)])  # (T, 480, 640, 3)
+        write_episode(os.path.join(directory, f"episode_{e:06d}"), {
+            "observations/qpos": rng.normal(size=(length, 14)), "action": rng.normal(size=(length, 14)),
+            **{f"observations/images/{c}": frames for c in cams}})
+    size_gb = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(directory) for f in fs) / 1e9
+    print(f"data: {n_episodes} episodes x {length} steps x 4 cameras 480x640 = {size_gb:.1f} GB written in {time.time() - start:.0f} s")
+    results = {"dataset_gb": round(size_gb, 2), "episodes": n_episodes, "cameras": len(cams), "recorded": [480, 640],
+               "trained_at": [120, 160], "policy": "act", "steps": steps}
+    for workers in (0, 2):
+        out = os.path.join(directory, f"train_w{workers}")
+        cmd = [sys.executable, os.path.abspath(__file__), "train", "--data", directory, "--policy", "act",
+               "--cameras", *cams, "--image-size", "120", "160", "--steps", str(steps), "--log-every", "10",
+               "--save-every", str(steps), "--workers", str(workers), "--out", out]
+        proc, peak = subprocess.Popen(cmd, stdout=subprocess.DEVNULL), 0.0
+        while proc.poll() is None:
+            peak = max(peak, tree_rss_mb(proc.pid))
+            time.sleep(0.2)
+        if proc.returncode:
+            raise CommandError(f"benchmark training failed (exit {proc.returncode}): {' '.join(cmd)}")
+        log = [json.loads(line) for line in open(os.path.join(out, "log.jsonl"))]
+        first, last = log[0], log[-1]  # per-step average from the first logged step on, past the warm-up
+        ms = (last["ms_per_step"] * last["step"] - first["ms_per_step"] * first["step"]) / (last["step"] - first["step"])
+        results[f"workers_{workers}"] = {"peak_rss_mb": round(peak), "ms_per_step": round(ms)}
+        print(f"data: --workers {workers}: peak resident memory {peak:.0f} MiB (trainer + loaders), {ms:.0f} ms/step "
+              f"(ACT, 4 cameras at 120x160, batch 8)")
+    shutil.rmtree(directory)
+    return results
+
+
 def benchmark(parts=("sim", "model", "eval"), json_path=os.path.join("runs", "benchmark.json")):
-    """Sim, model and evaluation speed on this machine; printed and written to `json_path`."""
+    """Sim, model, evaluation (and, asked for, data loading) speed on this machine; printed and written
+    to `json_path`."""
     torch.set_num_threads(os.cpu_count() or 1)
     precisions = ("fp32", "bf16") if fast_bf16() else ("fp32",)
     report = {"machine": {"cores": os.cpu_count(), "torch": torch.__version__, "amx_bf16": fast_bf16()}}
@@ -907,6 +1147,8 @@ def benchmark(parts=("sim", "model", "eval"), json_path=os.path.join("runs", "be
         report["model"] = benchmark_model(precisions)
     if "eval" in parts:
         report["eval"] = benchmark_eval()
+    if "data" in parts:
+        report["data"] = benchmark_data()
     os.makedirs(os.path.dirname(json_path) or ".", exist_ok=True)
     write_json(json_path, report)
     print(f"benchmark: {json_path}")
@@ -921,6 +1163,13 @@ def positive_int(text):
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text}")
+    return value
+
+
+def non_negative_int(text):
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text}")
     return value
 
 
@@ -962,7 +1211,7 @@ def parse_args(argv):
     add_precision_and_device(main_flags, dest_prefix="main_")
     sub = p.add_subparsers(dest="command")
 
-    c = sub.add_parser("collect", help="scripted demonstrations, successful ones only, one .npz per episode")
+    c = sub.add_parser("collect", help="scripted demonstrations, successful ones only, one directory of .npy arrays per episode")
     c.add_argument("--task", required=True, help=f"one of {', '.join(sim_aloha.TASKS)}")
     c.add_argument("--episodes", type=positive_int, default=50, help="how many successful episodes to keep")
     c.add_argument("--out", required=True, help="directory for the episode files")
@@ -975,7 +1224,7 @@ def parse_args(argv):
 
     t = sub.add_parser("train", help="train a policy on a directory of episodes")
     add_precision_and_device(t)
-    t.add_argument("--data", required=True, help="directory of .npz (or ACT .hdf5) episodes")
+    t.add_argument("--data", required=True, help="directory of episodes: collect's episode directories, or ACT/ALOHA .hdf5 files")
     t.add_argument("--policy", choices=sorted(MODELS), default="interact", help="InterACT or the ACT baseline")
     t.add_argument("--no-cls", action="store_true", help="Table 2 ablation: no CLS tokens to the decoder")
     t.add_argument("--no-cross-segment", action="store_true", help="Table 2 ablation: no cross-segment encoder")
@@ -985,7 +1234,11 @@ def parse_args(argv):
     t.add_argument("--seed", type=int, default=0, help="seed of initialisation, batches and noise")
     t.add_argument("--batch-size", type=positive_int, help="per process (default: the preset's, 8)")
     t.add_argument("--lr", type=positive_float, help="learning rate of every parameter (default: the preset's)")
-    t.add_argument("--cameras", nargs="+", default=["top"], help="cameras the policy sees")
+    t.add_argument("--cameras", nargs="+", default=["top"], help="cameras the policy sees, by name (e.g. cam_high cam_left_wrist)")
+    t.add_argument("--image-size", nargs=2, type=positive_int, metavar=("H", "W"),
+                   help="resize frames to H W on load, e.g. 120 160 for 480x640 recordings (default: as recorded)")
+    t.add_argument("--workers", type=non_negative_int, default=0, help="loader processes reading frames ahead (0: in the trainer)")
+    t.add_argument("--backbone-weights", help="a torchvision ResNet18 state-dict file (e.g. ImageNet) to start the backbone from")
     t.add_argument("--out", default="runs/train", help="directory for checkpoint.pt and log.jsonl")
     t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     t.add_argument("--save-every", type=positive_int, default=500, help="checkpoint every N steps (and at the end)")
@@ -1024,8 +1277,8 @@ def parse_args(argv):
     add_precision_and_device(x)
 
     bm = sub.add_parser("benchmark", help="sim, model and evaluation speed on this machine (printed and JSON)")
-    bm.add_argument("--parts", nargs="+", choices=["sim", "model", "eval"], default=["sim", "model", "eval"],
-                    help="what to measure (default: all)")
+    bm.add_argument("--parts", nargs="+", choices=["sim", "model", "eval", "data"], default=["sim", "model", "eval"],
+                    help="what to measure (default: sim model eval; data writes and deletes a 6 GB synthetic recording)")
     bm.add_argument("--json", default=os.path.join("runs", "benchmark.json"), help="where the figures go")
     args = p.parse_args(argv)
     if getattr(args, "task", None) not in (None, *sim_aloha.TASKS):
@@ -1048,7 +1301,8 @@ def main(argv=None):
             train(args.data, policy_name=args.policy, out=args.out, steps=args.steps, preset=args.preset,
                   seed=args.seed, cameras=args.cameras, batch_size=args.batch_size, lr=args.lr, no_cls=args.no_cls,
                   no_cross_segment=args.no_cross_segment, no_sync=args.no_sync, resume=args.resume,
-                  save_every=args.save_every, log_every=args.log_every, device=args.device, precision=args.precision)
+                  save_every=args.save_every, log_every=args.log_every, device=args.device, precision=args.precision,
+                  image_size=args.image_size, workers=args.workers, backbone_weights=args.backbone_weights)
         elif args.command == "eval":
             evaluate(args.ckpt, args.episodes, args.task, "chunk" if args.chunk_exec else "ensemble", args.chunk_steps,
                      args.episode_len, out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"),

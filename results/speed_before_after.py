@@ -1,12 +1,13 @@
 """Before/after timing of the training step, inference and policy latency (README, "Model"):
-    python results/speed_before_after.py OLD_CHECKOUT old; python results/speed_before_after.py . new
-imports the interact.py in the folder given; "new" uses the fused AdamW that train.py now uses."""
+    python results/speed_before_after.py OLD_CHECKOUT LABEL [--unfused]; python results/speed_before_after.py . new
+imports the interact.py in the folder given and prints {LABEL: figures}; AdamW is the fused one that
+train.py uses, or with --unfused the per-parameter loop that train.py used before 2026-12-14."""
 import sys, time, json
 sys.path.insert(0, sys.argv[1])
 import numpy as np, torch
 import interact as I
 torch.set_num_threads(2)
-fused = sys.argv[2] == "new"
+fused = "--unfused" not in sys.argv[3:]
 def med(fn, n, warm=2):
     for _ in range(warm): fn()
     ts = []

@@ -4,8 +4,10 @@ One-file reference implementation of Lee et al., CoRL 2024 ("the paper"), and of
 is compared against (Zhao et al., RSS 2023). Read top to bottom, it follows the paper:
 
     configuration     InterACTConfig: Appendix C's hyperparameters, presets "paper", "cpu", "tiny"
-    primitives        sinusoidal positions, transformer encoder and decoder layers
-    backbone          ResNet18 with frozen batch norm; VisualTokens: images -> one visual segment
+    primitives        sinusoidal positions, Dropout (a cheaper mask), Attention, transformer encoder and
+                      decoder layers
+    backbone          ResNet18 with frozen batch norm; resize_images; VisualTokens: images -> one visual
+                      segment
     Sec. 3.1          hierarchical attention encoder: segment-wise + cross-segment layers, CLS tokens
                       (Algorithm 1), stacked interleaved
     Sec. 3.2          multi-arm decoder: two arm decoders and a synchronization block (Algorithm 2)

@@ -5,16 +5,22 @@
     policy = scripted_policy(env)                      # a scripted demonstration for this episode
     obs, reward, terminated, truncated, info = env.step(policy(obs))
 
-The scene is built in code as an MJCF string (primitive geoms, no mesh files). Two 6-DOF arms with
-ViperX 300 link lengths and joint ranges, each with a parallel two-finger gripper, face each other
-across a table (arm bases at x = -0.469 (left, arm1) and x = +0.469 (right, arm2), y = 0.5; table top
-at z = 0; ACT's frame). Position actuators; physics step 0.002 s, 10 physics steps a control step
-(50 Hz). Rendering has no shadows and no multisampling, so a small image costs about a millisecond.
+The scene is ACT's, built in code as an MJCF string (primitive geoms, no mesh files): two 6-DOF arms
+with ViperX 300 link lengths, joint ranges and link masses, each with a parallel two-finger gripper,
+face each other across a dark table (arm bases at x = -0.469 (left, arm1) and x = +0.469 (right, arm2),
+y = 0.5; table top at z = 0; ACT's frame); cameras placed and aimed as ACT's (`top` sees the whole table
+and both arms). Every link collides; no gravity compensation: position servos with the ViperX's
+torque limits hold the arms. Physics step 0.002 s, 10 physics steps a control step (50 Hz). Rendering
+has no shadows and no multisampling, so a small image costs about a millisecond.
 
 Observation and action layout, as ACT's (left arm first):
-    qpos, qvel (14,): per arm 6 joint angles (rad) + 1 gripper opening, normalised 0 closed .. 1 open
+    qpos, qvel (14,): per arm 6 joint angles (rad) + 1 gripper value, normalised 0 closed .. 1 open
+                      from the finger position exactly as on the real ALOHA (normalize_gripper)
     action (14,):     per arm 6 joint-position targets + 1 normalised gripper target; targets outside
                       the joint limits (gripper: outside 0..1) are clipped to them
+
+Scripted demonstrations (scripted_policy) follow end-effector waypoints with minimum-jerk timing,
+through IK; every action they send moves each joint by at most 0.1 rad a step (SafetyFilter's limit).
 
 Tasks (paper Sec. 4, Appendix A) and their subtasks, the columns of the paper's Table 1:
     transfer_cube:   right arm picks a 4 cm cube and hands it to the left arm in the air.

@@ -74,6 +74,9 @@ class NpyEpisode:
         for file in sorted(glob.glob(os.path.join(path, "**", "*.npy"), recursive=True)):
             header = np.load(file, mmap_mode="r")  # reads the header; dropped at once
             name = os.path.relpath(file, path)[:-len(".npy")].replace(os.sep, "/")
+            if header.ndim > 1 and not header.flags.c_contiguous:
+                raise CommandError(f"{file} is stored in Fortran order; rows cannot be read one at a time "
+                                   f"(np.save(np.ascontiguousarray(a)) writes it in C order)")
             self.arrays[name] = (file, header.dtype, header.shape, header.offset)
             del header
 

@@ -1226,10 +1226,10 @@ def test_backbone_weights_are_loaded_before_training(tmp_path, demo_dir):
         train_py.train(demo_dir, out=str(tmp_path / "p"), steps=1, preset="tiny", backbone_weights=str(tmp_path / "missing.pth"))
 
 
-def write_result(results, task, variant, seed, ensemble, chunk=None):
+def write_result(results, task, variant, seed, ensemble, chunk=None, **fields):
     names = sim_aloha.SUBTASKS[task]
     r = {"task": task, "variant": variant, "seed": seed, "steps": 100, "eval_episodes": 50,
-         "success": {"ensemble": dict(zip(names, ensemble)), "chunk": dict(zip(names, chunk or ensemble))}}
+         "success": {"ensemble": dict(zip(names, ensemble)), "chunk": dict(zip(names, chunk or ensemble))}, **fields}
     path = train_py.result_path(str(results), task, variant, seed)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     json.dump(r, open(path, "w"))
@@ -1263,7 +1263,8 @@ def test_tables_are_built_from_result_files(tmp_path):
 
 def test_experiment_skips_finished_cells_and_resumes_after_a_kill(tmp_path, monkeypatch):
     results, out = str(tmp_path / "results"), str(tmp_path / "runs")
-    write_result(results, "transfer_cube", "act", 0, (1, 2, 3))  # finished, maybe on another machine
+    write_result(results, "transfer_cube", "act", 0, (1, 2, 3), steps=3, demos=2, eval_episodes=1,
+                 preset="tiny")  # finished, maybe on another machine
     calls, real_evaluate = [], train_py.evaluate
 
     def killed_in_eval(*args, **kw):
@@ -1286,6 +1287,35 @@ def test_experiment_skips_finished_cells_and_resumes_after_a_kill(tmp_path, monk
     assert r["steps"] == 3 and set(r["success"]) == {"ensemble", "chunk"} and len(calls) == 2
     assert open(log).read() == trained  # resumed from the checkpoint: no step trained again
     assert {e["seed"] for e in r["per_episode"]["ensemble"]} == {train_py.EVAL_SEED_OFFSET}
+
+
+def test_experiment_extends_a_cell_made_with_fewer_steps(tmp_path, monkeypatch):
+    results, out = str(tmp_path / "results"), str(tmp_path / "runs")
+    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: {"seeds": [0], "success": {"lift": 0, "insert": 0},
+                                                               "per_episode": []})
+    common = dict(tasks=("slot_insertion",), variants=("act",), seeds=(0,), results=results, out=out, demos=2,
+                  eval_episodes=1, smoke=True)
+    train_py.experiment(steps=2, **common)
+    train_py.experiment(steps=2, **common)  # finished: nothing trained
+    log = os.path.join(out, "experiment_smoke", "slot_insertion", "act", "seed0", "log.jsonl")
+    assert [json.loads(line)["step"] for line in open(log)] == [1, 2]
+    train_py.experiment(steps=3, **common)  # a result of 2 steps is not one of 3: trained on from step 2
+    assert [json.loads(line)["step"] for line in open(log)] == [1, 2, 3]
+    assert json.load(open(train_py.result_path(results, "slot_insertion", "act", 0)))["steps"] == 3
+    ckpt = os.path.join(os.path.dirname(log), "checkpoint.pt")
+    with pytest.raises(train_py.CommandError, match="trained 3 steps, more than the 2"):
+        train_py.train(os.path.join(out, "data", "slot_insertion_smoke"), policy_name="act", out=os.path.dirname(ckpt),
+                       steps=2, preset="tiny", resume=True)
+
+
+def test_tables_mark_each_cell_with_its_steps_when_they_differ(tmp_path):
+    write_result(tmp_path, "transfer_cube", "act", 0, (80, 60, 40))
+    write_result(tmp_path, "transfer_cube", "interact", 0, (90, 70, 60))
+    path = train_py.result_path(str(tmp_path), "transfer_cube", "interact", 0)
+    json.dump({**json.load(open(path)), "steps": 500}, open(path, "w"))
+    table1 = open(train_py.write_tables(str(tmp_path))["table1"]).read()
+    assert "| ACT, ours (seeds: 1) | 80 [100] | 60 [100] | 40 [100] |" in table1
+    assert "| InterACT, ours (seeds: 1) | 90 [500] |" in table1 and "100/500 training steps" in table1
 
 
 def test_smoke_experiment_end_to_end(tmp_path):

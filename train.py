@@ -501,6 +501,9 @@ def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset=
         policy.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         start = ckpt["step"]
+        if start > steps:
+            raise CommandError(f"{ckpt_path} has been trained {start} steps, more than the {steps} asked for; "
+                               f"use another --out or ask for at least {start}")
     model = policy.model
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
@@ -541,7 +544,7 @@ def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset=
             log.flush()
         if done % save_every == 0 or done == steps:
             save(done)
-    if start >= steps:
+    if start == steps:
         save(steps)
     if log:
         log.close()
@@ -834,6 +837,20 @@ def result_path(results, task, variant, seed):
     return os.path.join(results, task, variant, f"seed{seed}.json")
 
 
+def finished(path, wanted):
+    """Whether the result file at `path` exists and was made with the `wanted` steps, demos, rollouts and
+    preset. A result made with others is redone (and replaced): its checkpoint, if still there and not
+    past `steps`, is trained on from where it stopped, so 2000 steps can be extended to 5000."""
+    if not os.path.exists(path):
+        return False
+    with open(path) as f:
+        r = json.load(f)
+    differ = {k: r.get(k) for k, v in wanted.items() if r.get(k) != v}
+    if differ:
+        print(f"{path}: made with {differ}, this run asks for {({k: wanted[k] for k in differ})}: redone")
+    return not differ
+
+
 def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), steps=3000, results="results", out="runs",
                demos=50, eval_episodes=50, smoke=False, precision="auto", device="auto"):
     """Train and evaluate every missing cell, then write the tables from all result files."""
@@ -843,7 +860,8 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
                            f"variants: {list(VARIANTS)}")
     preset, episode_len = ("tiny", 60) if smoke else ("cpu", 400)
     cells = [(t, v, s) for t in tasks for v in variants for s in seeds]
-    todo = [c for c in cells if not os.path.exists(result_path(results, *c))]
+    wanted = {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": preset}
+    todo = [c for c in cells if not finished(result_path(results, *c), wanted)]
     print(f"experiment: {len(cells)} cells, {len(cells) - len(todo)} already have a result in {results}/")
     for n, (task, variant, seed) in enumerate(todo):
         start = time.time()
@@ -889,6 +907,7 @@ def mean_std(values):
 def table_markdown(cells, rows, paper, mode, tasks):
     """One Markdown table: a row per variant (ours as mean ± std over seeds, then the paper's figures),
     the subtask columns of each task."""
+    mixed = len({r["steps"] for runs in cells.values() for r in runs}) > 1  # then each value says its steps
     header = "| | " + " | ".join(f"{t} {s}" for t in tasks for s in sim_aloha.SUBTASKS[t]) + " |"
     lines = [header, "|---" * (1 + sum(len(sim_aloha.SUBTASKS[t]) for t in tasks)) + "|"]
     for variant in rows:
@@ -898,7 +917,8 @@ def table_markdown(cells, rows, paper, mode, tasks):
             for i, sub in enumerate(sim_aloha.SUBTASKS[task]):
                 if runs:
                     m, s = mean_std([r["success"][mode][sub] for r in runs])
-                    ours.append(f"{m:.0f} ± {s:.0f}" if len(runs) > 1 else f"{m:.0f}")
+                    steps = "/".join(str(n) for n in sorted({r["steps"] for r in runs}))
+                    ours.append((f"{m:.0f} ± {s:.0f}" if len(runs) > 1 else f"{m:.0f}") + (f" [{steps}]" if mixed else ""))
                 else:
                     ours.append("–")
                 theirs.append(str(paper[variant][task][i]) if variant in paper else "–")
@@ -917,8 +937,8 @@ def write_tables(results):
     steps = sorted({r["steps"] for runs in cells.values() for r in runs})
     episodes = sorted({r["eval_episodes"] for runs in cells.values() for r in runs})
     intro = (f"Success (%) of each subtask, mean ± sample std over the training seeds {seeds} (a single seed: "
-             f"its value), {'/'.join(map(str, steps))} training steps, {'/'.join(map(str, episodes))} rollouts per "
-             f"cell and mode on unseen seeds. Ours: scripted demonstrations in sim_aloha.py, 120x160 images, "
+             f"its value), {'/'.join(map(str, steps))} training steps{' ([N]: that cell N steps)' if len(steps) > 1 else ''}, "
+             f"{'/'.join(map(str, episodes))} rollouts per cell and mode on unseen seeds. Ours: scripted demonstrations in sim_aloha.py, 120x160 images, "
              f"a CPU; the paper's: human demonstrations, 480x640, 3 seeds.\n")
     paths = {}
     for name, rows, paper, title in (

@@ -1301,7 +1301,8 @@ def test_experiment_extends_a_cell_made_with_fewer_steps(tmp_path, monkeypatch):
     assert [json.loads(line)["step"] for line in open(log)] == [1, 2]
     train_py.experiment(steps=3, **common)  # a result of 2 steps is not one of 3: trained on from step 2
     assert [json.loads(line)["step"] for line in open(log)] == [1, 2, 3]
-    assert json.load(open(train_py.result_path(results, "slot_insertion", "act", 0)))["steps"] == 3
+    r = json.load(open(train_py.result_path(results, "slot_insertion", "act", 0)))
+    assert (r["steps"], r["trained_from_step"]) == (3, 2)
     ckpt = os.path.join(os.path.dirname(log), "checkpoint.pt")
     with pytest.raises(train_py.CommandError, match="trained 3 steps, more than the 2"):
         train_py.train(os.path.join(out, "data", "slot_insertion_smoke"), policy_name="act", out=os.path.dirname(ckpt),

@@ -869,17 +869,21 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
         collect(task, demos, data, image_size=InterACTConfig.preset(preset).image_size, quiet=True)  # cached
         policy_name, switches = VARIANTS[variant]
         run_dir = os.path.join(out, "experiment_smoke" if smoke else "experiment", task, variant, f"seed{seed}")
-        print(f"cell {n + 1}/{len(todo)}: {task} {variant} seed {seed}, {steps} steps", flush=True)
+        ckpt = os.path.join(run_dir, "checkpoint.pt")
+        begun = load_checkpoint(ckpt)["step"] if os.path.exists(ckpt) else 0  # a killed or shorter run's
+        print(f"cell {n + 1}/{len(todo)}: {task} {variant} seed {seed}, steps {begun}..{steps}", flush=True)
         ckpt = train(data, policy_name=policy_name, out=run_dir, steps=steps, preset=preset, seed=seed, resume=True,
                      log_every=max(1, steps // 10), device=device, precision=precision, **switches)
         trained = time.time()
         evals = {mode: evaluate(ckpt, eval_episodes, task, mode=mode, episode_len=episode_len, device=device,
                                 precision=precision, quiet=True) for mode in MODES}
-        result = {"task": task, "variant": variant, "seed": seed, "steps": steps, "demos": demos, "preset": preset,
+        result = {"task": task, "variant": variant, "seed": seed, "steps": steps, "trained_from_step": begun,
+                  "demos": demos, "preset": preset,
                   "eval_episodes": eval_episodes, "eval_seeds": evals["ensemble"]["seeds"],
                   "success": {mode: evals[mode]["success"] for mode in MODES},
                   "per_episode": {mode: evals[mode]["per_episode"] for mode in MODES},
-                  "train_minutes": round((trained - start) / 60, 1), "eval_minutes": round((time.time() - trained) / 60, 1)}
+                  "train_minutes": round((trained - start) / 60, 1),  # of steps trained_from_step..steps
+                  "eval_minutes": round((time.time() - trained) / 60, 1)}
         path = result_path(results, task, variant, seed)
         os.makedirs(os.path.dirname(path), exist_ok=True)
         write_json(path, result)

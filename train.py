@@ -32,6 +32,7 @@ import sim_aloha
 from interact import (MODELS, InterACT, InterACTConfig, Policy, atomic_save, load_torchvision_resnet18,
                       policy_from_checkpoint, record_attention, resize_images)
 
+HERE = os.path.dirname(os.path.abspath(__file__))  # the repository's top: results/ is beside train.py
 EVAL_SEED_OFFSET = 1_000_000  # evaluation seeds start here; demonstrations use seeds 0, 1, 2, ...
 MODES = ("ensemble", "chunk")  # execution modes: Policy(mode=...), eval, the main job, the experiment
 MODE_LABELS = {"ensemble": "temporal ensembling (the paper's)", "chunk": "open-loop chunks"}
@@ -949,7 +950,8 @@ def write_tables(results):
             ("table1", ("act", "interact"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
             ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae"), PAPER_TABLE2,
              "Table 2: ablations of InterACT")):
-        body = [f"# {title} (built by `python train.py experiment` from {results}/*/*/seed*.json)\n", intro]
+        shown = os.path.relpath(results, HERE) if os.path.abspath(results).startswith(HERE + os.sep) else results
+        body = [f"# {title} (built by `python train.py experiment` from {shown}/*/*/seed*.json)\n", intro]
         for mode in MODES:
             body += [f"\n## {MODE_LABELS[mode]}\n", table_markdown(cells, rows, paper, mode, tasks), ""]
         paths[name] = os.path.join(results, f"{name}.md")
@@ -1339,7 +1341,7 @@ def main(argv=None):
         elif args.command == "experiment":
             small = args.smoke
             results = args.results or (os.path.join(args.out, "results_smoke") if small else
-                                       os.path.join(os.path.dirname(os.path.abspath(__file__)), "results"))
+                                       os.path.join(HERE, "results"))
             if args.tables_only:
                 paths = write_tables(results)
             else:

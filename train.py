@@ -909,10 +909,10 @@ def mean_std(values):
     return values.mean(), values.std(ddof=1) if len(values) > 1 else 0.0
 
 
-def table_markdown(cells, rows, paper, mode, tasks):
+def table_markdown(cells, rows, paper, mode, tasks, mixed_steps=False):
     """One Markdown table: a row per variant (ours as mean ± std over seeds, then the paper's figures),
-    the subtask columns of each task."""
-    mixed = len({r["steps"] for runs in cells.values() for r in runs}) > 1  # then each value says its steps
+    the subtask columns of each task; `mixed_steps`: cells were trained for different steps, so each
+    value says its own."""
     header = "| | " + " | ".join(f"{t} {s}" for t in tasks for s in sim_aloha.SUBTASKS[t]) + " |"
     lines = [header, "|---" * (1 + sum(len(sim_aloha.SUBTASKS[t]) for t in tasks)) + "|"]
     for variant in rows:
@@ -923,7 +923,7 @@ def table_markdown(cells, rows, paper, mode, tasks):
                 if runs:
                     m, s = mean_std([r["success"][mode][sub] for r in runs])
                     steps = "/".join(str(n) for n in sorted({r["steps"] for r in runs}))
-                    ours.append((f"{m:.0f} ± {s:.0f}" if len(runs) > 1 else f"{m:.0f}") + (f" [{steps}]" if mixed else ""))
+                    ours.append((f"{m:.0f} ± {s:.0f}" if len(runs) > 1 else f"{m:.0f}") + (f" [{steps}]" if mixed_steps else ""))
                 else:
                     ours.append("–")
                 theirs.append(str(paper[variant][task][i]) if variant in paper else "–")
@@ -953,7 +953,7 @@ def write_tables(results):
         shown = os.path.relpath(results, HERE) if os.path.abspath(results).startswith(HERE + os.sep) else results
         body = [f"# {title} (built by `python train.py experiment` from {shown}/*/*/seed*.json)\n", intro]
         for mode in MODES:
-            body += [f"\n## {MODE_LABELS[mode]}\n", table_markdown(cells, rows, paper, mode, tasks), ""]
+            body += [f"\n## {MODE_LABELS[mode]}\n", table_markdown(cells, rows, paper, mode, tasks, len(steps) > 1), ""]
         paths[name] = os.path.join(results, f"{name}.md")
         os.makedirs(results, exist_ok=True)
         atomic_save("\n".join(body).encode(), paths[name], save=_write_bytes)

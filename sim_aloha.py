@@ -32,7 +32,10 @@ Tasks (paper Sec. 4, Appendix A) and their subtasks, the columns of the paper's 
                      the socket, both in the air), insert (peg touches the pin inside the socket, both
                      in the air).
     slot_insertion:  a 40 cm, 0.4 kg beam (too heavy for one gripper to hold level) is lifted by both
-                     arms together and lowered into a slot fixed on the table.
+                     arms together and lowered into a 20 cm slot fixed on the table; the grippers hold
+                     the beam 15 cm either side of its centre, so they come down beyond the slot's ends
+                     (version 1 had 50 cm rails: a finger landed on a rail when the beam was off centre
+                     by more than a millimetre, the 8 mm clearance being the fingers' thickness).
                      lift (beam held by both grippers, off the table, tilted less than 0.1 rad), insert
                      (beam inside the slot, between its rails, resting on the table, released by both).
 A subtask counts once reached during the episode (as the paper reports); reward = subtasks reached.
@@ -62,6 +65,10 @@ TASKS = ("transfer_cube", "peg_insertion", "slot_insertion")
 SUBTASKS = {"transfer_cube": ("touch", "lift", "transfer"),
             "peg_insertion": ("grasp", "contact", "insert"),
             "slot_insertion": ("lift", "insert")}
+# Each task's version: raised when its scene, script or success check changes, so that demonstrations,
+# checkpoints and experiment results of the old version are never mixed with the new (train.py keys
+# its data and run directories, and every result, by it).
+TASK_VERSIONS = {"transfer_cube": 1, "peg_insertion": 1, "slot_insertion": 2}
 CAMERAS = ("top", "left_wrist", "right_wrist", "angle")
 
 DT = 0.02  # control period (50 Hz)
@@ -257,8 +264,8 @@ def _task_xml(task):
     <body name="beam" pos="0 0.45 0.015"><freejoint/>
       <geom name="beam" type="box" size=".2 .015 .015" mass="0.4" class="object" rgba=".9 .5 .1 1"/></body>
     <body name="slot" pos="0 0.63 0">
-      <geom name="slot_rail_a" type="box" pos="0 .031 .02" size=".25 .008 .02" class="object" rgba=".3 .6 .3 1"/>
-      <geom name="slot_rail_b" type="box" pos="0 -.031 .02" size=".25 .008 .02" class="object" rgba=".3 .6 .3 1"/></body>"""
+      <geom name="slot_rail_a" type="box" pos="0 .031 .02" size=".1 .008 .02" class="object" rgba=".3 .6 .3 1"/>
+      <geom name="slot_rail_b" type="box" pos="0 -.031 .02" size=".1 .008 .02" class="object" rgba=".3 .6 .3 1"/></body>"""
     raise ValueError(f"unknown task {task!r}, expected one of {list(TASKS)}")
 
 

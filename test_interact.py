@@ -581,6 +581,23 @@ def test_slot_beam_is_too_heavy_for_one_arm_to_lift_level(envs):
     assert not info["subtasks"]["lift"] and not info["subtasks"]["insert"]
 
 
+def test_slot_fingers_clear_the_rails_when_the_beam_comes_down_off_centre(envs):
+    # version 1's 50 cm rails left the fingers no clearance: even the script dragged a finger along a
+    # rail, and a policy 5 mm off centre landed on one, held the beam up and never let go (README)
+    env = envs["slot_insertion"]
+    finger_on_slot = []
+
+    def off_centre(t, action, info):
+        if t == 0:
+            env.model.body_pos[env.slot_body, 1] += 0.008  # the script aims 8 mm off the slot's centre line
+        c = env.contacts()
+        finger_on_slot.append(any(frozenset((f"{s}/finger_{f}", "slot")) in c for s in sim_aloha.ARMS for f in "ab"))
+        return action
+
+    info, _ = run_episode(env, scripted_policy, seed=0, action_hook=off_centre)
+    assert info["subtasks"]["insert"] and not any(finger_on_slot)
+
+
 def test_gripper_conversion_hand_computed():
     # ALOHA: open 0.0580, closed 0.01844 -> (x - 0.01844) / 0.03956
     assert normalize_gripper(0.0580) == pytest.approx(1.0)
@@ -1276,7 +1293,7 @@ def test_experiment_skips_finished_cells_and_resumes_after_a_kill(tmp_path, monk
     with pytest.raises(KeyboardInterrupt):
         train_py.experiment(**common)
     assert not os.path.exists(train_py.result_path(results, "transfer_cube", "interact", 0))
-    log = os.path.join(out, "experiment_smoke", "transfer_cube", "interact", "seed0", "log.jsonl")
+    log = os.path.join(out, "experiment_smoke", "transfer_cube_v1", "interact", "seed0", "log.jsonl")
     trained = open(log).read()
     monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: calls.append(a[3] if len(a) > 3 else a) or
                         real_evaluate(*a, **kw))
@@ -1297,7 +1314,7 @@ def test_experiment_extends_a_cell_made_with_fewer_steps(tmp_path, monkeypatch):
                   eval_episodes=1, smoke=True)
     train_py.experiment(steps=2, **common)
     train_py.experiment(steps=2, **common)  # finished: nothing trained
-    log = os.path.join(out, "experiment_smoke", "slot_insertion", "act", "seed0", "log.jsonl")
+    log = os.path.join(out, "experiment_smoke", "slot_insertion_v2", "act", "seed0", "log.jsonl")
     assert [json.loads(line)["step"] for line in open(log)] == [1, 2]
     train_py.experiment(steps=3, **common)  # a result of 2 steps is not one of 3: trained on from step 2
     assert [json.loads(line)["step"] for line in open(log)] == [1, 2, 3]
@@ -1305,8 +1322,17 @@ def test_experiment_extends_a_cell_made_with_fewer_steps(tmp_path, monkeypatch):
     assert (r["steps"], r["trained_from_step"]) == (3, 2)
     ckpt = os.path.join(os.path.dirname(log), "checkpoint.pt")
     with pytest.raises(train_py.CommandError, match="trained 3 steps, more than the 2"):
-        train_py.train(os.path.join(out, "data", "slot_insertion_smoke"), policy_name="act", out=os.path.dirname(ckpt),
+        train_py.train(os.path.join(out, "data", "slot_insertion_v2_smoke"), policy_name="act", out=os.path.dirname(ckpt),
                        steps=2, preset="tiny", resume=True)
+    # the task's sim changes: the cell starts again, on new demonstrations, not from the old checkpoint
+    monkeypatch.setitem(sim_aloha.TASK_VERSIONS, "slot_insertion", 3)
+    train_py.experiment(steps=3, **common)
+    assert [json.loads(line)["step"] for line in open(log)] == [1, 2, 3]  # the version-2 run, untouched
+    log3 = os.path.join(out, "experiment_smoke", "slot_insertion_v3", "act", "seed0", "log.jsonl")
+    assert [json.loads(line)["step"] for line in open(log3)] == [1, 2, 3]
+    assert os.path.isdir(os.path.join(out, "data", "slot_insertion_v3_smoke"))
+    r = json.load(open(train_py.result_path(results, "slot_insertion", "act", 0)))
+    assert (r["sim_version"], r["trained_from_step"]) == (3, 0)
 
 
 def test_tables_mark_each_cell_with_its_steps_when_they_differ(tmp_path):

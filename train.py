@@ -4,8 +4,8 @@ three tasks, Table 2's ablations), and benchmark.
 
     python train.py                  # main job: Transfer Cube, 50 demos, InterACT vs ACT, both execution modes
     python train.py --smoke          # the same pipeline, tiny, in about a minute
-    python train.py collect --task transfer_cube --episodes 50 --out runs/data/transfer_cube
-    python train.py train --data runs/data/transfer_cube --policy interact --steps 3000 --out runs/interact
+    python train.py collect --task transfer_cube --episodes 50 --out runs/data/transfer_cube_v1
+    python train.py train --data runs/data/transfer_cube_v1 --policy interact --steps 3000 --out runs/interact
     python train.py eval --ckpt runs/interact/checkpoint.pt --episodes 50 [--temporal-ensemble | --chunk-exec]
     python train.py experiment [--tasks ...] [--variants ...] [--seeds ...]   # results/<task>/<variant>/seed<S>.json
     python train.py benchmark        # sim, model and evaluation speed on this machine
@@ -775,10 +775,10 @@ def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_ep
     bf16 = use_bf16(precision)
     if smoke:  # the same pipeline with the "tiny" preset: checks that everything connects, learns nothing
         n_demos, steps, n_eval, episode_len, preset = 2, steps or 4, eval_episodes or 2, 60, "tiny"
-        data_dir = os.path.join(out, "data", f"{task}_smoke")
+        data_dir = os.path.join(out, "data", task_dir(task, smoke))
     else:
         n_demos, steps, n_eval, episode_len, preset = episodes or 50, steps or 5000, eval_episodes or 50, 400, "cpu"
-        data_dir = os.path.join(out, "data", task)
+        data_dir = os.path.join(out, "data", task_dir(task))
     collect(task, n_demos, data_dir, image_size=InterACTConfig.preset(preset).image_size)  # cached if there
     results = {}
     for name in ("act", "interact"):
@@ -834,18 +834,25 @@ PAPER_TABLE2 = {"no_cls": {"transfer_cube": (98, 84, 84), "peg_insertion": (70, 
                 "interact": {"transfer_cube": (98, 88, 84), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
 
 
+def task_dir(task, smoke=False):
+    """A task's data and run directories are named by the task and its sim version, so that a changed
+    scene or script never trains on, or trains on from, what the old one recorded."""
+    return f"{task}_v{sim_aloha.TASK_VERSIONS[task]}" + ("_smoke" if smoke else "")
+
+
 def result_path(results, task, variant, seed):
     return os.path.join(results, task, variant, f"seed{seed}.json")
 
 
 def finished(path, wanted):
-    """Whether the result file at `path` exists and was made with the `wanted` steps, demos, rollouts and
-    preset. A result made with others is redone (and replaced): its checkpoint, if still there and not
-    past `steps`, is trained on from where it stopped, so 2000 steps can be extended to 5000."""
+    """Whether the result file at `path` exists and was made with the `wanted` steps, demos, rollouts,
+    preset and sim version. A result made with others is redone (and replaced): its checkpoint, if still
+    there and not past `steps`, is trained on from where it stopped, so 2000 steps can be extended to
+    5000; of another sim version there is none (task_dir), so the cell starts again."""
     if not os.path.exists(path):
         return False
     with open(path) as f:
-        r = json.load(f)
+        r = {"sim_version": 1, **json.load(f)}  # results written before versions were recorded are of version 1
     differ = {k: r.get(k) for k, v in wanted.items() if r.get(k) != v}
     if differ:
         print(f"{path}: made with {differ}, this run asks for {({k: wanted[k] for k in differ})}: redone")
@@ -862,14 +869,15 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
     preset, episode_len = ("tiny", 60) if smoke else ("cpu", 400)
     cells = [(t, v, s) for t in tasks for v in variants for s in seeds]
     wanted = {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": preset}
-    todo = [c for c in cells if not finished(result_path(results, *c), wanted)]
+    todo = [c for c in cells if not finished(result_path(results, *c),
+                                             {**wanted, "sim_version": sim_aloha.TASK_VERSIONS[c[0]]})]
     print(f"experiment: {len(cells)} cells, {len(cells) - len(todo)} already have a result in {results}/")
     for n, (task, variant, seed) in enumerate(todo):
         start = time.time()
-        data = os.path.join(out, "data", f"{task}_smoke" if smoke else task)
+        data = os.path.join(out, "data", task_dir(task, smoke))
         collect(task, demos, data, image_size=InterACTConfig.preset(preset).image_size, quiet=True)  # cached
         policy_name, switches = VARIANTS[variant]
-        run_dir = os.path.join(out, "experiment_smoke" if smoke else "experiment", task, variant, f"seed{seed}")
+        run_dir = os.path.join(out, "experiment_smoke" if smoke else "experiment", task_dir(task), variant, f"seed{seed}")
         ckpt = os.path.join(run_dir, "checkpoint.pt")
         begun = load_checkpoint(ckpt)["step"] if os.path.exists(ckpt) else 0  # a killed or shorter run's
         print(f"cell {n + 1}/{len(todo)}: {task} {variant} seed {seed}, steps {begun}..{steps}", flush=True)
@@ -878,7 +886,8 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
         trained = time.time()
         evals = {mode: evaluate(ckpt, eval_episodes, task, mode=mode, episode_len=episode_len, device=device,
                                 precision=precision, quiet=True) for mode in MODES}
-        result = {"task": task, "variant": variant, "seed": seed, "steps": steps, "trained_from_step": begun,
+        result = {"task": task, "sim_version": sim_aloha.TASK_VERSIONS[task], "variant": variant, "seed": seed,
+                  "steps": steps, "trained_from_step": begun,
                   "demos": demos, "preset": preset,
                   "eval_episodes": eval_episodes, "eval_seeds": evals["ensemble"]["seeds"],
                   "success": {mode: evals[mode]["success"] for mode in MODES},

@@ -974,6 +974,28 @@ def test_eval_records_figure2_attention_for_one_rollout(tmp_path, demo_dir):
         train_py.evaluate(act, episodes=1, episode_len=5, attention=path, quiet=True)
 
 
+def test_eval_trace_holds_every_step_of_every_rollout(tmp_path, demo_dir):
+    ckpt = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "m"), steps=1, preset="tiny")
+    path = str(tmp_path / "trace.jsonl")
+    res = train_py.evaluate(ckpt, episodes=3, batch=2, mode="chunk", episode_len=6, trace=path, quiet=True,
+                            record_actions=True)  # two batches: the file is appended to, not overwritten
+    steps = [json.loads(line) for line in open(path)]
+    seeds = [train_py.EVAL_SEED_OFFSET + i for i in range(3)]
+    assert [(s["seed"], s["t"]) for s in steps] == [(seed, t) for seed in seeds for t in range(1, 7)]
+    for i, seed in enumerate(seeds):
+        mine = [s for s in steps if s["seed"] == seed]
+        np.testing.assert_allclose([s["action"] for s in mine], res["actions"][i], atol=1e-4, rtol=0)
+        assert set(mine[-1]["subtasks"]) == {k for k, v in res["per_episode"][i]["subtasks"].items() if v}
+        assert set(mine[0]["objects"]) == {"cube"} and len(mine[0]["objects"]["cube"]) == 7
+    cube_xy = [tuple(s["objects"]["cube"][:2]) for s in steps if s["t"] == 1]
+    assert len(set(cube_xy)) == 3  # each episode its own seed's cube
+    env = AlohaEnv("slot_insertion", cameras=(), image_size=(48, 64))
+    env.reset(seed=0)
+    obs, _, _, _, info = env.step(sim_aloha.START_POSE)
+    step = train_py.step_trace(env, 0, 1, sim_aloha.START_POSE, obs, info)
+    assert set(step["objects"]) == {"beam", "slot"} and "beam | table" in step["contacts"]
+
+
 def test_animated_png_holds_every_frame(tmp_path):
     import struct
     import zlib

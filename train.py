@@ -559,13 +559,28 @@ def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset=
 # The episodes run as a batch of environments stepped in lockstep, one batched forward pass per step.
 
 
-def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episodes=0, on_end=None, attention=None):
+def step_trace(env, seed, t, action, obs, info):
+    """What one step of one rollout did, for `eval --trace` (why did it fail?): the action, the robot's
+    qpos after it, every object's pose (x, y, z, qw, qx, qy, qz), the labelled geoms in contact, and the
+    subtasks reached so far."""
+    poses = {name: np.concatenate(env.object_pose(name)) for name in env.object_qadr}
+    if env.slot_body >= 0:  # fixed to the table, not a free body
+        poses["slot"] = np.concatenate([env.model.body_pos[env.slot_body], env.model.body_quat[env.slot_body]])
+    return {"seed": seed, "t": t, "action": np.round(action, 4).tolist(), "qpos": np.round(obs["qpos"], 4).tolist(),
+            "objects": {name: np.round(p, 4).tolist() for name, p in poses.items()},
+            "contacts": sorted(" | ".join(sorted(pair)) for pair in env.contacts() if "" not in pair),
+            "subtasks": [name for name, reached in info["subtasks"].items() if reached]}
+
+
+def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episodes=0, on_end=None, attention=None,
+            trace=None):
     """Roll `policy` out in `envs` (one per seed) in lockstep until every episode ended (success or
     episode_len steps); finished episodes leave the batch. Returns one record per episode: its seed,
     the subtasks it reached and the step each was first reached at, its length, (record_actions) its
     actions; and (video_episodes) the first camera's frames of the first `video_episodes` episodes.
     `attention`: a list to append, for the first episode, the arm decoders' attention mass on each
-    memory group at every step the model is queried (Figure 2; InterACT only)."""
+    memory group at every step the model is queried (Figure 2; InterACT only). `trace`: a list to
+    append every step of every episode to (step_trace)."""
     cam = policy.model.cfg.cameras[0]
     obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
     records = [{"seed": seed, "subtasks": None, "reached_at": {}, "steps": 0,
@@ -591,6 +606,8 @@ def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episod
                         records[i]["reached_at"].setdefault(name, t + 1)
                 if record_actions:
                     records[i]["actions"].append(actions[row])
+                if trace is not None:
+                    trace.append(step_trace(envs[i], records[i]["seed"], t + 1, actions[row], obs[i], info))
                 if terminated or truncated:
                     records[i].update(subtasks=info["subtasks"], steps=t + 1)
                     if on_end:
@@ -607,13 +624,14 @@ def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episod
 
 
 def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chunk_steps=None, episode_len=400,
-             out=None, save_frames=None, video=None, attention=None, batch=50, device="auto", precision="auto",
-             quiet=False, record_actions=False):
+             out=None, save_frames=None, video=None, attention=None, trace=None, batch=50, device="auto",
+             precision="auto", quiet=False, record_actions=False):
     """`episodes` rollouts on seeds EVAL_SEED_OFFSET + 0, 1, ..., `batch` at a time. Returns (and writes to
     `out`) the success rate of each subtask and every episode's seed and subtasks. `save_frames`: a PNG of
     the first rollout every 25 steps; `video`: an animated PNG of the first 4 rollouts, in real time;
     `attention`: a JSON file (and a PNG beside it, with matplotlib) of the first rollout's decoder
-    attention on the CLS tokens at every query, with the steps each subtask was reached (Figure 2)."""
+    attention on the CLS tokens at every query, with the steps each subtask was reached (Figure 2);
+    `trace`: a JSON-lines file of every step of every rollout (step_trace), written as each batch ends."""
     if episodes < 1 or batch < 1 or episode_len < 1:
         raise CommandError(f"episodes, batch and episode_len must be >= 1, got {episodes}, {batch}, {episode_len}")
     ckpt = load_checkpoint(ckpt_path)
@@ -629,6 +647,8 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
             for _ in range(min(batch, episodes))]
     names, final = envs[0].subtask_names, envs[0].subtask_names[-1]
     records, ended, start = [], [], time.time()
+    if trace:
+        open(trace, "w").close()
     for first in range(0, episodes, len(envs)):
         seeds = [EVAL_SEED_OFFSET + i for i in range(first, min(first + len(envs), episodes))]
 
@@ -642,11 +662,15 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
 
         n_video = (4 if video else 1 if save_frames else 0) if first == 0 else 0
         attention_steps = [] if attention and first == 0 else None
+        steps = [] if trace else None
         with torch.autocast(policy.qpos_mean.device.type, dtype=torch.bfloat16, enabled=use_bf16(precision)):
             wave, frames = rollout(policy, envs[:len(seeds)], seeds, episode_len, record_actions, n_video, progress,
-                                   attention_steps)
+                                   attention_steps, steps)
         if attention_steps is not None:
             write_attention(attention, attention_steps, wave[0], task, mode)
+        if trace:
+            with open(trace, "a") as f:
+                f.writelines(json.dumps(step) + "\n" for step in sorted(steps, key=lambda s: (s["seed"], s["t"])))
         records += wave
         if first == 0:
             videos = frames
@@ -1298,6 +1322,8 @@ def parse_args(argv):
     e.add_argument("--video", help="write the first 4 rollouts here as an animated PNG (a browser plays it)")
     e.add_argument("--attention", help="write the first rollout's decoder attention on the CLS tokens here "
                                        "(JSON, and a PNG beside it with matplotlib): the paper's Figure 2")
+    e.add_argument("--trace", help="write every step of every rollout here, one JSON object a line: the action, "
+                                   "qpos, object poses, contacts and subtasks reached (why did a rollout fail?)")
 
     x = sub.add_parser("experiment", help="Table 1 and Table 2 at reduced scale, cell by cell, resumable")
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
@@ -1344,9 +1370,8 @@ def main(argv=None):
         elif args.command == "eval":
             evaluate(args.ckpt, args.episodes, args.task, "chunk" if args.chunk_exec else "ensemble", args.chunk_steps,
                      args.episode_len, out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"),
-                     save_frames=args.frames, video=args.video, attention=args.attention, batch=args.batch,
-                     device=args.device,
-                     precision=args.precision)
+                     save_frames=args.frames, video=args.video, attention=args.attention, trace=args.trace,
+                     batch=args.batch, device=args.device, precision=args.precision)
         elif args.command == "experiment":
             small = args.smoke
             results = args.results or (os.path.join(args.out, "results_smoke") if small else

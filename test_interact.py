@@ -1367,6 +1367,16 @@ def test_tables_mark_each_cell_with_its_steps_when_they_differ(tmp_path):
     assert "| InterACT, ours (seeds: 1) | 90 [500] |" in table1 and "100/500 training steps" in table1
 
 
+def test_tables_mark_values_from_an_older_sim_version(tmp_path, monkeypatch):
+    write_result(tmp_path, "slot_insertion", "act", 0, (100, 60))
+    write_result(tmp_path, "slot_insertion", "act", 1, (100, 40), sim_version=2)
+    monkeypatch.setitem(sim_aloha.TASK_VERSIONS, "slot_insertion", 1)  # no run older than the sim: nothing marked
+    assert "| ACT, ours (seeds: 2) | 100 ± 0 | 50 ± 14 |" in open(train_py.write_tables(str(tmp_path))["table1"]).read()
+    monkeypatch.setitem(sim_aloha.TASK_VERSIONS, "slot_insertion", 2)  # seed 0's result has no version: 1
+    table1 = open(train_py.write_tables(str(tmp_path))["table1"]).read()
+    assert "| ACT, ours (seeds: 2) | 100 ± 0 (sim v1) | 50 ± 14 (sim v1) |" in table1 and "slot_insertion v2" in table1
+
+
 def test_smoke_experiment_end_to_end(tmp_path):
     proc = subprocess.run([sys.executable, "train.py", "experiment", "--smoke", "--tasks", "slot_insertion",
                            "--out", str(tmp_path)], capture_output=True, text=True, timeout=600,

@@ -945,7 +945,7 @@ def mean_std(values):
 def table_markdown(cells, rows, paper, mode, tasks, mixed_steps=False):
     """One Markdown table: a row per variant (ours as mean ± std over seeds, then the paper's figures),
     the subtask columns of each task; `mixed_steps`: cells were trained for different steps, so each
-    value says its own."""
+    value says its own. A value with runs of an older version of its task's sim says so: "(sim v1)"."""
     header = "| | " + " | ".join(f"{t} {s}" for t in tasks for s in sim_aloha.SUBTASKS[t]) + " |"
     lines = [header, "|---" * (1 + sum(len(sim_aloha.SUBTASKS[t]) for t in tasks)) + "|"]
     for variant in rows:
@@ -956,7 +956,9 @@ def table_markdown(cells, rows, paper, mode, tasks, mixed_steps=False):
                 if runs:
                     m, s = mean_std([r["success"][mode][sub] for r in runs])
                     steps = "/".join(str(n) for n in sorted({r["steps"] for r in runs}))
-                    ours.append((f"{m:.0f} ± {s:.0f}" if len(runs) > 1 else f"{m:.0f}") + (f" [{steps}]" if mixed_steps else ""))
+                    old = sorted({v for r in runs if (v := r.get("sim_version", 1)) < sim_aloha.TASK_VERSIONS[task]})
+                    ours.append((f"{m:.0f} ± {s:.0f}" if len(runs) > 1 else f"{m:.0f}") + (f" [{steps}]" if mixed_steps else "")
+                                + (f" (sim v{'/'.join(map(str, old))})" if old else ""))
                 else:
                     ours.append("–")
                 theirs.append(str(paper[variant][task][i]) if variant in paper else "–")
@@ -977,7 +979,9 @@ def write_tables(results):
     intro = (f"Success (%) of each subtask, mean ± sample std over the training seeds {seeds} (a single seed: "
              f"its value), {'/'.join(map(str, steps))} training steps{' ([N]: that cell N steps)' if len(steps) > 1 else ''}, "
              f"{'/'.join(map(str, episodes))} rollouts per cell and mode on unseen seeds. Ours: scripted demonstrations in sim_aloha.py, 120x160 images, "
-             f"a CPU; the paper's: human demonstrations, 480x640, 3 seeds.\n")
+             f"a CPU; the paper's: human demonstrations, 480x640, 3 seeds. Sim versions: "
+             + ", ".join(f"{t} v{sim_aloha.TASK_VERSIONS[t]}" for t in tasks)
+             + " (a value marked (sim vN) has runs of an older version, not yet redone).\n")
     paths = {}
     for name, rows, paper, title in (
             ("table1", ("act", "interact"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),

@@ -958,6 +958,17 @@ def test_batched_rollouts_equal_one_at_a_time(tmp_path, demo_dir, mode):
     assert all(set(d["subtasks"]) == {"touch", "lift", "transfer"} and d["steps"] == 25 for d in detail)
 
 
+def test_eval_m_weighs_the_ensembled_predictions(tmp_path, demo_dir, capsys):
+    ckpt = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "m"), steps=2, preset="tiny")
+    runs = {m: train_py.evaluate(ckpt, episodes=1, episode_len=6, m=m, quiet=True, record_actions=True)["actions"][0]
+            for m in (0.0, 5.0)}
+    np.testing.assert_array_equal(runs[0.0][0], runs[5.0][0])  # step 0: one prediction, nothing to weigh
+    assert not np.allclose(runs[0.0][1:], runs[5.0][1:])  # then the mean of all, or nearly only the oldest
+    with pytest.raises(SystemExit):
+        train_py.main(["eval", "--ckpt", ckpt, "--m", "-0.1"])
+    assert "must be a finite number >= 0, got -0.1" in capsys.readouterr().err
+
+
 def test_eval_records_figure2_attention_for_one_rollout(tmp_path, demo_dir):
     ckpt = train_py.train(data=demo_dir, policy_name="interact", out=str(tmp_path / "m"), steps=1, preset="tiny")
     path = str(tmp_path / "attention.json")

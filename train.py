@@ -623,7 +623,7 @@ def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episod
     return records, video
 
 
-def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chunk_steps=None, episode_len=400,
+def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chunk_steps=None, episode_len=400, m=0.01,
              out=None, save_frames=None, video=None, attention=None, trace=None, batch=50, device="auto",
              precision="auto", quiet=False, record_actions=False):
     """`episodes` rollouts on seeds EVAL_SEED_OFFSET + 0, 1, ..., `batch` at a time. Returns (and writes to
@@ -636,7 +636,7 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
         raise CommandError(f"episodes, batch and episode_len must be >= 1, got {episodes}, {batch}, {episode_len}")
     ckpt = load_checkpoint(ckpt_path)
     try:
-        policy = policy_from_checkpoint(ckpt, mode=mode, chunk_steps=chunk_steps).to(pick_device(device))
+        policy = policy_from_checkpoint(ckpt, mode=mode, m=m, chunk_steps=chunk_steps).to(pick_device(device))
     except (RuntimeError, KeyError, ValueError, TypeError) as e:
         raise CommandError(f"checkpoint {ckpt_path!r} does not match this code: {type(e).__name__}: {first_line(e)}") from e
     if attention and not isinstance(policy.model, InterACT):
@@ -1239,6 +1239,13 @@ def non_negative_int(text):
     return value
 
 
+def non_negative_float(text):
+    value = float(text)
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
 def positive_float(text):
     value = float(text)
     if not (math.isfinite(value) and value > 0):
@@ -1320,6 +1327,8 @@ def parse_args(argv):
     mode.add_argument("--chunk-exec", action="store_true", help="execute each chunk open loop, then query again")
     e.add_argument("--chunk-steps", type=positive_int, help="with --chunk-exec: actions executed per chunk (default: all)")
     e.add_argument("--episode-len", type=positive_int, default=400, help="control steps per rollout")
+    e.add_argument("--m", type=non_negative_float, default=0.01,
+                   help="with ensembling: prediction i (0 the oldest) weighs exp(-m i); default ACT's 0.01")
     e.add_argument("--batch", type=positive_int, default=50, help="episodes rolled out together, one forward pass a step")
     e.add_argument("--json", help="write the results here (default: eval.json beside the checkpoint)")
     e.add_argument("--frames", help="write a PNG of the first rollout's frames here")
@@ -1373,7 +1382,7 @@ def main(argv=None):
                   image_size=args.image_size, workers=args.workers, backbone_weights=args.backbone_weights)
         elif args.command == "eval":
             evaluate(args.ckpt, args.episodes, args.task, "chunk" if args.chunk_exec else "ensemble", args.chunk_steps,
-                     args.episode_len, out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"),
+                     args.episode_len, args.m, out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"),
                      save_frames=args.frames, video=args.video, attention=args.attention, trace=args.trace,
                      batch=args.batch, device=args.device, precision=args.precision)
         elif args.command == "experiment":

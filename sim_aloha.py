@@ -34,8 +34,8 @@ Tasks (paper Sec. 4, Appendix A) and their subtasks, the columns of the paper's 
     slot_insertion:  a 40 cm, 0.4 kg beam (too heavy for one gripper to hold level) is lifted by both
                      arms together and lowered into a 20 cm slot fixed on the table; the grippers hold
                      the beam 15 cm either side of its centre, so they come down beyond the slot's ends
-                     (version 1 had 50 cm rails: a finger landed on a rail when the beam was off centre
-                     by more than a millimetre, the 8 mm clearance being the fingers' thickness).
+                     (version 1's 50 cm rails took the fingers between them, and the 8 mm clearance
+                     either side of the beam is a finger's thickness: off centre, a finger lands on a rail).
                      lift (beam held by both grippers, off the table, tilted less than 0.1 rad), insert
                      (beam inside the slot, between its rails, resting on the table, released by both).
 A subtask counts once reached during the episode (as the paper reports); reward = subtasks reached.

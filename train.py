@@ -648,7 +648,7 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
     names, final = envs[0].subtask_names, envs[0].subtask_names[-1]
     records, ended, start = [], [], time.time()
     if trace:
-        open(trace, "w").close()
+        open(trace, "w").close()  # emptied: each batch appends its episodes
     for first in range(0, episodes, len(envs)):
         seeds = [EVAL_SEED_OFFSET + i for i in range(first, min(first + len(envs), episodes))]
 
@@ -662,15 +662,15 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
 
         n_video = (4 if video else 1 if save_frames else 0) if first == 0 else 0
         attention_steps = [] if attention and first == 0 else None
-        steps = [] if trace else None
+        traced = [] if trace else None
         with torch.autocast(policy.qpos_mean.device.type, dtype=torch.bfloat16, enabled=use_bf16(precision)):
             wave, frames = rollout(policy, envs[:len(seeds)], seeds, episode_len, record_actions, n_video, progress,
-                                   attention_steps, steps)
+                                   attention_steps, traced)
         if attention_steps is not None:
             write_attention(attention, attention_steps, wave[0], task, mode)
         if trace:
             with open(trace, "a") as f:
-                f.writelines(json.dumps(step) + "\n" for step in sorted(steps, key=lambda s: (s["seed"], s["t"])))
+                f.writelines(json.dumps(step) + "\n" for step in sorted(traced, key=lambda s: (s["seed"], s["t"])))
         records += wave
         if first == 0:
             videos = frames
@@ -868,6 +868,11 @@ def result_path(results, task, variant, seed):
     return os.path.join(results, task, variant, f"seed{seed}.json")
 
 
+def read_result(path):
+    with open(path) as f:
+        return {"sim_version": 1, **json.load(f)}  # results written before versions were recorded are of version 1
+
+
 def finished(path, wanted):
     """Whether the result file at `path` exists and was made with the `wanted` steps, demos, rollouts,
     preset and sim version. A result made with others is redone (and replaced): its checkpoint, if still
@@ -875,8 +880,7 @@ def finished(path, wanted):
     5000; of another sim version there is none (task_dir), so the cell starts again."""
     if not os.path.exists(path):
         return False
-    with open(path) as f:
-        r = {"sim_version": 1, **json.load(f)}  # results written before versions were recorded are of version 1
+    r = read_result(path)
     differ = {k: r.get(k) for k, v in wanted.items() if r.get(k) != v}
     if differ:
         print(f"{path}: made with {differ}, this run asks for {({k: wanted[k] for k in differ})}: redone")
@@ -930,8 +934,7 @@ def load_results(results):
     """{(task, variant): [result, ...]} from every <results>/<task>/<variant>/seed*.json."""
     cells = {}
     for path in sorted(glob.glob(os.path.join(results, "*", "*", "seed*.json"))):
-        with open(path) as f:
-            r = json.load(f)
+        r = read_result(path)
         cells.setdefault((r["task"], r["variant"]), []).append(r)
     return cells
 
@@ -956,7 +959,7 @@ def table_markdown(cells, rows, paper, mode, tasks, mixed_steps=False):
                 if runs:
                     m, s = mean_std([r["success"][mode][sub] for r in runs])
                     steps = "/".join(str(n) for n in sorted({r["steps"] for r in runs}))
-                    old = sorted({v for r in runs if (v := r.get("sim_version", 1)) < sim_aloha.TASK_VERSIONS[task]})
+                    old = sorted({r["sim_version"] for r in runs if r["sim_version"] < sim_aloha.TASK_VERSIONS[task]})
                     ours.append((f"{m:.0f} ± {s:.0f}" if len(runs) > 1 else f"{m:.0f}") + (f" [{steps}]" if mixed_steps else "")
                                 + (f" (sim v{'/'.join(map(str, old))})" if old else ""))
                 else:

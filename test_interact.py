@@ -582,8 +582,8 @@ def test_slot_beam_is_too_heavy_for_one_arm_to_lift_level(envs):
 
 
 def test_slot_fingers_clear_the_rails_when_the_beam_comes_down_off_centre(envs):
-    # version 1's 50 cm rails left the fingers no clearance: even the script dragged a finger along a
-    # rail, and a policy 5 mm off centre landed on one, held the beam up and never let go (README)
+    # version 1's 50 cm rails left the fingers no clearance: a policy 5 mm off centre landed a finger on
+    # one, held the beam up and never let go (README, the slot-insertion trace)
     env = envs["slot_insertion"]
     finger_on_slot = []
 
@@ -1326,7 +1326,7 @@ def test_experiment_skips_finished_cells_and_resumes_after_a_kill(tmp_path, monk
     with pytest.raises(KeyboardInterrupt):
         train_py.experiment(**common)
     assert not os.path.exists(train_py.result_path(results, "transfer_cube", "interact", 0))
-    log = os.path.join(out, "experiment_smoke", "transfer_cube_v1", "interact", "seed0", "log.jsonl")
+    log = os.path.join(out, "experiment_smoke", train_py.task_dir("transfer_cube"), "interact", "seed0", "log.jsonl")
     trained = open(log).read()
     monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: calls.append(a[3] if len(a) > 3 else a) or
                         real_evaluate(*a, **kw))
@@ -1347,7 +1347,7 @@ def test_experiment_extends_a_cell_made_with_fewer_steps(tmp_path, monkeypatch):
                   eval_episodes=1, smoke=True)
     train_py.experiment(steps=2, **common)
     train_py.experiment(steps=2, **common)  # finished: nothing trained
-    log = os.path.join(out, "experiment_smoke", "slot_insertion_v2", "act", "seed0", "log.jsonl")
+    log = os.path.join(out, "experiment_smoke", train_py.task_dir("slot_insertion"), "act", "seed0", "log.jsonl")
     assert [json.loads(line)["step"] for line in open(log)] == [1, 2]
     train_py.experiment(steps=3, **common)  # a result of 2 steps is not one of 3: trained on from step 2
     assert [json.loads(line)["step"] for line in open(log)] == [1, 2, 3]
@@ -1355,17 +1355,18 @@ def test_experiment_extends_a_cell_made_with_fewer_steps(tmp_path, monkeypatch):
     assert (r["steps"], r["trained_from_step"]) == (3, 2)
     ckpt = os.path.join(os.path.dirname(log), "checkpoint.pt")
     with pytest.raises(train_py.CommandError, match="trained 3 steps, more than the 2"):
-        train_py.train(os.path.join(out, "data", "slot_insertion_v2_smoke"), policy_name="act", out=os.path.dirname(ckpt),
+        train_py.train(os.path.join(out, "data", train_py.task_dir("slot_insertion", smoke=True)), policy_name="act",
+                       out=os.path.dirname(ckpt),
                        steps=2, preset="tiny", resume=True)
     # the task's sim changes: the cell starts again, on new demonstrations, not from the old checkpoint
-    monkeypatch.setitem(sim_aloha.TASK_VERSIONS, "slot_insertion", 3)
+    monkeypatch.setitem(sim_aloha.TASK_VERSIONS, "slot_insertion", sim_aloha.TASK_VERSIONS["slot_insertion"] + 1)
     train_py.experiment(steps=3, **common)
     assert [json.loads(line)["step"] for line in open(log)] == [1, 2, 3]  # the version-2 run, untouched
-    log3 = os.path.join(out, "experiment_smoke", "slot_insertion_v3", "act", "seed0", "log.jsonl")
-    assert [json.loads(line)["step"] for line in open(log3)] == [1, 2, 3]
-    assert os.path.isdir(os.path.join(out, "data", "slot_insertion_v3_smoke"))
+    new_log = os.path.join(out, "experiment_smoke", train_py.task_dir("slot_insertion"), "act", "seed0", "log.jsonl")
+    assert new_log != log and [json.loads(line)["step"] for line in open(new_log)] == [1, 2, 3]
+    assert os.path.isdir(os.path.join(out, "data", train_py.task_dir("slot_insertion", smoke=True)))
     r = json.load(open(train_py.result_path(results, "slot_insertion", "act", 0)))
-    assert (r["sim_version"], r["trained_from_step"]) == (3, 0)
+    assert (r["sim_version"], r["trained_from_step"]) == (sim_aloha.TASK_VERSIONS["slot_insertion"], 0)
 
 
 def test_tables_mark_each_cell_with_its_steps_when_they_differ(tmp_path):

@@ -955,13 +955,13 @@ def table_markdown(cells, rows, paper, mode, tasks, mixed_steps=False):
         ours, theirs = [], []
         for task in tasks:
             runs = cells.get((task, variant), [])
+            steps = "/".join(str(n) for n in sorted({r["steps"] for r in runs}))
+            old = sorted({r["sim_version"] for r in runs if r["sim_version"] < sim_aloha.TASK_VERSIONS[task]})
+            marks = (f" [{steps}]" if mixed_steps else "") + (f" (sim v{'/'.join(map(str, old))})" if old else "")
             for i, sub in enumerate(sim_aloha.SUBTASKS[task]):
                 if runs:
                     m, s = mean_std([r["success"][mode][sub] for r in runs])
-                    steps = "/".join(str(n) for n in sorted({r["steps"] for r in runs}))
-                    old = sorted({r["sim_version"] for r in runs if r["sim_version"] < sim_aloha.TASK_VERSIONS[task]})
-                    ours.append((f"{m:.0f} ± {s:.0f}" if len(runs) > 1 else f"{m:.0f}") + (f" [{steps}]" if mixed_steps else "")
-                                + (f" (sim v{'/'.join(map(str, old))})" if old else ""))
+                    ours.append((f"{m:.0f} ± {s:.0f}" if len(runs) > 1 else f"{m:.0f}") + marks)
                 else:
                     ours.append("–")
                 theirs.append(str(paper[variant][task][i]) if variant in paper else "–")

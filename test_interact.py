@@ -1299,7 +1299,8 @@ def test_tables_are_built_from_result_files(tmp_path):
         return [c.strip() for c in line.strip().strip("|").split("|")]
     # mean and sample std of (80, 90, 100) = 90 ± 10; (60, 70, 80) = 70 ± 10; (40, 60, 50) = 50 ± 10
     assert row(ensemble, "ACT, ours")[1:4] == ["90 ± 10", "70 ± 10", "50 ± 10"]
-    assert "(seeds: 3)" in row(ensemble, "ACT, ours")[0]
+    assert "(seeds per task: 3/0)" in row(ensemble, "ACT, ours")[0]  # 3 transfer seeds, no peg cell
+    assert "(seeds per task: 0/1)" in row(ensemble, "InterACT, ours")[0]
     assert row(ensemble, "ACT, ours")[4:7] == ["–", "–", "–"]  # no ACT peg cell yet
     assert row(ensemble, "ACT, paper")[1:4] == ["82", "60", "50"]
     assert row(ensemble, "InterACT, ours")[4:7] == ["88", "70", "30"]  # one seed: its value
@@ -1375,18 +1376,18 @@ def test_tables_mark_each_cell_with_its_steps_when_they_differ(tmp_path):
     path = train_py.result_path(str(tmp_path), "transfer_cube", "interact", 0)
     json.dump({**json.load(open(path)), "steps": 500}, open(path, "w"))
     table1 = open(train_py.write_tables(str(tmp_path))["table1"]).read()
-    assert "| ACT, ours (seeds: 1) | 80 [100] | 60 [100] | 40 [100] |" in table1
-    assert "| InterACT, ours (seeds: 1) | 90 [500] |" in table1 and "100/500 training steps" in table1
+    assert "| ACT, ours (1 seed) | 80 [100] | 60 [100] | 40 [100] |" in table1
+    assert "| InterACT, ours (1 seed) | 90 [500] |" in table1 and "100/500 training steps" in table1
 
 
 def test_tables_mark_values_from_an_older_sim_version(tmp_path, monkeypatch):
     write_result(tmp_path, "slot_insertion", "act", 0, (100, 60))
     write_result(tmp_path, "slot_insertion", "act", 1, (100, 40), sim_version=2)
     monkeypatch.setitem(sim_aloha.TASK_VERSIONS, "slot_insertion", 1)  # no run older than the sim: nothing marked
-    assert "| ACT, ours (seeds: 2) | 100 ± 0 | 50 ± 14 |" in open(train_py.write_tables(str(tmp_path))["table1"]).read()
+    assert "| ACT, ours (2 seeds) | 100 ± 0 | 50 ± 14 |" in open(train_py.write_tables(str(tmp_path))["table1"]).read()
     monkeypatch.setitem(sim_aloha.TASK_VERSIONS, "slot_insertion", 2)  # seed 0's result has no version: 1
     table1 = open(train_py.write_tables(str(tmp_path))["table1"]).read()
-    assert "| ACT, ours (seeds: 2) | 100 ± 0 (sim v1) | 50 ± 14 (sim v1) |" in table1 and "slot_insertion v2" in table1
+    assert "| ACT, ours (2 seeds) | 100 ± 0 (sim v1) | 50 ± 14 (sim v1) |" in table1 and "slot_insertion v2" in table1
 
 
 def test_smoke_experiment_end_to_end(tmp_path):

@@ -965,8 +965,9 @@ def table_markdown(cells, rows, paper, mode, tasks, mixed_steps=False):
                 else:
                     ours.append("–")
                 theirs.append(str(paper[variant][task][i]) if variant in paper else "–")
-        n = sorted({len(cells[(t, variant)]) for t in tasks if (t, variant) in cells})
-        lines.append(f"| {VARIANT_LABELS[variant]}, ours (seeds: {'/'.join(map(str, n)) or 0}) | " + " | ".join(ours) + " |")
+        n = [len(cells.get((t, variant), [])) for t in tasks]
+        seeds = f"{n[0]} seed{'s' * (n[0] != 1)}" if len(set(n)) == 1 else f"seeds per task: {'/'.join(map(str, n))}"
+        lines.append(f"| {VARIANT_LABELS[variant]}, ours ({seeds}) | " + " | ".join(ours) + " |")
         if variant in paper:
             lines.append(f"| {VARIANT_LABELS[variant]}, paper | " + " | ".join(theirs) + " |")
     return "\n".join(lines)

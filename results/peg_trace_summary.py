@@ -1,0 +1,43 @@
+"""Why a Peg Insertion rollout fails (README, "On Peg Insertion, InterACT's right arm misses the peg"):
+    python train.py eval --ckpt CKPT --task peg_insertion --episodes 12 --trace TRACE.jsonl
+    python results/peg_trace_summary.py TRACE.jsonl
+For each arm over the trace's rollouts: in how many its fingers both held its object for 50+ steps; the
+tool's distance from the scripted demonstrations' grasp point at the step before its gripper command
+first closed (< 0.5), and that step; and how the tool's x and y there follow the object's across the
+rollouts (least-squares slope: 1 follows the object, 0 goes to the same place wherever it lies)."""
+import collections
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import sim_aloha  # noqa: E402
+
+# (arm, its object, the gripper's index in the action, its joints in qpos, the demonstrations' grasp
+# point on the object: sim_aloha.peg_insertion_waypoints' grasp_socket and grasp_peg)
+ARMS = (("left", "socket", 6, slice(0, 6), [-0.025, 0, 0.015]),
+        ("right", "peg", 13, slice(7, 13), [0.035, 0, 0.01]))
+
+env = sim_aloha.AlohaEnv("peg_insertion")
+episodes = collections.defaultdict(list)
+for line in open(sys.argv[1]):
+    step = json.loads(line)
+    episodes[step["seed"]].append(step)
+for side, obj, grip, joints, grasp_point in ARMS:
+    ik, held, closes_at, tools, targets = sim_aloha.ArmIK(env, side), 0, [], [], []
+    for steps in episodes.values():
+        t = next(s["t"] for s in steps if s["action"][grip] < 0.5)
+        before = steps[t - 1]
+        tools.append(ik.forward(np.array(before["qpos"][joints]))[0])
+        targets.append(np.array(before["objects"][obj][:3]) + grasp_point)
+        closes_at.append(t)
+        both_fingers = [sum(f"{side}/finger" in c and obj in c for c in s["contacts"]) == 2 for s in steps]
+        held += sum(both_fingers) >= 50
+    tools, targets = np.array(tools), np.array(targets)
+    err = np.abs(tools - targets) * 1000  # (episodes, 3) mm
+    slopes = [round(float(np.polyfit(targets[:, i], tools[:, i], 1)[0]), 2) for i in (0, 1)]
+    print(f"{side} ({obj}): held {held}/{len(episodes)}; |x| |y| |z| error at closing, median mm "
+          f"{np.median(err, 0).round(0).tolist()}, max {err.max(0).round(0).tolist()}; closes at steps "
+          f"{min(closes_at)}-{max(closes_at)}; slope x, y {slopes}")

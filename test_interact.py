@@ -1007,6 +1007,28 @@ def test_eval_trace_holds_every_step_of_every_rollout(tmp_path, demo_dir):
     assert set(step["objects"]) == {"beam", "slot"} and "beam | table" in step["contacts"]
 
 
+def test_peg_trace_summary_finds_the_scripted_reach_on_its_objects(tmp_path, envs):
+    # results/peg_trace_summary.py (the README's peg finding) on a trace of the scripted demonstrations:
+    # they grasp where the script aims, so each arm holds its object, closes within a few mm of the
+    # grasp point, and its reach follows the object (slope 1)
+    env, path = envs["peg_insertion"], tmp_path / "trace.jsonl"
+    with open(path, "w") as f:
+        for seed in range(3):
+            obs, _ = env.reset(seed=seed)
+            policy = scripted_policy(env)
+            for t in range(1, 181):
+                action = policy(obs)
+                obs, _, _, _, info = env.step(action)
+                f.write(json.dumps(train_py.step_trace(env, seed, t, action, obs, info)) + "\n")
+    out = subprocess.run([sys.executable, os.path.join(train_py.HERE, "results", "peg_trace_summary.py"), str(path)],
+                         capture_output=True, text=True, check=True).stdout.splitlines()
+    assert [line.split(";")[0] for line in out] == ["left (socket): held 3/3", "right (peg): held 3/3"]
+    for line in out:
+        median = json.loads(line.split("median mm ")[1].split(", max")[0])
+        slopes = json.loads(line.split("slope x, y ")[1])
+        assert max(median) < 5 and all(0.9 < s < 1.1 for s in slopes), line
+
+
 def test_animated_png_holds_every_frame(tmp_path):
     import struct
     import zlib

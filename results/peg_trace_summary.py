@@ -28,16 +28,19 @@ for line in open(sys.argv[1]):
 for side, obj, grip, joints, grasp_point in ARMS:
     ik, held, closes_at, tools, targets = sim_aloha.ArmIK(env, side), 0, [], [], []
     for steps in episodes.values():
-        t = next(s["t"] for s in steps if s["action"][grip] < 0.5)
-        before = steps[t - 1]
-        tools.append(ik.forward(np.array(before["qpos"][joints]))[0])
-        targets.append(np.array(before["objects"][obj][:3]) + grasp_point)
-        closes_at.append(t)
         both_fingers = [sum(f"{side}/finger" in c and obj in c for c in s["contacts"]) == 2 for s in steps]
         held += sum(both_fingers) >= 50
-    tools, targets = np.array(tools), np.array(targets)
-    err = np.abs(tools - targets) * 1000  # (episodes, 3) mm
-    slopes = [round(float(np.polyfit(targets[:, i], tools[:, i], 1)[0]), 2) for i in (0, 1)]
-    print(f"{side} ({obj}): held {held}/{len(episodes)}; |x| |y| |z| error at closing, median mm "
-          f"{np.median(err, 0).round(0).tolist()}, max {err.max(0).round(0).tolist()}; closes at steps "
-          f"{min(closes_at)}-{max(closes_at)}; slope x, y {slopes}")
+        t = next((s["t"] for s in steps if s["action"][grip] < 0.5), None)
+        if t:  # (a gripper that never closes has no reach to measure)
+            before = steps[t - 1]
+            tools.append(ik.forward(np.array(before["qpos"][joints]))[0])
+            targets.append(np.array(before["objects"][obj][:3]) + grasp_point)
+            closes_at.append(t)
+    line = f"{side} ({obj}): held {held}/{len(episodes)}; closed in {len(closes_at)}"
+    if len(closes_at) >= 2:
+        tools, targets = np.array(tools), np.array(targets)
+        err = np.abs(tools - targets) * 1000  # (closed episodes, 3) mm
+        slopes = [round(float(np.polyfit(targets[:, i], tools[:, i], 1)[0]), 2) for i in (0, 1)]
+        line += (f"; |x| |y| |z| error at closing, median mm {np.median(err, 0).round(0).tolist()}, max "
+                 f"{err.max(0).round(0).tolist()}; closes at steps {min(closes_at)}-{max(closes_at)}; slope x, y {slopes}")
+    print(line)

@@ -666,12 +666,16 @@ def peg_insertion_subtasks(env, c):
             "insert": in_air and c.touching("peg", "pin")}
 
 
+# where each arm's tool closes on its object, from the object's centre (m): the left grasps the socket's
+# back half from above, the right the peg's outer end
+PEG_GRASP_POINTS = {"socket": (-0.025, 0, 0.015), "peg": (0.035, 0, 0.01)}
+
+
 def peg_insertion_waypoints(obj, p, jitter):
     """Each arm picks its object from above and lifts it; the right pushes the peg into the socket."""
     peg, socket = _xyz(obj["peg"], 0.01), _xyz(obj["socket"], 0.02)
     socket_air = np.array([-0.10, 0.5, 0.20]) + jitter()
-    grasp_socket = [-0.025, 0, 0.015]  # left grasps the socket's back half from above
-    grasp_peg = [0.035, 0, 0.01]  # right grasps the peg's outer end from above
+    grasp_socket, grasp_peg = (np.array(PEG_GRASP_POINTS[name]) for name in ("socket", "peg"))
     down_l, down_r = p.down["left"], p.down["right"]
     left = [p.start["left"], _wp(50, socket + grasp_socket + [0, 0, 0.1], down_l, 1),
             _wp(90, socket + grasp_socket, down_l, 1), _wp(110, socket + grasp_socket, down_l, 0),

@@ -952,9 +952,10 @@ def table_markdown(cells, rows, paper, mode, tasks, mixed_steps=False):
     header = "| | " + " | ".join(f"{t} {s}" for t in tasks for s in sim_aloha.SUBTASKS[t]) + " |"
     lines = [header, "|---" * (1 + sum(len(sim_aloha.SUBTASKS[t]) for t in tasks)) + "|"]
     for variant in rows:
-        ours, theirs = [], []
+        ours, theirs, n = [], [], []  # n: the seeds of each task
         for task in tasks:
             runs = cells.get((task, variant), [])
+            n.append(len(runs))
             steps = "/".join(str(n) for n in sorted({r["steps"] for r in runs}))
             old = sorted({r["sim_version"] for r in runs if r["sim_version"] < sim_aloha.TASK_VERSIONS[task]})
             marks = (f" [{steps}]" if mixed_steps else "") + (f" (sim v{'/'.join(map(str, old))})" if old else "")
@@ -965,7 +966,6 @@ def table_markdown(cells, rows, paper, mode, tasks, mixed_steps=False):
                 else:
                     ours.append("–")
                 theirs.append(str(paper[variant][task][i]) if variant in paper else "–")
-        n = [len(cells.get((t, variant), [])) for t in tasks]
         seeds = f"{n[0]} seed{'s' * (n[0] != 1)}" if len(set(n)) == 1 else f"seeds per task: {'/'.join(map(str, n))}"
         lines.append(f"| {VARIANT_LABELS[variant]}, ours ({seeds}) | " + " | ".join(ours) + " |")
         if variant in paper:

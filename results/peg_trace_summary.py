@@ -15,17 +15,15 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sim_aloha  # noqa: E402
 
-# (arm, its object, the gripper's index in the action, its joints in qpos, the demonstrations' grasp
-# point on the object: sim_aloha.peg_insertion_waypoints' grasp_socket and grasp_peg)
-ARMS = (("left", "socket", 6, slice(0, 6), [-0.025, 0, 0.015]),
-        ("right", "peg", 13, slice(7, 13), [0.035, 0, 0.01]))
+ARMS = (("left", "socket", 6, slice(0, 6)), ("right", "peg", 13, slice(7, 13)))  # arm, object, gripper in the action, joints in qpos
 
 env = sim_aloha.AlohaEnv("peg_insertion")
 episodes = collections.defaultdict(list)
 for line in open(sys.argv[1]):
     step = json.loads(line)
     episodes[step["seed"]].append(step)
-for side, obj, grip, joints, grasp_point in ARMS:
+for side, obj, grip, joints in ARMS:
+    grasp_point = sim_aloha.PEG_GRASP_POINTS[obj]  # the demonstrations'
     ik, held, closes_at, tools, targets = sim_aloha.ArmIK(env, side), 0, [], [], []
     for steps in episodes.values():
         both_fingers = [sum(f"{side}/finger" in c and obj in c for c in s["contacts"]) == 2 for s in steps]

@@ -956,7 +956,7 @@ def table_markdown(cells, rows, paper, mode, tasks, mixed_steps=False):
         for task in tasks:
             runs = cells.get((task, variant), [])
             n.append(len(runs))
-            steps = "/".join(str(n) for n in sorted({r["steps"] for r in runs}))
+            steps = "/".join(str(k) for k in sorted({r["steps"] for r in runs}))
             old = sorted({r["sim_version"] for r in runs if r["sim_version"] < sim_aloha.TASK_VERSIONS[task]})
             marks = (f" [{steps}]" if mixed_steps else "") + (f" (sim v{'/'.join(map(str, old))})" if old else "")
             for i, sub in enumerate(sim_aloha.SUBTASKS[task]):

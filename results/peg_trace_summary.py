@@ -2,8 +2,8 @@
     python train.py eval --ckpt CKPT --task peg_insertion --episodes 12 --trace TRACE.jsonl
     python results/peg_trace_summary.py TRACE.jsonl
 For each arm over the trace's rollouts: in how many its fingers both held its object for 50+ steps; the
-tool's distance from the scripted demonstrations' grasp point at the step before its gripper command
-first closed (< 0.5), and that step; and how the tool's x and y there follow the object's across the
+tool's distance from the scripted demonstrations' grasp point at the step its gripper command first
+closes (< 0.5; the arm's pose as that step leaves it), and that step; and how the tool's x and y there follow the object's across the
 rollouts (least-squares slope: 1 follows the object, 0 goes to the same place wherever it lies)."""
 import collections
 import json
@@ -15,25 +15,25 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sim_aloha  # noqa: E402
 
-ARMS = (("left", "socket", 6, slice(0, 6)), ("right", "peg", 13, slice(7, 13)))  # arm, object, gripper in the action, joints in qpos
+# arm, its object, its gripper's index in the action (its six joints precede it in qpos)
+ARMS = tuple(zip(("left", "right"), ("socket", "peg"), sim_aloha.GRIPPER_INDICES))
 
 env = sim_aloha.AlohaEnv("peg_insertion")
 episodes = collections.defaultdict(list)
 for line in open(sys.argv[1]):
     step = json.loads(line)
     episodes[step["seed"]].append(step)
-for side, obj, grip, joints in ARMS:
+for side, obj, grip in ARMS:
     grasp_point = sim_aloha.PEG_GRASP_POINTS[obj]  # the demonstrations'
     ik, held, closes_at, tools, targets = sim_aloha.ArmIK(env, side), 0, [], [], []
     for steps in episodes.values():
         both_fingers = [sum(f"{side}/finger" in c and obj in c for c in s["contacts"]) == 2 for s in steps]
         held += sum(both_fingers) >= 50
-        t = next((s["t"] for s in steps if s["action"][grip] < 0.5), None)
-        if t:  # (a gripper that never closes has no reach to measure)
-            before = steps[t - 1]
-            tools.append(ik.forward(np.array(before["qpos"][joints]))[0])
-            targets.append(np.array(before["objects"][obj][:3]) + grasp_point)
-            closes_at.append(t)
+        closing = next((s for s in steps if s["action"][grip] < 0.5), None)
+        if closing is not None:  # (a gripper that never closes has no reach to measure)
+            tools.append(ik.forward(np.array(closing["qpos"][grip - 6:grip]))[0])
+            targets.append(np.array(closing["objects"][obj][:3]) + grasp_point)
+            closes_at.append(closing["t"])
     line = f"{side} ({obj}): held {held}/{len(episodes)}; closed in {len(closes_at)}"
     if len(closes_at) >= 2:
         tools, targets = np.array(tools), np.array(targets)

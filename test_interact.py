@@ -5,6 +5,7 @@ Every test asserts a property that could be false; all are deterministic on a CP
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -1008,25 +1009,30 @@ def test_eval_trace_holds_every_step_of_every_rollout(tmp_path, demo_dir):
 
 
 def test_peg_trace_summary_finds_the_scripted_reach_on_its_objects(tmp_path, envs):
-    # results/peg_trace_summary.py (the README's peg finding) on a trace of the scripted demonstrations:
+    # results/peg_trace_summary.py (the README's peg findings) on a trace of the scripted demonstrations:
     # they grasp where the script aims, so each arm holds its object, closes within a few mm of the
-    # grasp point, and its reach follows the object (slope 1)
+    # grasp point, and its reach follows the object (slope 1); then every peg goes in, its tip about
+    # level with the socket's axis, each object about where the script grasps it, nothing turned
     env, path = envs["peg_insertion"], tmp_path / "trace.jsonl"
     with open(path, "w") as f:
         for seed in range(3):
             obs, _ = env.reset(seed=seed)
             policy = scripted_policy(env)
-            for t in range(1, 181):
+            for t in range(1, 281):
                 action = policy(obs)
                 obs, _, _, _, info = env.step(action)
                 f.write(json.dumps(train_py.step_trace(env, seed, t, action, obs, info)) + "\n")
     out = subprocess.run([sys.executable, os.path.join(train_py.HERE, "results", "peg_trace_summary.py"), str(path)],
                          capture_output=True, text=True, check=True).stdout.splitlines()
-    assert [line.split(";")[0] for line in out] == ["left (socket): held 3/3", "right (peg): held 3/3"]
-    for line in out:
+    assert [line.split(";")[0] for line in out] == ["left (socket): held 3/3", "right (peg): held 3/3", "inserted: 3/3"]
+    for line in out[:2]:
         median = json.loads(line.split("median mm ")[1].split(", max")[0])
         slopes = json.loads(line.split("slope x, y ")[1])
         assert max(median) < 5 and all(0.9 < s < 1.1 for s in slopes), line
+    numbers = [float(x) for x in re.findall(r"-?\d+", out[2].split("first touch")[1])]  # y, z, z range, below, turned
+    tip_y, tip_z, peg_below, socket_below, peg_turned, socket_turned = numbers[:2] + numbers[4:]
+    assert abs(tip_y) <= 5 and abs(tip_z) <= 5, out[2]  # the hole leaves 4 mm; the demonstrations come in 3-5 mm low
+    assert abs(peg_below - 10) <= 2 and abs(socket_below - 15) <= 2 and max(peg_turned, socket_turned) < 10, out[2]
 
 
 def test_animated_png_holds_every_frame(tmp_path):

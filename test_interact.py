@@ -1030,9 +1030,10 @@ def test_peg_trace_summary_finds_the_scripted_reach_on_its_objects(tmp_path, env
         slopes = json.loads(line.split("slope x, y ")[1])
         assert max(median) < 5 and all(0.9 < s < 1.1 for s in slopes), line
     numbers = [float(x) for x in re.findall(r"-?\d+", out[2].split("first touch")[1])]  # y, z, z range, below, turned
-    tip_y, tip_z, peg_below, socket_below, peg_turned, socket_turned = numbers[:2] + numbers[4:]
+    tip_y, tip_z, peg_below, socket_below, tools_dz, peg_turned, socket_turned = numbers[:2] + numbers[4:]
     assert abs(tip_y) <= 5 and abs(tip_z) <= 5, out[2]  # the hole leaves 4 mm; the demonstrations come in 3-5 mm low
-    assert abs(peg_below - 10) <= 2 and abs(socket_below - 15) <= 2 and max(peg_turned, socket_turned) < 10, out[2]
+    assert abs(peg_below - 10) <= 2 and abs(socket_below - 15) <= 2 and abs(tools_dz + 5) <= 2, out[2]
+    assert max(peg_turned, socket_turned) < 10, out[2]
 
 
 def test_animated_png_holds_every_frame(tmp_path):

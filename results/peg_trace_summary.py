@@ -8,7 +8,8 @@ rollouts (least-squares slope: 1 follows the object, 0 goes to the same place wh
 Then the insertion, over the rollouts whose peg touched the socket, apart for those that inserted and those
 that did not: where the peg's tip was at the first touch, from the socket's axis (the hole leaves it 4 mm
 either way); how far each object sat below its tool then (the demonstrations' grasp: the peg 10 mm, the
-socket 15 mm); and how far each object's long axis had turned from the table's x axis by the end."""
+socket 15 mm) and how high the right tool was above the left (the script: -5 mm, so that the two
+objects' axes meet); and how far each object's long axis had turned from the table's x axis by the end."""
 import collections
 import json
 import os
@@ -56,7 +57,7 @@ def long_axis(quat):  # an object's body x axis in the world, from its (w, x, y,
 peg_half_length = env.model.geom_size[sim_aloha.mujoco.mj_name2id(env.model, sim_aloha.mujoco.mjtObj.mjOBJ_GEOM, "peg")][0]
 (left, _, left_grip), (right, _, right_grip) = ARMS
 iks = {side: sim_aloha.ArmIK(env, side) for side in (left, right)}
-groups = {True: [], False: []}  # inserted or not: per rollout (tip y, tip z, peg below, socket below, tilts at end)
+groups = {True: [], False: []}  # inserted or not: per rollout (tip y, tip z, peg below, socket below, tools dz, tilts at end)
 for steps in episodes.values():
     touch = next((s for s in steps if "contact" in s["subtasks"]), None)
     if touch is None:
@@ -66,11 +67,13 @@ for steps in episodes.values():
     tool = {side: iks[side].forward(np.array(touch["qpos"][g - 6:g]))[0] for side, g in ((left, left_grip), (right, right_grip))}
     tilts = [np.degrees(np.arccos(min(1.0, abs(long_axis(steps[-1]["objects"][name][3:])[0])))) for name in ("peg", "socket")]
     groups["insert" in steps[-1]["subtasks"]].append(
-        [1000 * tip[1], 1000 * tip[2], 1000 * (tool[right][2] - peg[2]), 1000 * (tool[left][2] - socket[2]), *tilts])
+        [1000 * tip[1], 1000 * tip[2], 1000 * (tool[right][2] - peg[2]), 1000 * (tool[left][2] - socket[2]),
+         1000 * (tool[right][2] - tool[left][2]), *tilts])
 for inserted, rows in groups.items():
     if rows:
         rows = np.array(rows)
         med = np.median(rows, 0).round(0)
         print(f"{'inserted' if inserted else 'touched, not inserted'}: {len(rows)}/{len(episodes)}; peg tip off the socket's "
               f"axis at first touch, median y {med[0]:.0f}, z {med[1]:.0f} mm (z {rows[:, 1].min():.0f} to {rows[:, 1].max():.0f}); "
-              f"below their tools, peg {med[2]:.0f}, socket {med[3]:.0f} mm; turned at the end, peg {med[4]:.0f}, socket {med[5]:.0f} deg")
+              f"below their tools, peg {med[2]:.0f}, socket {med[3]:.0f} mm; right tool above left {med[4]:.0f} mm; "
+              f"turned at the end, peg {med[5]:.0f}, socket {med[6]:.0f} deg")

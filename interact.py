@@ -66,6 +66,10 @@ class InterACTConfig:
     cls_to_decoder: bool = True  # CLS tokens of the other arm and of vision join each arm's memory
     cross_segment: bool = True  # cross-segment layers between the segment-wise layers
     sync_block: bool = True  # synchronization block between the arm decoders
+    # ours, not the paper's (a test of the README's Peg Insertion finding): while training, hide each arm
+    # decoder's own joint tokens from its cross-attention in this fraction of the samples, so that it
+    # must also read the image; 0 (default) never, and at inference they are always seen
+    own_joint_dropout: float = 0.0
     # ACT baseline (Appendix C, "unique hyperparameters of ACT")
     act_encoder_layers: int = 4
     act_decoder_layers: int = 7
@@ -91,6 +95,8 @@ class InterACTConfig:
             raise ValueError(f"sync_after must be in 0..decoder_layers={self.decoder_layers}, got {self.sync_after}")
         if not self.cameras:
             raise ValueError("cameras must name at least one camera, got ()")
+        if not 0 <= self.own_joint_dropout <= 1:
+            raise ValueError(f"own_joint_dropout must be a fraction in [0, 1], got {self.own_joint_dropout}")
 
     @property
     def arm_dim(self):  # J: values per arm (6 joints + gripper)
@@ -245,13 +251,15 @@ class DecoderLayer(nn.Module):
                                 nn.Linear(cfg.dim_feedforward, d))
         self.dropout = Dropout(cfg.dropout)
 
-    def forward(self, x, query_pos, memory, memory_pos, attention=None):
-        """x, query_pos (B, k, D); memory, memory_pos (B, S, D). `attention`: a list to append the
-        cross-attention weights to, (B, k, S) averaged over heads (for record_attention)."""
+    def forward(self, x, query_pos, memory, memory_pos, memory_mask=None, attention=None):
+        """x, query_pos (B, k, D); memory, memory_pos (B, S, D); memory_mask (B, S), True = a memory token
+        not to attend to. `attention`: a list to append the cross-attention weights to, (B, k, S)
+        averaged over heads (for record_attention)."""
         h = self.norm1(x)
         x = x + self.dropout(self.self_attn(h + query_pos, h + query_pos, h)[0])
         h = self.norm2(x)
-        out, weights = self.cross_attn(h + query_pos, memory + memory_pos, memory, need_weights=attention is not None)
+        out, weights = self.cross_attn(h + query_pos, memory + memory_pos, memory, key_padding_mask=memory_mask,
+                                       need_weights=attention is not None)
         if attention is not None:
             attention.append(weights)  # (B, k, S)
         x = x + self.dropout(out)
@@ -488,6 +496,25 @@ class MultiArmDecoder(nn.Module):
         """The names of the groups in `arm`'s memory, in order, after the latent token."""
         return [n for n in self.ARM_MEMORY[arm] if self.cfg.cls_to_decoder or n not in CLS_GROUPS]
 
+    def memory_layout(self, arm, enc, latent):
+        """[(kind, tokens)] of `arm`'s memory in order: the latent, if any, then its groups by kind."""
+        return ([("latent", 1)] if latent is not None else []) + [
+            (self.ARM_MEMORY[arm][n], enc[n][0].shape[1]) for n in self.memory_groups(arm)]
+
+    def memory_masks(self, enc, latent):
+        """While training with cfg.own_joint_dropout = p: per arm a (B, S) mask hiding its own joint tokens
+        from its cross-attention in a random fraction p of the samples (each arm drawn apart); else None."""
+        p = self.cfg.own_joint_dropout
+        if not (self.training and p > 0):
+            return [None, None]
+        b, device = enc["visual"][0].shape[0], enc["visual"][0].device
+        masks = []
+        for arm in ("arm1", "arm2"):
+            own = torch.cat([torch.full((n,), kind == "own_joints", device=device)
+                             for kind, n in self.memory_layout(arm, enc, latent)])  # (S,)
+            masks.append((torch.rand(b, 1, device=device) < p) & own)  # (B, S)
+        return masks
+
     def memories(self, enc, latent):
         """enc: {name: (tokens, pos)} as ENCODER_OUTPUTS; latent (B, 1, D), or None without the CVAE.
         Each arm's memory: [latent, its groups] as tokens (B, S, D) and positions (B, S, D)."""
@@ -502,7 +529,7 @@ class MultiArmDecoder(nn.Module):
     def forward(self, enc, latent):
         """enc: the encoder's outputs (ENCODER_OUTPUTS); latent (B, 1, D) the projected CVAE latent z, or
         None without the CVAE. Returns the chunk (B, k, A): arm1's J values, then arm2's, for each step."""
-        memories = self.memories(enc, latent)
+        memories, masks = self.memories(enc, latent), self.memory_masks(enc, latent)
         b = enc["visual"][0].shape[0]
         query_pos = [self.target_tokens[a].expand(b, -1, -1) for a in range(2)]  # 2 x (B, k, D)
         x = [q.clone() for q in query_pos]  # target tokens start as their positional embeddings
@@ -510,7 +537,8 @@ class MultiArmDecoder(nn.Module):
         for i in range(self.cfg.decoder_layers):
             if i == self.cfg.sync_after and self.cfg.sync_block:
                 x = self.synchronize(x, query_pos)
-            x = [self.arm_decoders[a][i](x[a], query_pos[a], *memories[a], attention[a]) for a in range(2)]  # 2 x (B, k, D)
+            x = [self.arm_decoders[a][i](x[a], query_pos[a], *memories[a], masks[a], attention[a])
+                 for a in range(2)]  # 2 x (B, k, D)
         if self.cfg.sync_after == self.cfg.decoder_layers and self.cfg.sync_block:
             x = self.synchronize(x, query_pos)
         if self.recording is not None:
@@ -521,8 +549,7 @@ class MultiArmDecoder(nn.Module):
         """Into self.recording: {arm: {group: (B, decoder_layers, k) attention mass on its tokens}}."""
         for a, arm in enumerate(("arm1", "arm2")):
             weights = torch.stack(attention[a], 1).detach().float()  # (B, layers, k, S)
-            names = ([("latent", 1)] if latent is not None else []) + [
-                (self.ARM_MEMORY[arm][n], enc[n][0].shape[1]) for n in self.memory_groups(arm)]
+            names = self.memory_layout(arm, enc, latent)
             masses = weights.split([size for _, size in names], dim=-1)  # per group (B, layers, k, size)
             self.recording[arm] = {name: m.sum(-1) for (name, _), m in zip(names, masses)}
 

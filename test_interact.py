@@ -205,6 +205,38 @@ def test_record_attention_groups_sum_to_one_and_change_nothing(ablations, groups
             pass
 
 
+def test_own_joint_dropout_hides_each_arms_joint_tokens_from_its_decoder_while_training():
+    import dataclasses
+    cfg = tiny_config(dropout=0.0, use_cvae=False)
+    torch.manual_seed(0)
+    model = InterACT(cfg)
+    qpos, images, _, _ = batch(cfg, b=64)
+    with torch.no_grad():
+        enc = model.encoder(qpos, *model.visual(images))
+
+    def run(p, training=True):  # the decoder's chunk, and per arm which samples' own joint tokens got gradient
+        model.decoder.cfg = dataclasses.replace(cfg, own_joint_dropout=p)
+        model.decoder.train(training)
+        leaves = {n: (t.clone().requires_grad_(), pos) for n, (t, pos) in enc.items()}
+        torch.manual_seed(1)
+        out = model.decoder(leaves, None)
+        out.sum().backward()
+        return out.detach(), [leaves[arm][0].grad.abs().sum((1, 2)) > 0 for arm in ("arm1", "arm2")]  # (B,) x2
+
+    plain, seen = run(0.0)
+    assert all(s.all() for s in seen)
+    assert not any(s.any() for s in run(1.0)[1])  # p = 1: no sample's own joints reach its arm's decoder
+    out, seen = run(0.5)
+    assert all(16 < s.sum() < 48 for s in seen) and not torch.equal(seen[0], seen[1])  # about half, each arm apart
+    kept = seen[0] & seen[1]
+    torch.testing.assert_close(out[kept], plain[kept])  # a sample whose joints both decoders saw: unchanged
+    assert (out[~kept] - plain[~kept]).abs().amax((1, 2)).min() > 1e-6  # one that either lost: changed
+    out_eval, seen = run(1.0, training=False)  # at inference they are always seen
+    assert all(s.all() for s in seen) and torch.equal(out_eval, plain)
+    with pytest.raises(ValueError, match=r"own_joint_dropout must be a fraction in \[0, 1\], got 1.5"):
+        tiny_config(own_joint_dropout=1.5)
+
+
 def test_sinusoid_2d_tells_every_position_apart():
     from interact import sinusoid_2d
     pos = sinusoid_2d(4, 5, 8).view(4, 5, 8)  # channels: row (sin f0, cos f0, sin f1, cos f1), then column
@@ -1427,7 +1459,11 @@ def test_smoke_experiment_end_to_end(tmp_path):
     for variant in train_py.VARIANTS:
         r = json.load(open(train_py.result_path(str(tmp_path / "results_smoke"), "slot_insertion", variant, 0)))
         assert set(r["success"]["ensemble"]) == {"lift", "insert"} and r["variant"] == variant
-    assert "no CVAE" in open(tmp_path / "results_smoke" / "table2.md").read()
+    table2 = open(tmp_path / "results_smoke" / "table2.md").read()
+    assert "no CVAE" in table2 and "own-joint dropout" in table2
+    ckpt = train_py.load_checkpoint(os.path.join(tmp_path, "experiment_smoke", train_py.task_dir("slot_insertion"),
+                                                 "joint_dropout", "seed0", "checkpoint.pt"))
+    assert ckpt["config"]["own_joint_dropout"] == 0.5
 
 
 def test_empty_data_directory_is_an_error(tmp_path, capsys):

@@ -497,7 +497,7 @@ def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset=
     start = 0
     if resume and os.path.exists(ckpt_path):
         ckpt = load_checkpoint(ckpt_path)
-        if ckpt["config"] != cfg.to_dict() or ckpt["policy"] != policy_name:
+        if InterACTConfig.from_dict(ckpt["config"]).to_dict() != cfg.to_dict() or ckpt["policy"] != policy_name:  # fields added since take their defaults
             raise CommandError(f"{ckpt_path} was trained with another configuration; use another --out or drop --resume")
         policy.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -845,10 +845,11 @@ VARIANTS = {  # name: (policy, train() switches); Table 1 rows, Table 2 rows, an
     "no_cross_segment": ("interact", {"no_cross_segment": True}),
     "no_sync": ("interact", {"no_sync": True}),
     "no_cvae": ("interact", {"overrides": {"use_cvae": False}}),
+    "joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.5}}),  # ours: a test of the peg finding
 }
 VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no CLS tokens)",
                   "no_cross_segment": "InterACT (no CS encoder)", "no_sync": "InterACT (no sync block)",
-                  "no_cvae": "InterACT (no CVAE, L1 only)"}
+                  "no_cvae": "InterACT (no CVAE, L1 only)", "joint_dropout": "InterACT + own-joint dropout 0.5 (ours)"}
 # The paper's figures (human demonstrations, 480x640, GPU; 3 seeds x 50 episodes), for comparison
 PAPER_TABLE1 = {"act": {"transfer_cube": (82, 60, 50), "peg_insertion": (76, 66, 20), "slot_insertion": (96, 88)},
                 "interact": {"transfer_cube": (98, 88, 82), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
@@ -989,7 +990,7 @@ def write_tables(results):
     paths = {}
     for name, rows, paper, title in (
             ("table1", ("act", "interact"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
-            ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae"), PAPER_TABLE2,
+            ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae", "joint_dropout"), PAPER_TABLE2,
              "Table 2: ablations of InterACT")):
         shown = os.path.relpath(results, HERE) if os.path.abspath(results).startswith(HERE + os.sep) else results
         body = [f"# {title} (built by `python train.py experiment` from {shown}/*/*/seed*.json)\n", intro]
@@ -1306,6 +1307,9 @@ def parse_args(argv):
     t.add_argument("--no-cls", action="store_true", help="Table 2 ablation: no CLS tokens to the decoder")
     t.add_argument("--no-cross-segment", action="store_true", help="Table 2 ablation: no cross-segment encoder")
     t.add_argument("--no-sync", action="store_true", help="Table 2 ablation: no synchronization block")
+    t.add_argument("--own-joint-dropout", type=non_negative_float, metavar="P",
+                   help="ours, not the paper's: hide each arm decoder's own joint tokens from it in a fraction P of "
+                        "the training samples (default 0)")
     t.add_argument("--preset", choices=["cpu", "paper", "tiny"], default="cpu", help="model size (interact.py presets)")
     t.add_argument("--steps", type=positive_int, default=3000, help="total optimiser steps")
     t.add_argument("--seed", type=int, default=0, help="seed of initialisation, batches and noise")
@@ -1345,7 +1349,8 @@ def parse_args(argv):
     x = sub.add_parser("experiment", help="Table 1 and Table 2 at reduced scale, cell by cell, resumable")
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
     x.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
-                   help="act, interact, Table 2's ablations no_cls / no_cross_segment / no_sync, and no_cvae")
+                   help="act, interact, Table 2's ablations no_cls / no_cross_segment / no_sync, no_cvae, and "
+                        "joint_dropout (ours: InterACT with own-joint dropout 0.5)")
     x.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (the paper: 3)")
     x.add_argument("--steps", type=positive_int, help="training steps per cell (default 3000; smoke 4)")
     x.add_argument("--demos", type=positive_int, help="scripted demonstrations per task (default 50; smoke 2)")
@@ -1383,7 +1388,8 @@ def main(argv=None):
                   seed=args.seed, cameras=args.cameras, batch_size=args.batch_size, lr=args.lr, no_cls=args.no_cls,
                   no_cross_segment=args.no_cross_segment, no_sync=args.no_sync, resume=args.resume,
                   save_every=args.save_every, log_every=args.log_every, device=args.device, precision=args.precision,
-                  image_size=args.image_size, workers=args.workers, backbone_weights=args.backbone_weights)
+                  image_size=args.image_size, workers=args.workers, backbone_weights=args.backbone_weights,
+                  overrides=None if args.own_joint_dropout is None else {"own_joint_dropout": args.own_joint_dropout})
         elif args.command == "eval":
             evaluate(args.ckpt, args.episodes, args.task, "chunk" if args.chunk_exec else "ensemble", args.chunk_steps,
                      args.episode_len, args.m, out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"),

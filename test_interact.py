@@ -1496,7 +1496,6 @@ def test_ddp_two_processes_gloo(tmp_path, demo_dir):
 
 
 def test_readme_python_blocks_run(tmp_path, monkeypatch):
-    import re
     here = os.path.dirname(os.path.abspath(__file__))
     blocks = re.findall(r"```python\n(.*?)```", open(os.path.join(here, "README.md")).read(), re.S)
     assert blocks, "README.md has no ```python block"

@@ -1,4 +1,5 @@
-"""Why a Peg Insertion rollout fails (README, "On Peg Insertion, InterACT's right arm misses the peg"):
+"""Why a Peg Insertion rollout fails (README, "On Peg Insertion, InterACT's right arm misses the peg" and
+"At 10000 steps the insertion is what fails"):
     python train.py eval --ckpt CKPT --task peg_insertion --episodes 12 --trace TRACE.jsonl
     python results/peg_trace_summary.py TRACE.jsonl
 For each arm over the trace's rollouts: in how many its fingers both held its object for 50+ steps; the

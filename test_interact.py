@@ -958,6 +958,17 @@ def test_resume_gives_identical_weights(tmp_path, demo_dir):
                            first["model"]["model.decoder.heads.0.weight"])
 
 
+def test_resume_accepts_a_checkpoint_from_before_a_config_field_was_added(tmp_path, demo_dir, capsys):
+    common = dict(data=demo_dir, policy_name="interact", seed=3, log_every=100, preset="tiny", out=str(tmp_path))
+    ckpt_path = train_py.train(steps=2, **common)
+    ckpt = torch.load(ckpt_path, weights_only=True)
+    del ckpt["config"]["own_joint_dropout"]  # as written before the field existed
+    torch.save(ckpt, ckpt_path)
+    assert torch.load(train_py.train(steps=3, resume=True, **common), weights_only=True)["step"] == 3
+    with pytest.raises(train_py.CommandError, match="another configuration"):  # a real difference still refuses
+        train_py.train(steps=4, resume=True, overrides={"own_joint_dropout": 0.5}, **common)
+
+
 def test_eval_reports_every_subtask_and_rejects_bad_checkpoints(tmp_path, demo_dir, capsys):
     ckpt = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "act"), steps=2, preset="tiny")
     res = train_py.evaluate(ckpt, episodes=1, mode="chunk", episode_len=20, out=str(tmp_path / "e.json"), quiet=True)

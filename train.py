@@ -497,7 +497,8 @@ def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset=
     start = 0
     if resume and os.path.exists(ckpt_path):
         ckpt = load_checkpoint(ckpt_path)
-        if InterACTConfig.from_dict(ckpt["config"]).to_dict() != cfg.to_dict() or ckpt["policy"] != policy_name:  # fields added since take their defaults
+        trained_with = InterACTConfig.from_dict(ckpt["config"]).to_dict()  # fields added since take their defaults
+        if trained_with != cfg.to_dict() or ckpt["policy"] != policy_name:
             raise CommandError(f"{ckpt_path} was trained with another configuration; use another --out or drop --resume")
         policy.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])

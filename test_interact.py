@@ -958,7 +958,7 @@ def test_resume_gives_identical_weights(tmp_path, demo_dir):
                            first["model"]["model.decoder.heads.0.weight"])
 
 
-def test_resume_accepts_a_checkpoint_from_before_a_config_field_was_added(tmp_path, demo_dir, capsys):
+def test_resume_accepts_a_checkpoint_from_before_a_config_field_was_added(tmp_path, demo_dir):
     common = dict(data=demo_dir, policy_name="interact", seed=3, log_every=100, preset="tiny", out=str(tmp_path))
     ckpt_path = train_py.train(steps=2, **common)
     ckpt = torch.load(ckpt_path, weights_only=True)
@@ -1072,7 +1072,7 @@ def test_peg_trace_summary_finds_the_scripted_reach_on_its_objects(tmp_path, env
         median = json.loads(line.split("median mm ")[1].split(", max")[0])
         slopes = json.loads(line.split("slope x, y ")[1])
         assert max(median) < 5 and all(0.9 < s < 1.1 for s in slopes), line
-    numbers = [float(x) for x in re.findall(r"-?\d+", out[2].split("first touch")[1])]  # y, z, z range, below, turned
+    numbers = [float(x) for x in re.findall(r"-?\d+", out[2].split("first touch")[1])]  # y, z, z range, below x2, tools, turned x2
     tip_y, tip_z, peg_below, socket_below, tools_dz, peg_turned, socket_turned = numbers[:2] + numbers[4:]
     assert abs(tip_y) <= 5 and abs(tip_z) <= 5, out[2]  # the hole leaves 4 mm; the demonstrations come in 3-5 mm low
     assert abs(peg_below - 10) <= 2 and abs(socket_below - 15) <= 2 and abs(tools_dz + 5) <= 2, out[2]

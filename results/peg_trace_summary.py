@@ -24,20 +24,27 @@ import sim_aloha  # noqa: E402
 # arm, its object, its gripper's index in the action (its six joints precede it in qpos)
 ARMS = tuple(zip(("left", "right"), ("socket", "peg"), sim_aloha.GRIPPER_INDICES))
 
+
+def long_axis(quat):  # an object's body x axis in the world, from its (w, x, y, z) quaternion
+    w, x, y, z = quat
+    return np.array([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)])
+
+
 env = sim_aloha.AlohaEnv("peg_insertion")
+iks = {side: sim_aloha.ArmIK(env, side) for side, _, _ in ARMS}
 episodes = collections.defaultdict(list)
 for line in open(sys.argv[1]):
     step = json.loads(line)
     episodes[step["seed"]].append(step)
 for side, obj, grip in ARMS:
     grasp_point = sim_aloha.PEG_GRASP_POINTS[obj]  # the demonstrations'
-    ik, held, closes_at, tools, targets = sim_aloha.ArmIK(env, side), 0, [], [], []
+    held, closes_at, tools, targets = 0, [], [], []
     for steps in episodes.values():
         both_fingers = [sum(f"{side}/finger" in c and obj in c for c in s["contacts"]) == 2 for s in steps]
         held += sum(both_fingers) >= 50
         closing = next((s for s in steps if s["action"][grip] < 0.5), None)
         if closing is not None:  # (a gripper that never closes has no reach to measure)
-            tools.append(ik.forward(np.array(closing["qpos"][grip - 6:grip]))[0])
+            tools.append(iks[side].forward(np.array(closing["qpos"][grip - 6:grip]))[0])
             targets.append(np.array(closing["objects"][obj][:3]) + grasp_point)
             closes_at.append(closing["t"])
     line = f"{side} ({obj}): held {held}/{len(episodes)}; closed in {len(closes_at)}"
@@ -49,15 +56,7 @@ for side, obj, grip in ARMS:
                  f"{err.max(0).round(0).tolist()}; closes at steps {min(closes_at)}-{max(closes_at)}; slope x, y {slopes}")
     print(line)
 
-
-def long_axis(quat):  # an object's body x axis in the world, from its (w, x, y, z) quaternion
-    w, x, y, z = quat
-    return np.array([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)])
-
-
 peg_half_length = env.model.geom_size[sim_aloha.mujoco.mj_name2id(env.model, sim_aloha.mujoco.mjtObj.mjOBJ_GEOM, "peg")][0]
-(left, _, left_grip), (right, _, right_grip) = ARMS
-iks = {side: sim_aloha.ArmIK(env, side) for side in (left, right)}
 groups = {True: [], False: []}  # inserted or not: per rollout (tip y, tip z, peg below, socket below, tools dz, tilts at end)
 for steps in episodes.values():
     touch = next((s for s in steps if "contact" in s["subtasks"]), None)
@@ -65,11 +64,11 @@ for steps in episodes.values():
         continue
     peg, socket = (np.array(touch["objects"][name]) for name in ("peg", "socket"))
     tip = peg[:3] - peg_half_length * long_axis(peg[3:]) - socket[:3]  # the peg's inner end, from the socket's centre
-    tool = {side: iks[side].forward(np.array(touch["qpos"][g - 6:g]))[0] for side, g in ((left, left_grip), (right, right_grip))}
+    tool = {side: iks[side].forward(np.array(touch["qpos"][grip - 6:grip]))[0] for side, _, grip in ARMS}
     tilts = [np.degrees(np.arccos(min(1.0, abs(long_axis(steps[-1]["objects"][name][3:])[0])))) for name in ("peg", "socket")]
     groups["insert" in steps[-1]["subtasks"]].append(
-        [1000 * tip[1], 1000 * tip[2], 1000 * (tool[right][2] - peg[2]), 1000 * (tool[left][2] - socket[2]),
-         1000 * (tool[right][2] - tool[left][2]), *tilts])
+        [1000 * tip[1], 1000 * tip[2], 1000 * (tool["right"][2] - peg[2]), 1000 * (tool["left"][2] - socket[2]),
+         1000 * (tool["right"][2] - tool["left"][2]), *tilts])
 for inserted, rows in groups.items():
     if rows:
         rows = np.array(rows)

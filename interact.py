@@ -6,8 +6,8 @@ is compared against (Zhao et al., RSS 2023). Read top to bottom, it follows the 
     configuration     InterACTConfig: Appendix C's hyperparameters, presets "paper", "cpu", "tiny"
     primitives        sinusoidal positions, Dropout (a cheaper mask), Attention, transformer encoder and
                       decoder layers
-    backbone          ResNet18 with frozen batch norm; resize_images; VisualTokens: images -> one visual
-                      segment
+    backbone          ResNet18 with frozen batch norm; resize_images; random_shift (a training-time
+                      augmentation, ours); VisualTokens: images -> one visual segment
     Sec. 3.1          hierarchical attention encoder: segment-wise + cross-segment layers, CLS tokens
                       (Algorithm 1), stacked interleaved
     Sec. 3.2          multi-arm decoder: two arm decoders and a synchronization block (Algorithm 2)
@@ -70,6 +70,11 @@ class InterACTConfig:
     # decoder's own joint tokens from its cross-attention in this fraction of the samples, so that it
     # must also read the image; 0 (default) never, and at inference they are always seen
     own_joint_dropout: float = 0.0
+    # ours, not the paper's (ACT and InterACT train without augmentation): while training, move each camera
+    # image by a random whole number of pixels, up to this many along each axis (DrQ's random shift), so that
+    # objects must be read against the scene around them, not at the pixels the 50 demonstrations put
+    # them at; 0 (default) never, and never at inference
+    image_shift: int = 0
     # ACT baseline (Appendix C, "unique hyperparameters of ACT")
     act_encoder_layers: int = 4
     act_decoder_layers: int = 7
@@ -97,6 +102,9 @@ class InterACTConfig:
             raise ValueError("cameras must name at least one camera, got ()")
         if not 0 <= self.own_joint_dropout <= 1:
             raise ValueError(f"own_joint_dropout must be a fraction in [0, 1], got {self.own_joint_dropout}")
+        if not isinstance(self.image_shift, int) or not 0 <= self.image_shift < min(self.image_size):
+            raise ValueError(f"image_shift must be a whole number of pixels in [0, {min(self.image_size)}) "
+                             f"(below the image's height and width), got {self.image_shift!r}")
 
     @property
     def arm_dim(self):  # J: values per arm (6 joints + gripper)
@@ -352,6 +360,19 @@ def resize_images(images, size):
     return out.reshape(*lead, 3, *size)
 
 
+def random_shift(images, pad):
+    """(..., 3, H, W) -> the same shape, each image moved by its own random whole-pixel offset in
+    [-pad, pad] along each axis, the edge pixels repeated into the gap (Kostrikov et al., DrQ, 2020:
+    pad by replication, crop back at a random place). Offsets come from torch's global generator."""
+    if pad == 0:
+        return images
+    h, w = images.shape[-2:]
+    flat = images.reshape(-1, *images.shape[-3:])  # (n, 3, H, W)
+    padded = F.pad(flat, (pad, pad, pad, pad), mode="replicate")  # (n, 3, H + 2 pad, W + 2 pad)
+    top, left = torch.randint(0, 2 * pad + 1, (2, len(flat))).tolist()
+    return torch.stack([img[:, i:i + h, j:j + w] for img, i, j in zip(padded, top, left)]).reshape(images.shape)
+
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -366,11 +387,14 @@ class VisualTokens(nn.Module):
         self.backbone = ResNet18().to(memory_format=torch.channels_last)  # see forward
         self.project = nn.Conv2d(ResNet18.channels, cfg.d_model, 1)  # 1x1 projection to D
         self.camera_embed = nn.Parameter(torch.randn(len(cfg.cameras), cfg.d_model) * 0.02)  # which camera
+        self.shift = cfg.image_shift  # training-time augmentation, off by default
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images):  # (B, n_cam, 3, H, W)
         b, n_cam = images.shape[:2]
+        if self.training and self.shift:
+            images = random_shift(images, self.shift)  # (B, n_cam, 3, H, W), each image moved on its own
         x = (images.flatten(0, 1) - self.mean) / self.std  # (B * n_cam, 3, H, W)
         # channels-last memory layout: the same numbers, convolutions 1.2-1.4x faster on a CPU (oneDNN)
         x = x.contiguous(memory_format=torch.channels_last)

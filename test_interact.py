@@ -237,6 +237,49 @@ def test_own_joint_dropout_hides_each_arms_joint_tokens_from_its_decoder_while_t
         tiny_config(own_joint_dropout=1.5)
 
 
+def test_random_shift_moves_each_image_by_a_whole_offset_within_pad_and_repeats_the_edges():
+    from interact import random_shift
+    pad, n, h, w = 3, 200, 12, 16
+    images = torch.zeros(n, 1, 3, h, w)
+    images[..., 6, 8] = 1.0  # one bright pixel, every channel
+    torch.manual_seed(0)
+    out = random_shift(images, pad)
+    assert out.shape == images.shape
+    assert torch.equal(out.sum((-1, -2)), images.sum((-1, -2)))  # a whole-pixel move: nothing blurred or lost
+    where = out[:, 0, 0].flatten(1).argmax(1)  # (n,)
+    dy, dx = where // w - 6, where % w - 8
+    assert dy.abs().max() == pad and dx.abs().max() == pad  # every offset within pad, and the extremes drawn
+    assert len(set(zip(dy.tolist(), dx.tolist()))) == (2 * pad + 1) ** 2  # all (2 pad + 1)^2 offsets drawn
+    ramp = torch.arange(w, dtype=torch.float32).expand(50, 1, 3, h, w)  # value = column
+    moved = random_shift(ramp, pad)
+    offset = moved[:, 0, 0, 0, pad] - pad  # (50,) in [-pad, pad]; column pad is inside the image for any offset
+    expected = (torch.arange(w, dtype=torch.float32)[None] + offset[:, None]).clamp(0, w - 1)  # (50, W): edges repeated
+    assert torch.equal(moved, expected[:, None, None, None, :].expand_as(moved))
+    assert (offset < 0).any() and (offset > 0).any()
+    assert torch.equal(random_shift(images, 0), images)
+
+
+def test_image_shift_changes_training_forward_passes_only():
+    cfg, plain = tiny_config(dropout=0.0, image_shift=2), tiny_config(dropout=0.0)
+    qpos, images, actions, is_pad = batch(cfg, b=4)
+    for Model in (InterACT, ACT):
+        torch.manual_seed(0)
+        shifted = Model(cfg)
+        reference = Model(plain)
+        reference.load_state_dict(shifted.state_dict())
+        shifted.eval(), reference.eval()
+        torch.testing.assert_close(shifted(qpos, images)[0], reference(qpos, images)[0], rtol=0, atol=0)
+        shifted.train(), reference.train()
+        torch.manual_seed(1)
+        a, _ = shifted(qpos, images, actions, is_pad)
+        torch.manual_seed(1)
+        b, _ = reference(qpos, images, actions, is_pad)
+        assert (a - b).abs().max() > 1e-4, Model.__name__
+    for bad in (-1, 2.5, 48):
+        with pytest.raises(ValueError, match=rf"image_shift must be a whole number of pixels in \[0, 48\).*got {bad}"):
+            tiny_config(image_shift=bad)
+
+
 def test_sinusoid_2d_tells_every_position_apart():
     from interact import sinusoid_2d
     pos = sinusoid_2d(4, 5, 8).view(4, 5, 8)  # channels: row (sin f0, cos f0, sin f1, cos f1), then column
@@ -900,6 +943,19 @@ def test_act_hdf5_episode_reads_back_identically(tmp_path, demo_dir):
     assert set(back) == set(ep) and all(np.array_equal(back[k], ep[k]) for k in ep)
 
 
+def test_train_cli_stores_our_training_switches_in_the_checkpoint(tmp_path, demo_dir, capsys):
+    out = str(tmp_path / "o")
+    common = ["train", "--data", demo_dir, "--preset", "tiny", "--steps", "1", "--out"]
+    train_py.main(common + [out, "--image-shift", "3", "--own-joint-dropout", "0.5"])
+    cfg = train_py.load_checkpoint(os.path.join(out, "checkpoint.pt"))["config"]
+    assert (cfg["image_shift"], cfg["own_joint_dropout"]) == (3, 0.5)
+    train_py.main(common + [str(tmp_path / "plain")])
+    assert train_py.load_checkpoint(str(tmp_path / "plain" / "checkpoint.pt"))["config"]["image_shift"] == 0
+    with pytest.raises(SystemExit):  # the tiny preset's images are 48x64
+        train_py.main(common + [str(tmp_path / "big"), "--image-shift", "48"])
+    assert "image_shift must be a whole number of pixels in [0, 48)" in capsys.readouterr().err
+
+
 def test_hdf5_without_h5py_says_so(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "h5py", None)  # import h5py now fails
     with pytest.raises(train_py.CommandError, match=r"needs h5py \(pip install h5py\)"):
@@ -1111,6 +1167,7 @@ def test_animated_png_holds_every_frame(tmp_path):
     (["train", "--data", "d", "--steps", "-1"], "--steps: must be a whole number >= 1, got -1"),
     (["train", "--data", "d", "--batch-size", "0"], "--batch-size: must be a whole number >= 1, got 0"),
     (["train", "--data", "d", "--lr", "nan"], "--lr: must be a finite number > 0, got nan"),
+    (["train", "--data", "d", "--image-shift", "-1"], "--image-shift: must be a whole number >= 0, got -1"),
     (["collect", "--task", "transfer_cube", "--out", "x", "--image-size", "0", "0"], "--image-size: must be a whole"),
     (["collect", "--task", "transfer_cube", "--out", "x", "--cameras", "nosuchcam"], "invalid choice: 'nosuchcam'"),
     (["eval", "--ckpt", "c.pt", "--batch", "0"], "--batch: must be a whole number >= 1, got 0"),
@@ -1472,9 +1529,12 @@ def test_smoke_experiment_end_to_end(tmp_path):
         assert set(r["success"]["ensemble"]) == {"lift", "insert"} and r["variant"] == variant
     table2 = open(tmp_path / "results_smoke" / "table2.md").read()
     assert "no CVAE" in table2 and "own-joint dropout" in table2
-    ckpt = train_py.load_checkpoint(os.path.join(tmp_path, "experiment_smoke", train_py.task_dir("slot_insertion"),
-                                                 "joint_dropout", "seed0", "checkpoint.pt"))
-    assert ckpt["config"]["own_joint_dropout"] == 0.5
+    assert "| ACT + random shift 4 px, ours (1 seed) |" in open(tmp_path / "results_smoke" / "table1.md").read()
+    run = os.path.join(tmp_path, "experiment_smoke", train_py.task_dir("slot_insertion"))
+    assert train_py.load_checkpoint(os.path.join(run, "joint_dropout", "seed0", "checkpoint.pt"))["config"]["own_joint_dropout"] == 0.5
+    for variant, policy in (("act_shift", "act"), ("interact_shift", "interact")):
+        ckpt = train_py.load_checkpoint(os.path.join(run, variant, "seed0", "checkpoint.pt"))
+        assert ckpt["config"]["image_shift"] == 4 and ckpt["policy"] == policy
 
 
 def test_empty_data_directory_is_an_error(tmp_path, capsys):

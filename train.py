@@ -847,10 +847,13 @@ VARIANTS = {  # name: (policy, train() switches); Table 1 rows, Table 2 rows, an
     "no_sync": ("interact", {"no_sync": True}),
     "no_cvae": ("interact", {"overrides": {"use_cvae": False}}),
     "joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.5}}),  # ours: a test of the peg finding
+    "act_shift": ("act", {"overrides": {"image_shift": 4}}),  # ours: both policies with random-shift augmentation
+    "interact_shift": ("interact", {"overrides": {"image_shift": 4}}),
 }
 VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no CLS tokens)",
                   "no_cross_segment": "InterACT (no CS encoder)", "no_sync": "InterACT (no sync block)",
-                  "no_cvae": "InterACT (no CVAE, L1 only)", "joint_dropout": "InterACT + own-joint dropout 0.5"}
+                  "no_cvae": "InterACT (no CVAE, L1 only)", "joint_dropout": "InterACT + own-joint dropout 0.5",
+                  "act_shift": "ACT + random shift 4 px", "interact_shift": "InterACT + random shift 4 px"}
 # The paper's figures (human demonstrations, 480x640, GPU; 3 seeds x 50 episodes), for comparison
 PAPER_TABLE1 = {"act": {"transfer_cube": (82, 60, 50), "peg_insertion": (76, 66, 20), "slot_insertion": (96, 88)},
                 "interact": {"transfer_cube": (98, 88, 82), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
@@ -990,7 +993,7 @@ def write_tables(results):
              + " (a value marked (sim vN) has runs of an older version, not yet redone).\n")
     paths = {}
     for name, rows, paper, title in (
-            ("table1", ("act", "interact"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
+            ("table1", ("act", "interact", "act_shift", "interact_shift"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
             ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae", "joint_dropout"), PAPER_TABLE2,
              "Table 2: ablations of InterACT")):
         shown = os.path.relpath(results, HERE) if os.path.abspath(results).startswith(HERE + os.sep) else results
@@ -1311,6 +1314,9 @@ def parse_args(argv):
     t.add_argument("--own-joint-dropout", type=non_negative_float, metavar="P",
                    help="ours, not the paper's: hide each arm decoder's own joint tokens from it in a fraction P of "
                         "the training samples (default 0)")
+    t.add_argument("--image-shift", type=non_negative_int, metavar="PIXELS",
+                   help="ours, not the paper's: while training, move each image by a random offset of up to PIXELS "
+                        "along each axis, edges repeated (DrQ's random shift; default 0)")
     t.add_argument("--preset", choices=["cpu", "paper", "tiny"], default="cpu", help="model size (interact.py presets)")
     t.add_argument("--steps", type=positive_int, default=3000, help="total optimiser steps")
     t.add_argument("--seed", type=int, default=0, help="seed of initialisation, batches and noise")
@@ -1351,7 +1357,8 @@ def parse_args(argv):
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
     x.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
                    help="act, interact, Table 2's ablations no_cls / no_cross_segment / no_sync, no_cvae, and "
-                        "joint_dropout (ours: InterACT with own-joint dropout 0.5)")
+                        "joint_dropout (ours: InterACT with own-joint dropout 0.5), act_shift and interact_shift "
+                        "(ours: trained with 4-pixel random-shift augmentation)")
     x.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (the paper: 3)")
     x.add_argument("--steps", type=positive_int, help="training steps per cell (default 3000; smoke 4)")
     x.add_argument("--demos", type=positive_int, help="scripted demonstrations per task (default 50; smoke 2)")
@@ -1390,7 +1397,8 @@ def main(argv=None):
                   no_cross_segment=args.no_cross_segment, no_sync=args.no_sync, resume=args.resume,
                   save_every=args.save_every, log_every=args.log_every, device=args.device, precision=args.precision,
                   image_size=args.image_size, workers=args.workers, backbone_weights=args.backbone_weights,
-                  overrides=None if args.own_joint_dropout is None else {"own_joint_dropout": args.own_joint_dropout})
+                  overrides={name: value for name, value in (("own_joint_dropout", args.own_joint_dropout),
+                                                             ("image_shift", args.image_shift)) if value is not None})
         elif args.command == "eval":
             evaluate(args.ckpt, args.episodes, args.task, "chunk" if args.chunk_exec else "ensemble", args.chunk_steps,
                      args.episode_len, args.m, out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"),

@@ -259,22 +259,27 @@ def test_random_shift_moves_each_image_by_a_whole_offset_within_pad_and_repeats_
     assert torch.equal(random_shift(images, 0), images)
 
 
-def test_image_shift_changes_training_forward_passes_only():
-    cfg, plain = tiny_config(dropout=0.0, image_shift=2), tiny_config(dropout=0.0)
+def test_image_shift_moves_the_images_of_training_forward_passes_only():
+    import dataclasses
+    from interact import random_shift
+    cfg = tiny_config(dropout=0.0, use_cvae=False, image_shift=2)  # the shift is the only randomness left
+    plain = dataclasses.replace(cfg, image_shift=0)
     qpos, images, actions, is_pad = batch(cfg, b=4)
     for Model in (InterACT, ACT):
         torch.manual_seed(0)
         shifted = Model(cfg)
         reference = Model(plain)
         reference.load_state_dict(shifted.state_dict())
-        shifted.eval(), reference.eval()
+        for model in (shifted, reference):
+            model.eval()
         torch.testing.assert_close(shifted(qpos, images)[0], reference(qpos, images)[0], rtol=0, atol=0)
-        shifted.train(), reference.train()
+        for model in (shifted, reference):
+            model.train()
         torch.manual_seed(1)
-        a, _ = shifted(qpos, images, actions, is_pad)
+        out = shifted(qpos, images, actions, is_pad)[0]
         torch.manual_seed(1)
-        b, _ = reference(qpos, images, actions, is_pad)
-        assert (a - b).abs().max() > 1e-4, Model.__name__
+        torch.testing.assert_close(out, reference(qpos, random_shift(images, 2), actions, is_pad)[0])  # the same draw
+        assert (out - reference(qpos, images, actions, is_pad)[0]).abs().max() > 1e-4, Model.__name__
     for bad in (-1, 2.5, 48):
         with pytest.raises(ValueError, match=rf"image_shift must be a whole number of pixels in \[0, 48\).*got {bad}"):
             tiny_config(image_shift=bad)

@@ -2,6 +2,7 @@
 
 Every test asserts a property that could be false; all are deterministic on a CPU.
 """
+import dataclasses
 import json
 import math
 import os
@@ -206,7 +207,6 @@ def test_record_attention_groups_sum_to_one_and_change_nothing(ablations, groups
 
 
 def test_own_joint_dropout_hides_each_arms_joint_tokens_from_its_decoder_while_training():
-    import dataclasses
     cfg = tiny_config(dropout=0.0, use_cvae=False)
     torch.manual_seed(0)
     model = InterACT(cfg)
@@ -260,7 +260,6 @@ def test_random_shift_moves_each_image_by_a_whole_offset_within_pad_and_repeats_
 
 
 def test_image_shift_moves_the_images_of_training_forward_passes_only():
-    import dataclasses
     from interact import random_shift
     cfg = tiny_config(dropout=0.0, use_cvae=False, image_shift=2)  # the shift is the only randomness left
     plain = dataclasses.replace(cfg, image_shift=0)

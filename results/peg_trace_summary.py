@@ -32,6 +32,12 @@ def long_axis(quat):  # an object's body x axis in the world, from its (w, x, y,
 
 env = sim_aloha.AlohaEnv("peg_insertion")
 iks = {side: sim_aloha.ArmIK(env, side) for side, _, _ in ARMS}
+
+
+def tool(step, side, grip):  # the arm's tool position (3,) in the world, from the step's qpos
+    return iks[side].forward(np.array(step["qpos"][grip - 6:grip]))[0]
+
+
 episodes = collections.defaultdict(list)
 for line in open(sys.argv[1]):
     step = json.loads(line)
@@ -44,7 +50,7 @@ for side, obj, grip in ARMS:
         held += sum(both_fingers) >= 50
         closing = next((s for s in steps if s["action"][grip] < 0.5), None)
         if closing is not None:  # (a gripper that never closes has no reach to measure)
-            tools.append(iks[side].forward(np.array(closing["qpos"][grip - 6:grip]))[0])
+            tools.append(tool(closing, side, grip))
             targets.append(np.array(closing["objects"][obj][:3]) + grasp_point)
             closes_at.append(closing["t"])
     line = f"{side} ({obj}): held {held}/{len(episodes)}; closed in {len(closes_at)}"
@@ -64,11 +70,11 @@ for steps in episodes.values():
         continue
     peg, socket = (np.array(touch["objects"][name]) for name in ("peg", "socket"))
     tip = peg[:3] - peg_half_length * long_axis(peg[3:]) - socket[:3]  # the peg's inner end, from the socket's centre
-    tool = {side: iks[side].forward(np.array(touch["qpos"][grip - 6:grip]))[0] for side, _, grip in ARMS}
+    tools_at_touch = {side: tool(touch, side, grip) for side, _, grip in ARMS}
     tilts = [np.degrees(np.arccos(min(1.0, abs(long_axis(steps[-1]["objects"][name][3:])[0])))) for name in ("peg", "socket")]
     groups["insert" in steps[-1]["subtasks"]].append(
-        [1000 * tip[1], 1000 * tip[2], 1000 * (tool["right"][2] - peg[2]), 1000 * (tool["left"][2] - socket[2]),
-         1000 * (tool["right"][2] - tool["left"][2]), *tilts])
+        [1000 * tip[1], 1000 * tip[2], 1000 * (tools_at_touch["right"][2] - peg[2]),
+         1000 * (tools_at_touch["left"][2] - socket[2]), 1000 * (tools_at_touch["right"][2] - tools_at_touch["left"][2]), *tilts])
 for inserted, rows in groups.items():
     if rows:
         rows = np.array(rows)

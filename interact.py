@@ -41,6 +41,9 @@ import torch.nn.functional as F
 # Configuration (Appendix C)
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
 @dataclasses.dataclass
 class InterACTConfig:
     # robot: two arms, each 6 joints + 1 gripper; arm1 (left) first, as in ALOHA
@@ -88,6 +91,9 @@ class InterACTConfig:
     lr_backbone: float = 1e-5
     weight_decay: float = 1e-4
     batch_size: int = 8
+    # ours, not the paper's: "constant" (ACT's and the paper's) or "cosine", every learning rate decayed
+    # along half a cosine from its value at step 0 to 0 at the run's last step (train.py's --steps)
+    lr_schedule: str = "constant"
 
     def __post_init__(self):
         self.cameras = tuple(self.cameras)
@@ -102,6 +108,8 @@ class InterACTConfig:
             raise ValueError("cameras must name at least one camera, got ()")
         if not 0 <= self.own_joint_dropout <= 1:
             raise ValueError(f"own_joint_dropout must be a fraction in [0, 1], got {self.own_joint_dropout}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if not isinstance(self.image_shift, int) or not 0 <= self.image_shift < min(self.image_size):
             raise ValueError(f"image_shift must be a whole number of pixels in [0, {min(self.image_size)}) "
                              f"(below the image's height and width), got {self.image_shift!r}")
@@ -886,9 +894,18 @@ class Policy(nn.Module):
         action = policy.select_action(qpos, {"top": image}) # (14,) numpy; images (H, W, 3) uint8
         policy.reset(batch_size=B)                          # B episodes in lockstep:
         actions = policy.select_action(qpos, images)        # qpos (B, 14), images (B, H, W, 3) -> (B, 14)
+
+    compile=True runs the model's queries through torch.compile (PyTorch's inductor, which needs a C++
+    compiler on a CPU) with the weights frozen into the compiled graph as constants, so that oneDNN packs
+    the convolutions' weights once instead of at every call: at the cpu preset on a 2-core CPU a batch-1
+    query takes about half the time (README, "Evaluation speed and policy latency"), after a first query
+    that compiles (15-35 s). One graph per batch size: a query for fewer episodes than reset's batch
+    size (some already ended, or not due a chunk) is padded up to it. For a trained model at run time:
+    the compiled graph keeps the weights of its first query, so a model trained or loaded after that
+    needs a new Policy.
     """
 
-    def __init__(self, model, stats=None, mode="ensemble", m=0.01, chunk_steps=None):
+    def __init__(self, model, stats=None, mode="ensemble", m=0.01, chunk_steps=None, compile=False):
         super().__init__()
         a = model.cfg.state_dim
         self.model = model
@@ -907,9 +924,13 @@ class Policy(nn.Module):
             raise ValueError(f"mode must be 'ensemble' or 'chunk', got {mode!r}")
         self.mode = mode
         self.executor = executors[mode]()
+        # a function, not a module attribute, so that the state_dict does not hold the model twice
+        self.compiled = torch.compile(model.forward, dynamic=False, options={"freezing": True}) if compile else None
+        self.padded_batch = 1
 
     def reset(self, batch_size=1):
         self.executor.reset(batch_size)
+        self.padded_batch = batch_size
 
     def keep(self, rows):
         """Go on with only the episodes `rows` ((B,) bool mask) of a batch."""
@@ -940,6 +961,20 @@ class Policy(nn.Module):
             frames.append(resize_images(frame, self.model.cfg.image_size))  # (B, 3, H, W)
         return torch.stack(frames, 1).to(self.qpos_mean.device)  # (B, n_cam, 3, H, W)
 
+    def query(self, qpos, images):  # (n, A) normalised, (n, n_cam, 3, H, W) -> (n, k, A) normalised chunks
+        if self.compiled is None:
+            return self.model(qpos, images)[0]
+        n, pad = len(qpos), self.padded_batch - len(qpos)  # a compiled graph has one batch size: pad up to it
+        if pad > 0:
+            qpos = torch.cat([qpos, qpos[:1].expand(pad, -1)])  # (padded_batch, A); the padding rows are discarded
+            images = torch.cat([images, images[:1].expand(pad, -1, -1, -1, -1)])
+        try:
+            return self.compiled(qpos, images)[0][:n]
+        except torch._dynamo.exc.BackendCompilerFailed as e:
+            raise RuntimeError("Policy(compile=True): torch.compile could not build the model (its CPU backend needs a "
+                               f"C++ compiler such as gcc on the PATH); use compile=False. {type(e).__name__}: "
+                               f"{str(e).splitlines()[0] if str(e) else ''}") from e
+
     @torch.no_grad()
     def select_action(self, qpos, images):
         """qpos (14,) and images {camera: (H, W, 3) uint8} -> (14,); or a batch: (B, 14), (B, H, W, 3)
@@ -959,7 +994,7 @@ class Policy(nn.Module):
             was_training = self.model.training
             self.model.eval()
             q = self.normalize_qpos(torch.from_numpy(qpos[rows.numpy()]).to(self.qpos_mean.device))  # (n, A)
-            chunk, _ = self.model(q, self.images_to_tensor(images, len(qpos))[rows.to(q.device)])  # (n, k, A)
+            chunk = self.query(q, self.images_to_tensor(images, len(qpos))[rows.to(q.device)])  # (n, k, A)
             self.model.train(was_training)
             self.executor.add(self.unnormalize_actions(chunk.float()), rows)
         action = self.executor.next().cpu().numpy()  # (B, A)
@@ -987,14 +1022,14 @@ def save_policy(path, policy):
     atomic_save({"config": policy.model.cfg.to_dict(), "policy": name, "model": policy.state_dict()}, path)
 
 
-def load_policy(path, mode="ensemble", m=0.01, chunk_steps=None, map_location="cpu"):
+def load_policy(path, mode="ensemble", m=0.01, chunk_steps=None, map_location="cpu", compile=False):
     """Rebuild a Policy from save_policy's file or from train.py's checkpoint (same keys)."""
     ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    return policy_from_checkpoint(ckpt, mode, m, chunk_steps)
+    return policy_from_checkpoint(ckpt, mode, m, chunk_steps, compile)
 
 
-def policy_from_checkpoint(ckpt, mode="ensemble", m=0.01, chunk_steps=None):
+def policy_from_checkpoint(ckpt, mode="ensemble", m=0.01, chunk_steps=None, compile=False):
     model = MODELS[ckpt["policy"]](InterACTConfig.from_dict(ckpt["config"]))
-    policy = Policy(model, mode=mode, m=m, chunk_steps=chunk_steps)
+    policy = Policy(model, mode=mode, m=m, chunk_steps=chunk_steps, compile=compile)
     policy.load_state_dict(ckpt["model"])
     return policy.eval()

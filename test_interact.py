@@ -486,6 +486,44 @@ def test_policy_ensemble_first_step_is_first_action_and_std_is_clipped():
     assert np.allclose(policy.select_action(np.zeros(14), {"top": image}), first)  # reset forgets chunks
 
 
+def test_compiled_policy_gives_the_eager_actions_in_both_modes_and_after_episodes_end():
+    # ACT at its smallest (compiling InterACT's graph takes about 50 s even at the tiny preset); the padding
+    # and the compiled call are the Policy's, the same for both models
+    cfg = tiny_config(act_encoder_layers=1, act_decoder_layers=1, cvae_encoder_layers=1)
+    torch.manual_seed(0)
+    model = ACT(cfg).eval()
+    rng = np.random.default_rng(0)
+    steps = [(rng.normal(size=(b, 14)).astype(np.float32), {"top": rng.integers(0, 256, (b, 48, 64, 3), dtype=np.uint8)})
+             for b in (3, 3, 3, 2, 2, 2, 2, 2, 2, 2)]  # the middle episode ends after step 3
+    for mode in ("ensemble", "chunk"):
+        eager, compiled = (Policy(model, mode=mode, chunk_steps=4, compile=c) for c in (False, True))
+        assert list(compiled.state_dict()) == list(eager.state_dict())  # the model is not held twice
+        graph, sizes = compiled.compiled, []
+        compiled.compiled = lambda qpos, images: sizes.append(len(qpos)) or graph(qpos, images)
+        actions = {}
+        for policy in (eager, compiled):
+            policy.reset(batch_size=3)
+            actions[policy] = []
+            for t, (qpos, images) in enumerate(steps):
+                if t == 3:
+                    policy.keep(np.array([True, False, True]))  # 2 live rows: the compiled query pads to 3
+                actions[policy].append(policy.select_action(qpos, images))
+        for a, b in zip(actions[eager], actions[compiled]):
+            np.testing.assert_allclose(b, a, atol=1e-5, rtol=0)
+        assert not np.allclose(actions[eager][3][0], actions[eager][3][1])  # rows differ: padding was cut off
+        assert sizes and set(sizes) == {3}  # one batch size: no second graph compiled
+
+
+def test_compiled_policy_names_the_missing_compiler(monkeypatch):
+    import torch._inductor.config as inductor
+    monkeypatch.setattr(inductor.cpp, "cxx", ("no-such-c++-compiler",))
+    monkeypatch.setattr(inductor, "fx_graph_cache", False)  # a cached graph would need no compiler
+    policy = Policy(ACT(tiny_config(act_encoder_layers=1, act_decoder_layers=1, cvae_encoder_layers=1)), compile=True)
+    policy.reset()
+    with pytest.raises(RuntimeError, match="C\\+\\+ compiler.*compile=False.*no-such-c"):
+        policy.select_action(np.zeros(14), {"top": np.zeros((48, 64, 3), np.uint8)})
+
+
 @pytest.mark.parametrize("model_cls", [InterACT, ACT])
 def test_save_load_roundtrip_weights_only(tmp_path, model_cls):
     cfg = tiny_config(cameras=("top", "angle"))
@@ -1016,6 +1054,46 @@ def test_resume_gives_identical_weights(tmp_path, demo_dir):
     c = train_py.train(out=str(tmp_path / "other_seed"), steps=6, **{**common, "seed": 4})
     assert not torch.equal(torch.load(c, weights_only=True)["model"]["model.decoder.heads.0.weight"],
                            first["model"]["model.decoder.heads.0.weight"])
+
+
+def test_cosine_schedule_decays_every_learning_rate_and_resumes_where_it_was_killed(tmp_path, demo_dir, monkeypatch):
+    cfg = tiny_config(lr=1e-3, lr_backbone=2e-4, lr_schedule="cosine")
+    optimizer = train_py.make_optimizer(InterACT(cfg), cfg)
+    for step, factor in ((0, 1.0), (5, 0.5), (10, 0.0)):
+        train_py.set_learning_rate(optimizer, cfg, step, 10)
+        assert [g["lr"] for g in optimizer.param_groups] == pytest.approx([1e-3 * factor, 2e-4 * factor], abs=1e-12)
+    train_py.set_learning_rate(optimizer, tiny_config(lr=1e-3, lr_backbone=2e-4), 5, 10)  # constant: the bases
+    assert [g["lr"] for g in optimizer.param_groups] == [1e-3, 2e-4]
+    with pytest.raises(ValueError, match="lr_schedule.*'linear'"):
+        tiny_config(lr_schedule="linear")
+
+    common = dict(data=demo_dir, policy_name="act", seed=3, save_every=3, log_every=1, preset="tiny", steps=6,
+                  overrides={"lr_schedule": "cosine"})
+    straight = train_py.train(out=str(tmp_path / "straight"), **common)
+    logged = [json.loads(line)["lr"] for line in open(tmp_path / "straight" / "log.jsonl")]
+    assert logged == pytest.approx([1e-4 * 0.5 * (1 + math.cos(math.pi * s / 6)) for s in range(6)])
+    real_batches = train_py.batches
+
+    def killed_after_3(*args):  # the loader of a run killed during step 4
+        loader = real_batches(*args)  # made now, as train() makes it: it draws from torch's global generator
+
+        def three_then_kill():
+            for _ in range(3):
+                yield next(loader)
+            raise KeyboardInterrupt
+        return three_then_kill()
+
+    monkeypatch.setattr(train_py, "batches", killed_after_3)
+    with pytest.raises(KeyboardInterrupt):
+        train_py.train(out=str(tmp_path / "killed"), **common)
+    monkeypatch.setattr(train_py, "batches", real_batches)
+    resumed = train_py.train(out=str(tmp_path / "killed"), resume=True, **common)
+    a, b = (torch.load(path, weights_only=True) for path in (straight, resumed))
+    assert a["config"]["lr_schedule"] == "cosine" and a["step"] == b["step"] == 6
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    constant = torch.load(train_py.train(out=str(tmp_path / "constant"), **{**common, "overrides": {}}), weights_only=True)
+    assert not torch.equal(constant["model"]["model.head.weight"], a["model"]["model.head.weight"])  # it did decay
 
 
 def test_resume_accepts_a_checkpoint_from_before_a_config_field_was_added(tmp_path, demo_dir):

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 import sim_aloha
-from interact import (MODELS, InterACT, InterACTConfig, Policy, atomic_save, load_torchvision_resnet18,
+from interact import (LR_SCHEDULES, MODELS, InterACT, InterACTConfig, Policy, atomic_save, load_torchvision_resnet18,
                       policy_from_checkpoint, record_attention, resize_images)
 
 HERE = os.path.dirname(os.path.abspath(__file__))  # the repository's top: results/ is beside train.py
@@ -429,6 +429,15 @@ def make_optimizer(model, cfg):
                              weight_decay=cfg.weight_decay, fused=True)
 
 
+def set_learning_rate(optimizer, cfg, step, steps):
+    """Each parameter group's learning rate at `step` (0-based) of a `steps`-step run: its base (cfg.lr,
+    cfg.lr_backbone, in make_optimizer's order) times 1 ("constant") or, "cosine", half a cosine from 1
+    at step 0 towards 0 at the last step. A cosine run trained on past its `steps` restarts its decay."""
+    factor = 0.5 * (1 + math.cos(math.pi * step / steps)) if cfg.lr_schedule == "cosine" else 1.0
+    for group, base in zip(optimizer.param_groups, (cfg.lr, cfg.lr_backbone)):
+        group["lr"] = base * factor
+
+
 def load_checkpoint(path):
     """torch.load(weights_only=True) with a one-line error for a missing, corrupt or foreign file."""
     if not os.path.isfile(path):
@@ -535,11 +544,12 @@ def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset=
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         torch.nn.utils.clip_grad_norm_(policy.model.parameters(), 10.0)
+        set_learning_rate(optimizer, cfg, step, steps)
         optimizer.step()
         done = step + 1
         if rank == 0 and (done % log_every == 0 or done == steps):
             ms = (time.time() - t0) * 1000 / (done - start)
-            values = {k: round(v.item(), 5) for k, v in losses.items()}
+            values = {**{k: round(v.item(), 5) for k, v in losses.items()}, "lr": optimizer.param_groups[0]["lr"]}
             print(f"step {done:6d}  loss {values['loss']:.4f}  l1 {values['l1']:.4f}  kl {values['kl']:.4f}  "
                   f"{ms:.0f} ms/step  ETA {ms * (steps - done) / 60000:.1f} min", flush=True)
             log.write(json.dumps({"step": done, **values, "ms_per_step": round(ms, 1)}) + "\n")
@@ -626,18 +636,19 @@ def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episod
 
 def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chunk_steps=None, episode_len=400, m=0.01,
              out=None, save_frames=None, video=None, attention=None, trace=None, batch=50, device="auto",
-             precision="auto", quiet=False, record_actions=False):
+             precision="auto", quiet=False, record_actions=False, compile=False):
     """`episodes` rollouts on seeds EVAL_SEED_OFFSET + 0, 1, ..., `batch` at a time. Returns (and writes to
     `out`) the success rate of each subtask and every episode's seed and subtasks. `save_frames`: a PNG of
     the first rollout every 25 steps; `video`: an animated PNG of the first 4 rollouts, in real time;
     `attention`: a JSON file (and a PNG beside it, with matplotlib) of the first rollout's decoder
     attention on the CLS tokens at every query, with the steps each subtask was reached (Figure 2);
-    `trace`: a JSON-lines file of every step of every rollout (step_trace), written as each batch ends."""
+    `trace`: a JSON-lines file of every step of every rollout (step_trace), written as each batch ends.
+    `compile`: the policy's queries through torch.compile (Policy's compile=True; the first query compiles)."""
     if episodes < 1 or batch < 1 or episode_len < 1:
         raise CommandError(f"episodes, batch and episode_len must be >= 1, got {episodes}, {batch}, {episode_len}")
     ckpt = load_checkpoint(ckpt_path)
     try:
-        policy = policy_from_checkpoint(ckpt, mode=mode, m=m, chunk_steps=chunk_steps).to(pick_device(device))
+        policy = policy_from_checkpoint(ckpt, mode=mode, m=m, chunk_steps=chunk_steps, compile=compile).to(pick_device(device))
     except (RuntimeError, KeyError, ValueError, TypeError) as e:
         raise CommandError(f"checkpoint {ckpt_path!r} does not match this code: {type(e).__name__}: {first_line(e)}") from e
     if attention and not isinstance(policy.model, InterACT):
@@ -849,11 +860,14 @@ VARIANTS = {  # name: (policy, train() switches); Table 1 rows, Table 2 rows, an
     "joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.5}}),  # ours: a test of the peg finding
     "act_shift": ("act", {"overrides": {"image_shift": 4}}),  # ours: both policies with random-shift augmentation
     "interact_shift": ("interact", {"overrides": {"image_shift": 4}}),
+    "act_cosine": ("act", {"overrides": {"lr_schedule": "cosine"}}),  # ours: both with a cosine learning rate
+    "interact_cosine": ("interact", {"overrides": {"lr_schedule": "cosine"}}),
 }
 VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no CLS tokens)",
                   "no_cross_segment": "InterACT (no CS encoder)", "no_sync": "InterACT (no sync block)",
                   "no_cvae": "InterACT (no CVAE, L1 only)", "joint_dropout": "InterACT + own-joint dropout 0.5",
-                  "act_shift": "ACT + random shift 4 px", "interact_shift": "InterACT + random shift 4 px"}
+                  "act_shift": "ACT + random shift 4 px", "interact_shift": "InterACT + random shift 4 px",
+                  "act_cosine": "ACT, cosine learning rate", "interact_cosine": "InterACT, cosine learning rate"}
 # The paper's figures (human demonstrations, 480x640, GPU; 3 seeds x 50 episodes), for comparison
 PAPER_TABLE1 = {"act": {"transfer_cube": (82, 60, 50), "peg_insertion": (76, 66, 20), "slot_insertion": (96, 88)},
                 "interact": {"transfer_cube": (98, 88, 82), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
@@ -1127,11 +1141,15 @@ def benchmark_model(precisions):
         r["optimizer_step_ms"] = round(r["train_step_ms_fp32"] - r["forward_backward_ms_fp32"], 1)  # + clipping
         # what a 50 Hz robot waits for each control step, batch 1, fp32
         image, qpos = {"top": np.zeros((h, w, 3), np.uint8)}, np.zeros(14, np.float32)
-        for mode in MODES:
-            policy = Policy(model, mode=mode).eval()
+        for mode, compiled in [(mode, False) for mode in MODES] + [("ensemble", True)]:
+            policy = Policy(model, mode=mode, compile=compiled).eval()
             policy.reset()
-            r[f"policy_step_ms_{mode}"] = round(median_ms(lambda: [policy.select_action(qpos, image) for _ in range(50)],
-                                                          3, warmup=1) / 50, 2)
+            start = time.time()
+            policy.select_action(qpos, image)  # compiles, if compiled
+            if compiled:
+                r["compile_s"] = round(time.time() - start, 1)
+            r[f"policy_step_ms_{mode}{'_compiled' if compiled else ''}"] = round(
+                median_ms(lambda: [policy.select_action(qpos, image) for _ in range(50)], 3, warmup=1) / 50, 2)
         print(f"{name:8s} {r['parameters_paper_M']}M parameters (paper config), {r['parameters_cpu_M']}M (cpu preset); "
               + "; ".join(f"{key} {value}" for key, value in r.items() if key.endswith(("ms", "_fp32", "_bf16", "chunk", "ensemble"))))
     return report
@@ -1317,6 +1335,8 @@ def parse_args(argv):
     t.add_argument("--image-shift", type=non_negative_int, metavar="PIXELS",
                    help="ours, not the paper's: while training, move each image by a random offset of up to PIXELS "
                         "along each axis, edges repeated (DrQ's random shift; default 0)")
+    t.add_argument("--lr-schedule", choices=LR_SCHEDULES,
+                   help="ours, not the paper's: cosine decays every learning rate to 0 over --steps (default constant)")
     t.add_argument("--preset", choices=["cpu", "paper", "tiny"], default="cpu", help="model size (interact.py presets)")
     t.add_argument("--steps", type=positive_int, default=3000, help="total optimiser steps")
     t.add_argument("--seed", type=int, default=0, help="seed of initialisation, batches and noise")
@@ -1352,6 +1372,8 @@ def parse_args(argv):
                                        "(JSON, and a PNG beside it with matplotlib): the paper's Figure 2")
     e.add_argument("--trace", help="write every step of every rollout here, one JSON object a line: the action, "
                                    "qpos, object poses, contacts and subtasks reached (why did a rollout fail?)")
+    e.add_argument("--compile", action="store_true", help="run the policy through torch.compile (needs a C++ compiler; for batch-1 latency: "
+                                                          "the first query compiles, 15-35 s; a batched eval pads ended episodes and is slower)")
 
     x = sub.add_parser("experiment", help="Table 1 and Table 2 at reduced scale, cell by cell, resumable")
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
@@ -1398,12 +1420,13 @@ def main(argv=None):
                   save_every=args.save_every, log_every=args.log_every, device=args.device, precision=args.precision,
                   image_size=args.image_size, workers=args.workers, backbone_weights=args.backbone_weights,
                   overrides={name: value for name, value in (("own_joint_dropout", args.own_joint_dropout),
-                                                             ("image_shift", args.image_shift)) if value is not None})
+                                                             ("image_shift", args.image_shift),
+                                                             ("lr_schedule", args.lr_schedule)) if value is not None})
         elif args.command == "eval":
             evaluate(args.ckpt, args.episodes, args.task, "chunk" if args.chunk_exec else "ensemble", args.chunk_steps,
                      args.episode_len, args.m, out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"),
                      save_frames=args.frames, video=args.video, attention=args.attention, trace=args.trace,
-                     batch=args.batch, device=args.device, precision=args.precision)
+                     batch=args.batch, device=args.device, precision=args.precision, compile=args.compile)
         elif args.command == "experiment":
             small = args.smoke
             results = args.results or (os.path.join(args.out, "results_smoke") if small else

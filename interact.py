@@ -899,7 +899,7 @@ class Policy(nn.Module):
     compiler on a CPU) with the weights frozen into the compiled graph as constants, so that oneDNN packs
     the convolutions' weights once instead of at every call: at the cpu preset on a 2-core CPU a batch-1
     query takes about half the time (README, "Evaluation speed and policy latency"), after a first query
-    that compiles (15-35 s). One graph per batch size: a query for fewer episodes than reset's batch
+    that compiles (10-35 s). One graph per batch size: a query for fewer episodes than reset's batch
     size (some already ended, or not due a chunk) is padded up to it. For a trained model at run time:
     the compiled graph keeps the weights of its first query, so a model trained or loaded after that
     needs a new Policy.
@@ -925,7 +925,7 @@ class Policy(nn.Module):
         self.mode = mode
         self.executor = executors[mode]()
         # a function, not a module attribute, so that the state_dict does not hold the model twice
-        self.compiled = torch.compile(model.forward, dynamic=False, options={"freezing": True}) if compile else None
+        self.compiled = torch.compile(model.forward, dynamic=False) if compile else None
         self.padded_batch = 1
 
     def reset(self, batch_size=1):
@@ -968,8 +968,10 @@ class Policy(nn.Module):
         if pad > 0:
             qpos = torch.cat([qpos, qpos[:1].expand(pad, -1)])  # (padded_batch, A); the padding rows are discarded
             images = torch.cat([images, images[:1].expand(pad, -1, -1, -1, -1)])
+        import torch._inductor.config as inductor  # only here: importing it costs a second
         try:
-            return self.compiled(qpos, images)[0][:n]
+            with inductor.patch(freezing=True):  # weights as constants (torch.compile's options= does not reach it)
+                return self.compiled(qpos, images)[0][:n]
         except torch._dynamo.exc.BackendCompilerFailed as e:
             raise RuntimeError("Policy(compile=True): torch.compile could not build the model (its CPU backend needs a "
                                f"C++ compiler such as gcc on the PATH); use compile=False. {type(e).__name__}: "

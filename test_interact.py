@@ -1617,6 +1617,10 @@ def test_smoke_experiment_end_to_end(tmp_path):
     for variant, policy in (("act_shift", "act"), ("interact_shift", "interact")):
         ckpt = train_py.load_checkpoint(os.path.join(run, variant, "seed0", "checkpoint.pt"))
         assert ckpt["config"]["image_shift"] == 4 and ckpt["policy"] == policy
+    for variant, policy in (("act_cosine", "act"), ("interact_cosine", "interact")):
+        ckpt = train_py.load_checkpoint(os.path.join(run, variant, "seed0", "checkpoint.pt"))
+        assert ckpt["config"]["lr_schedule"] == "cosine" and ckpt["policy"] == policy
+    assert "| InterACT, cosine learning rate, ours (1 seed) |" in open(tmp_path / "results_smoke" / "table1.md").read()
 
 
 def test_empty_data_directory_is_an_error(tmp_path, capsys):

@@ -1007,7 +1007,7 @@ def write_tables(results):
              + " (a value marked (sim vN) has runs of an older version, not yet redone).\n")
     paths = {}
     for name, rows, paper, title in (
-            ("table1", ("act", "interact", "act_shift", "interact_shift"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
+            ("table1", ("act", "interact", "act_shift", "interact_shift", "act_cosine", "interact_cosine"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
             ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae", "joint_dropout"), PAPER_TABLE2,
              "Table 2: ablations of InterACT")):
         shown = os.path.relpath(results, HERE) if os.path.abspath(results).startswith(HERE + os.sep) else results
@@ -1151,7 +1151,7 @@ def benchmark_model(precisions):
             r[f"policy_step_ms_{mode}{'_compiled' if compiled else ''}"] = round(
                 median_ms(lambda: [policy.select_action(qpos, image) for _ in range(50)], 3, warmup=1) / 50, 2)
         print(f"{name:8s} {r['parameters_paper_M']}M parameters (paper config), {r['parameters_cpu_M']}M (cpu preset); "
-              + "; ".join(f"{key} {value}" for key, value in r.items() if key.endswith(("ms", "_fp32", "_bf16", "chunk", "ensemble"))))
+              + "; ".join(f"{key} {value}" for key, value in r.items() if key.endswith(("ms", "_fp32", "_bf16", "chunk", "ensemble", "compiled", "_s"))))
     return report
 
 
@@ -1373,14 +1373,15 @@ def parse_args(argv):
     e.add_argument("--trace", help="write every step of every rollout here, one JSON object a line: the action, "
                                    "qpos, object poses, contacts and subtasks reached (why did a rollout fail?)")
     e.add_argument("--compile", action="store_true", help="run the policy through torch.compile (needs a C++ compiler; for batch-1 latency: "
-                                                          "the first query compiles, 15-35 s; a batched eval pads ended episodes and is slower)")
+                                                          "the first query compiles, 10-35 s; a batched eval pads ended episodes and is slower)")
 
     x = sub.add_parser("experiment", help="Table 1 and Table 2 at reduced scale, cell by cell, resumable")
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
     x.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
                    help="act, interact, Table 2's ablations no_cls / no_cross_segment / no_sync, no_cvae, and "
                         "joint_dropout (ours: InterACT with own-joint dropout 0.5), act_shift and interact_shift "
-                        "(ours: trained with 4-pixel random-shift augmentation)")
+                        "(ours: trained with 4-pixel random-shift augmentation), act_cosine and interact_cosine "
+                        "(ours: a cosine learning-rate decay); default: all")
     x.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (the paper: 3)")
     x.add_argument("--steps", type=positive_int, help="training steps per cell (default 3000; smoke 4)")
     x.add_argument("--demos", type=positive_int, help="scripted demonstrations per task (default 50; smoke 2)")

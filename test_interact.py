@@ -1125,6 +1125,20 @@ def test_eval_reports_every_subtask_and_rejects_bad_checkpoints(tmp_path, demo_d
         assert err.startswith("error:") and "\n" not in err and bad in err
 
 
+def test_eval_compile_flag_reaches_the_policy(tmp_path, demo_dir, monkeypatch):
+    ckpt = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "m"), steps=1, preset="tiny")
+    seen, real = [], train_py.policy_from_checkpoint
+
+    def spy(*args, **kwargs):  # records the switch, then builds the eager policy (compiling takes 15 s)
+        seen.append(kwargs["compile"])
+        return real(*args, **{**kwargs, "compile": False})
+
+    monkeypatch.setattr(train_py, "policy_from_checkpoint", spy)
+    for flags in ([], ["--compile"]):
+        train_py.main(["eval", "--ckpt", ckpt, "--episodes", "1", "--episode-len", "2", "--json", str(tmp_path / "e.json"), *flags])
+    assert seen == [False, True]
+
+
 @pytest.mark.parametrize("mode", ["ensemble", "chunk"])
 def test_batched_rollouts_equal_one_at_a_time(tmp_path, demo_dir, mode):
     ckpt = train_py.train(data=demo_dir, policy_name="interact", out=str(tmp_path / "m"), steps=2, preset="tiny")

@@ -29,8 +29,8 @@ import numpy as np
 import torch
 
 import sim_aloha
-from interact import (LR_SCHEDULES, MODELS, InterACT, InterACTConfig, Policy, atomic_save, load_torchvision_resnet18,
-                      policy_from_checkpoint, record_attention, resize_images)
+from interact import (LR_SCHEDULES, MODELS, InterACT, InterACTConfig, Policy, atomic_save,
+                      load_torchvision_resnet18, policy_from_checkpoint, record_attention, resize_images)
 
 HERE = os.path.dirname(os.path.abspath(__file__))  # the repository's top: results/ is beside train.py
 EVAL_SEED_OFFSET = 1_000_000  # evaluation seeds start here; demonstrations use seeds 0, 1, 2, ...
@@ -432,7 +432,8 @@ def make_optimizer(model, cfg):
 def set_learning_rate(optimizer, cfg, step, steps):
     """Each parameter group's learning rate at `step` (0-based) of a `steps`-step run: its base (cfg.lr,
     cfg.lr_backbone, in make_optimizer's order) times 1 ("constant") or, "cosine", half a cosine from 1
-    at step 0 towards 0 at the last step. A cosine run trained on past its `steps` restarts its decay."""
+    at step 0 towards 0 at the last step. A cosine run resumed with more `steps` than it began with goes
+    on along the longer run's curve: its rate jumps back up."""
     factor = 0.5 * (1 + math.cos(math.pi * step / steps)) if cfg.lr_schedule == "cosine" else 1.0
     for group, base in zip(optimizer.param_groups, (cfg.lr, cfg.lr_backbone)):
         group["lr"] = base * factor
@@ -1372,8 +1373,9 @@ def parse_args(argv):
                                        "(JSON, and a PNG beside it with matplotlib): the paper's Figure 2")
     e.add_argument("--trace", help="write every step of every rollout here, one JSON object a line: the action, "
                                    "qpos, object poses, contacts and subtasks reached (why did a rollout fail?)")
-    e.add_argument("--compile", action="store_true", help="run the policy through torch.compile (needs a C++ compiler; for batch-1 latency: "
-                                                          "the first query compiles, 10-35 s; a batched eval pads ended episodes and is slower)")
+    e.add_argument("--compile", action="store_true",
+                   help="run the policy through torch.compile (needs a C++ compiler), for a robot's batch-1 latency: "
+                        "the first query compiles, 10-35 s; a batched eval pads ended episodes and is slower")
 
     x = sub.add_parser("experiment", help="Table 1 and Table 2 at reduced scale, cell by cell, resumable")
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")

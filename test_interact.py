@@ -486,6 +486,7 @@ def test_policy_ensemble_first_step_is_first_action_and_std_is_clipped():
     assert np.allclose(policy.select_action(np.zeros(14), {"top": image}), first)  # reset forgets chunks
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated")  # torch's own, on importing inductor
 def test_compiled_policy_gives_the_eager_actions_in_both_modes_and_after_episodes_end():
     # ACT at its smallest (compiling InterACT's graph takes about 50 s even at the tiny preset); the padding
     # and the compiled call are the Policy's, the same for both models
@@ -514,6 +515,7 @@ def test_compiled_policy_gives_the_eager_actions_in_both_modes_and_after_episode
         assert sizes and set(sizes) == {3}  # one batch size: no second graph compiled
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated")  # torch's own, on importing inductor
 def test_compiled_policy_names_the_missing_compiler(monkeypatch):
     import torch._inductor.config as inductor
     monkeypatch.setattr(inductor.cpp, "cxx", ("no-such-c++-compiler",))

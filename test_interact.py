@@ -486,13 +486,20 @@ def test_policy_ensemble_first_step_is_first_action_and_std_is_clipped():
     assert np.allclose(policy.select_action(np.zeros(14), {"top": image}), first)  # reset forgets chunks
 
 
-@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated")  # torch's own, on importing inductor
+def smallest_act():
+    """ACT at its smallest, for the compiled-policy tests: compiling InterACT's graph takes about 50 s even at
+    the tiny preset, and the padding and the compiled call are the Policy's, the same for both models."""
+    return ACT(tiny_config(act_encoder_layers=1, act_decoder_layers=1, cvae_encoder_layers=1))
+
+
+# torch's own warning, on importing its compiler
+ignore_inductor_import_warning = pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated")
+
+
+@ignore_inductor_import_warning
 def test_compiled_policy_gives_the_eager_actions_in_both_modes_and_after_episodes_end():
-    # ACT at its smallest (compiling InterACT's graph takes about 50 s even at the tiny preset); the padding
-    # and the compiled call are the Policy's, the same for both models
-    cfg = tiny_config(act_encoder_layers=1, act_decoder_layers=1, cvae_encoder_layers=1)
     torch.manual_seed(0)
-    model = ACT(cfg).eval()
+    model = smallest_act().eval()
     rng = np.random.default_rng(0)
     steps = [(rng.normal(size=(b, 14)).astype(np.float32), {"top": rng.integers(0, 256, (b, 48, 64, 3), dtype=np.uint8)})
              for b in (3, 3, 3, 2, 2, 2, 2, 2, 2, 2)]  # the middle episode ends after step 3
@@ -515,12 +522,12 @@ def test_compiled_policy_gives_the_eager_actions_in_both_modes_and_after_episode
         assert sizes and set(sizes) == {3}  # one batch size: no second graph compiled
 
 
-@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated")  # torch's own, on importing inductor
+@ignore_inductor_import_warning
 def test_compiled_policy_names_the_missing_compiler(monkeypatch):
     import torch._inductor.config as inductor
     monkeypatch.setattr(inductor.cpp, "cxx", ("no-such-c++-compiler",))
     monkeypatch.setattr(inductor, "fx_graph_cache", False)  # a cached graph would need no compiler
-    policy = Policy(ACT(tiny_config(act_encoder_layers=1, act_decoder_layers=1, cvae_encoder_layers=1)), compile=True)
+    policy = Policy(smallest_act(), compile=True)
     policy.reset()
     with pytest.raises(RuntimeError, match="C\\+\\+ compiler.*compile=False.*no-such-c"):
         policy.select_action(np.zeros(14), {"top": np.zeros((48, 64, 3), np.uint8)})
@@ -1630,12 +1637,10 @@ def test_smoke_experiment_end_to_end(tmp_path):
     assert "| ACT + random shift 4 px, ours (1 seed) |" in open(tmp_path / "results_smoke" / "table1.md").read()
     run = os.path.join(tmp_path, "experiment_smoke", train_py.task_dir("slot_insertion"))
     assert train_py.load_checkpoint(os.path.join(run, "joint_dropout", "seed0", "checkpoint.pt"))["config"]["own_joint_dropout"] == 0.5
-    for variant, policy in (("act_shift", "act"), ("interact_shift", "interact")):
-        ckpt = train_py.load_checkpoint(os.path.join(run, variant, "seed0", "checkpoint.pt"))
-        assert ckpt["config"]["image_shift"] == 4 and ckpt["policy"] == policy
-    for variant, policy in (("act_cosine", "act"), ("interact_cosine", "interact")):
-        ckpt = train_py.load_checkpoint(os.path.join(run, variant, "seed0", "checkpoint.pt"))
-        assert ckpt["config"]["lr_schedule"] == "cosine" and ckpt["policy"] == policy
+    for policy in ("act", "interact"):
+        for suffix, field, value in (("shift", "image_shift", 4), ("cosine", "lr_schedule", "cosine")):
+            ckpt = train_py.load_checkpoint(os.path.join(run, f"{policy}_{suffix}", "seed0", "checkpoint.pt"))
+            assert ckpt["config"][field] == value and ckpt["policy"] == policy
     assert "| InterACT, cosine learning rate, ours (1 seed) |" in open(tmp_path / "results_smoke" / "table1.md").read()
 
 

@@ -1008,7 +1008,8 @@ def write_tables(results):
              + " (a value marked (sim vN) has runs of an older version, not yet redone).\n")
     paths = {}
     for name, rows, paper, title in (
-            ("table1", ("act", "interact", "act_shift", "interact_shift", "act_cosine", "interact_cosine"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
+            ("table1", ("act", "interact", "act_shift", "interact_shift", "act_cosine", "interact_cosine"), PAPER_TABLE1,
+             "Table 1: ACT vs InterACT"),
             ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae", "joint_dropout"), PAPER_TABLE2,
              "Table 2: ablations of InterACT")):
         shown = os.path.relpath(results, HERE) if os.path.abspath(results).startswith(HERE + os.sep) else results

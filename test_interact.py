@@ -1624,6 +1624,23 @@ def test_tables_mark_values_from_an_older_sim_version(tmp_path, monkeypatch):
     assert "| ACT, ours (2 seeds) | 100 ± 0 (sim v1) | 50 ± 14 (sim v1) |" in table1 and "slot_insertion v2" in table1
 
 
+def test_tables_name_the_cells_trained_in_bf16(tmp_path, monkeypatch):
+    write_result(tmp_path, "transfer_cube", "act", 0, (80, 60, 40))  # no precision recorded: fp32
+    assert "Trained in fp32.\n" in open(train_py.write_tables(str(tmp_path))["table1"]).read()
+    write_result(tmp_path, "transfer_cube", "act", 2, (90, 70, 50), precision="bf16")
+    table1 = open(train_py.write_tables(str(tmp_path))["table1"]).read()
+    assert "Trained in fp32, except in bfloat16 autocast: transfer_cube act seed 2.\n" in table1
+    # the runner records the precision it trained with
+    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: {"seeds": [0], "success": {"lift": 0, "insert": 0},
+                                                               "per_episode": []})
+    for precision in ("bf16", "fp32"):
+        results = str(tmp_path / precision)
+        train_py.experiment(tasks=("slot_insertion",), variants=("act",), seeds=(0,), steps=1, results=results,
+                            out=str(tmp_path / "runs" / precision), demos=2, eval_episodes=1, smoke=True,
+                            precision=precision)
+        assert json.load(open(train_py.result_path(results, "slot_insertion", "act", 0)))["precision"] == precision
+
+
 def test_smoke_experiment_end_to_end(tmp_path):
     proc = subprocess.run([sys.executable, "train.py", "experiment", "--smoke", "--tasks", "slot_insertion",
                            "--out", str(tmp_path)], capture_output=True, text=True, timeout=600,

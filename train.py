@@ -890,7 +890,9 @@ def result_path(results, task, variant, seed):
 
 def read_result(path):
     with open(path) as f:
-        return {"sim_version": 1, **json.load(f)}  # results written before versions were recorded are of version 1
+        # results written before versions and precision were recorded: sim version 1, trained in fp32 (on CPUs
+        # without AMX; their step times say so)
+        return {"sim_version": 1, "precision": "fp32", **json.load(f)}
 
 
 def finished(path, wanted):
@@ -936,7 +938,7 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
                                 precision=precision, quiet=True) for mode in MODES}
         result = {"task": task, "sim_version": sim_aloha.TASK_VERSIONS[task], "variant": variant, "seed": seed,
                   "steps": steps, "trained_from_step": begun,
-                  "demos": demos, "preset": preset,
+                  "demos": demos, "preset": preset, "precision": "bf16" if use_bf16(precision) else "fp32",
                   "eval_episodes": eval_episodes, "eval_seeds": evals["ensemble"]["seeds"],
                   "success": {mode: evals[mode]["success"] for mode in MODES},
                   "per_episode": {mode: evals[mode]["per_episode"] for mode in MODES},
@@ -1005,7 +1007,10 @@ def write_tables(results):
              f"{'/'.join(map(str, episodes))} rollouts per cell and mode on unseen seeds. Ours: scripted demonstrations in sim_aloha.py, 120x160 images, "
              f"a CPU; the paper's: human demonstrations, 480x640, 3 seeds. Sim versions: "
              + ", ".join(f"{t} v{sim_aloha.TASK_VERSIONS[t]}" for t in tasks)
-             + " (a value marked (sim vN) has runs of an older version, not yet redone).\n")
+             + " (a value marked (sim vN) has runs of an older version, not yet redone).")
+    bf16 = [f"{r['task']} {r['variant']} seed {r['seed']}" for runs in cells.values() for r in runs if r["precision"] == "bf16"]
+    intro += (f" Trained in fp32, except in bfloat16 autocast: {', '.join(bf16)}.\n" if bf16 else
+              " Trained in fp32.\n")
     paths = {}
     for name, rows, paper, title in (
             ("table1", ("act", "interact", "act_shift", "interact_shift", "act_cosine", "interact_cosine"), PAPER_TABLE1,

@@ -635,13 +635,16 @@ def transfer_cube_subtasks(env, c):
             "transfer": env.hold_count >= HOLD_STEPS}
 
 
+CUBE_GRASP_POINT = (0, 0, 0.015)  # where the right tool closes on the cube, from the cube's centre
+
+
 def transfer_cube_waypoints(obj, p, jitter):
     """The right arm picks the cube from above and lifts it to a meeting point; the left comes in level
     from -x, closes under the right's finger tips; the right lets go and moves up."""
     cube = _xyz(obj["cube"], 0.02)
     meet = np.array([0.0, 0.5, 0.22]) + jitter()
     above = cube + [0, 0, 0.12] + jitter()
-    grasp = cube + [0, 0, 0.015]  # finger tips 5 mm above the cube's centre: the top half
+    grasp = cube + CUBE_GRASP_POINT  # finger tips 5 mm above the cube's centre: the top half
     down, level = p.down["right"], p.level["left"]
     right = [p.start["right"], _wp(50, above, down, 1), _wp(90, grasp, down, 1), _wp(110, grasp, down, 0),
              _wp(170, meet + [0, 0, 0.015], down, 0), _wp(235, meet + [0, 0, 0.015], down, 0),

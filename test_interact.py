@@ -1212,27 +1212,38 @@ def test_eval_trace_holds_every_step_of_every_rollout(tmp_path, demo_dir):
     assert set(step["objects"]) == {"beam", "slot"} and "beam | table" in step["contacts"]
 
 
-def test_peg_trace_summary_finds_the_scripted_reach_on_its_objects(tmp_path, envs):
-    # results/peg_trace_summary.py (the README's peg findings) on a trace of the scripted demonstrations:
-    # they grasp where the script aims, so each arm holds its object, closes within a few mm of the
-    # grasp point, and its reach follows the object (slope 1); then every peg goes in, its tip about
-    # level with the socket's axis, each object about where the script grasps it, nothing turned
-    env, path = envs["peg_insertion"], tmp_path / "trace.jsonl"
+def trace_summary_of_scripted_rollouts(env, path, steps):
+    """results/trace_summary.py's lines on a trace of 3 scripted demonstrations of `steps` steps."""
     with open(path, "w") as f:
         for seed in range(3):
             obs, _ = env.reset(seed=seed)
             policy = scripted_policy(env)
-            for t in range(1, 281):
+            for t in range(1, steps + 1):
                 action = policy(obs)
                 obs, _, _, _, info = env.step(action)
                 f.write(json.dumps(train_py.step_trace(env, seed, t, action, obs, info)) + "\n")
-    out = subprocess.run([sys.executable, os.path.join(train_py.HERE, "results", "peg_trace_summary.py"), str(path)],
-                         capture_output=True, text=True, check=True).stdout.splitlines()
+    return subprocess.run([sys.executable, os.path.join(train_py.HERE, "results", "trace_summary.py"), str(path)],
+                          capture_output=True, text=True, check=True).stdout.splitlines()
+
+
+def assert_scripted_reach(line):  # closes within a few mm of the grasp point; the reach follows the object
+    median = json.loads(line.split("median mm ")[1].split(", max")[0])
+    slopes = json.loads(line.split("slope x, y ")[1])
+    assert max(median) < 5 and all(0.9 < s < 1.1 for s in slopes), line
+
+
+def test_trace_summary_finds_the_scripted_reach_on_its_objects(tmp_path, envs):
+    # results/trace_summary.py (the README's peg and transfer findings) on a trace of the scripted
+    # demonstrations: they grasp where the script aims, so each arm holds its object, closes within a few
+    # mm of the grasp point, and its reach follows the object (slope 1); then every peg goes in, its tip
+    # about level with the socket's axis, each object about where the script grasps it, nothing turned
+    out = trace_summary_of_scripted_rollouts(envs["transfer_cube"], tmp_path / "cube.jsonl", 200)
+    assert [line.split(";")[0] for line in out] == ["right (cube): held 3/3"]  # the right arm picks; no insertion
+    assert_scripted_reach(out[0])
+    out = trace_summary_of_scripted_rollouts(envs["peg_insertion"], tmp_path / "peg.jsonl", 280)
     assert [line.split(";")[0] for line in out] == ["left (socket): held 3/3", "right (peg): held 3/3", "inserted: 3/3"]
     for line in out[:2]:
-        median = json.loads(line.split("median mm ")[1].split(", max")[0])
-        slopes = json.loads(line.split("slope x, y ")[1])
-        assert max(median) < 5 and all(0.9 < s < 1.1 for s in slopes), line
+        assert_scripted_reach(line)
     numbers = [float(x) for x in re.findall(r"-?\d+", out[2].split("first touch")[1])]  # y, z, z range, below x2, tools, turned x2
     tip_y, tip_z, peg_below, socket_below, tools_dz, peg_turned, socket_turned = numbers[:2] + numbers[4:]
     assert abs(tip_y) <= 5 and abs(tip_z) <= 5, out[2]  # the hole leaves 4 mm; the demonstrations come in 3-5 mm low

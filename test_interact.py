@@ -953,6 +953,19 @@ def test_collect_writes_successful_episodes_in_act_layout(demo_dir):
     assert info["success"]
 
 
+def test_grasp_fit_reads_the_demonstrations_closing_step_and_the_servos_lag(demo_dir, tmp_path):
+    # results/grasp_fit.py (the README's grasp finding) on a 1-step checkpoint: the scripted transfer closes
+    # the right gripper at step 100 of every demonstration, where the joints reached lie within 3 mm of
+    # those commanded; one line per set of demonstrations follows, with its count
+    ckpt = train_py.train(demo_dir, policy_name="act", out=str(tmp_path / "act"), steps=1, preset="tiny")
+    out = subprocess.run([sys.executable, os.path.join(train_py.HERE, "results", "grasp_fit.py"), "--data", demo_dir,
+                          "--unseen", "1", ckpt], capture_output=True, text=True, check=True).stdout.splitlines()
+    assert len(out) == 3 and "2 training demonstrations, closing at steps 100-100" in out[1]
+    assert "1 unseen demonstrations, closing at steps 100-100" in out[2]
+    lag = json.loads(out[0].split("commanded, mean ")[1].split(" mm")[0])
+    assert max(abs(v) for v in lag) < 3, out[0]
+
+
 def test_demonstrations_have_fixed_length_and_hold_the_cube_at_the_end(demo_dir):
     ep = train_py.read_episode(train_py.episode_files(demo_dir)[0])
     assert ep["action"].shape == (400, 14)  # episode_len, though the handover succeeds near step 250

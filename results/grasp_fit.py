@@ -8,7 +8,8 @@ tool position that the policy's first action commands, given the demonstration's
 action. Printed as the mean (the bias) and the median size, in mm, and each joint's mean error (rad)
 beside the spread that the normalisation divides it by, over the training demonstrations
 (--data, default the task's collected ones) and over 12 scripted demonstrations on the evaluation's
-unseen seeds."""
+unseen seeds. First, of the training demonstrations themselves: how far the joints reached there lie
+from the joints commanded (the servos' lag), and where the grasp's joints lie in their spread."""
 import argparse
 import os
 import sys
@@ -76,6 +77,14 @@ def main():
             for e in range(len(data)):
                 t = closing_step(data.actions[e], grip)
                 seen.append((data.qpos[e][t], data.frame(e, "top", t), data.actions[e][t], t))
+            if path == args.checkpoints[0]:  # the demonstrations themselves: how closely the servos follow the
+                # commands there, and where the grasp lies in the spread that the normalisation divides by
+                lag = 1000 * np.mean([tool(iks[side], i[0], grip) - tool(iks[side], i[2], grip) for i in seen], 0)
+                grasp = np.mean([i[2][grip - 6:grip] for i in seen], 0)
+                mean, std = policy.action_mean[grip - 6:grip].double().numpy(), policy.action_std[grip - 6:grip].double().numpy()
+                print(f"{side} arm, the training demonstrations at their closing step: tool of the joints reached minus "
+                      f"tool of the joints commanded, mean {lag.round(1).tolist()} mm; commanded joints minus their mean "
+                      f"over the demonstrations, in std: {((grasp - mean) / std).round(2).tolist()}")
             for label, items in (("training", seen), ("unseen", unseen[side])):
                 qpos = policy.normalize_qpos(torch.tensor(np.stack([i[0] for i in items]), dtype=torch.float32))
                 images = policy.images_to_tensor({"top": np.stack([i[1] for i in items])}, len(items))

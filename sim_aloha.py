@@ -672,6 +672,10 @@ def peg_insertion_subtasks(env, c):
 # where each arm's tool closes on its object, from the object's centre (m): the left grasps the socket's
 # back half from above, the right the peg's outer end
 PEG_GRASP_POINTS = {"socket": (-0.025, 0, 0.015), "peg": (0.035, 0, 0.01)}
+# the arms that pick an object from the table in a task's demonstrations: (arm, object, grasp point), for
+# the analysis scripts in results/
+PICKS = {"transfer_cube": (("right", "cube", CUBE_GRASP_POINT),),
+         "peg_insertion": (("left", "socket", PEG_GRASP_POINTS["socket"]), ("right", "peg", PEG_GRASP_POINTS["peg"]))}
 
 
 def peg_insertion_waypoints(obj, p, jitter):

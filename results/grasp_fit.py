@@ -21,7 +21,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sim_aloha  # noqa: E402
 import train  # noqa: E402
 
-SIDES = {"transfer_cube": ("right",), "peg_insertion": ("left", "right")}  # the arms that pick from the table
+SIDES = {task: tuple(side for side, *_ in picks) for task, picks in sim_aloha.PICKS.items()}  # the arms that pick
 
 
 def closing_step(actions, grip):

@@ -31,9 +31,8 @@ if task is None:
     sys.exit(f"{sys.argv[1]}: a trace of transfer_cube or peg_insertion expected, its objects are {sorted(step['objects'])}")
 # arm, its object, its gripper's index in the action (its six joints precede it in qpos), the demonstrations'
 # grasp point on the object, from its centre
-ARMS = ((("right", "cube", sim_aloha.GRIPPER_INDICES[1], sim_aloha.CUBE_GRASP_POINT),) if task == "transfer_cube" else
-        tuple(zip(("left", "right"), ("socket", "peg"), sim_aloha.GRIPPER_INDICES,
-                  (sim_aloha.PEG_GRASP_POINTS[o] for o in ("socket", "peg")))))
+ARMS = [(side, obj, sim_aloha.GRIPPER_INDICES[("left", "right").index(side)], point)
+        for side, obj, point in sim_aloha.PICKS[task]]
 
 
 def long_axis(quat):  # an object's body x axis in the world, from its (w, x, y, z) quaternion

@@ -69,23 +69,23 @@ def main():
     env = sim_aloha.AlohaEnv(args.task)
     iks = {side: sim_aloha.ArmIK(env, side) for side in SIDES[args.task]}
     unseen = unseen_demonstrations(args.task, args.unseen, data.image_size)
+    seen = {}  # side -> (qpos, top image, action, step) at each training demonstration's closing step
+    for side, grip in zip(SIDES[args.task], grips(args.task)):
+        steps = [closing_step(actions, grip) for actions in data.actions]
+        seen[side] = [(data.qpos[e][t], data.frame(e, "top", t), data.actions[e][t], t) for e, t in enumerate(steps)]
+        # the demonstrations themselves: how closely the servos follow the commands there, and where the
+        # grasp lies in the spread that the normalisation divides by
+        lag = 1000 * np.mean([tool(iks[side], i[0], grip) - tool(iks[side], i[2], grip) for i in seen[side]], 0)
+        grasp = np.mean([i[2][grip - 6:grip] for i in seen[side]], 0)
+        mean, std = (data.stats[k][grip - 6:grip].astype(float) for k in ("action_mean", "action_std"))
+        print(f"{side} arm, the training demonstrations at their closing step: tool of the joints reached minus "
+              f"tool of the joints commanded, mean {lag.round(1).tolist()} mm; commanded joints minus their mean "
+              f"over the demonstrations, in std: {((grasp - mean) / std).round(2).tolist()}")
     for path in args.checkpoints:
         policy = train.policy_from_checkpoint(train.load_checkpoint(path), mode="chunk")
         policy.model.eval()
         for side, grip in zip(SIDES[args.task], grips(args.task)):
-            seen = []
-            for e in range(len(data)):
-                t = closing_step(data.actions[e], grip)
-                seen.append((data.qpos[e][t], data.frame(e, "top", t), data.actions[e][t], t))
-            if path == args.checkpoints[0]:  # the demonstrations themselves: how closely the servos follow the
-                # commands there, and where the grasp lies in the spread that the normalisation divides by
-                lag = 1000 * np.mean([tool(iks[side], i[0], grip) - tool(iks[side], i[2], grip) for i in seen], 0)
-                grasp = np.mean([i[2][grip - 6:grip] for i in seen], 0)
-                mean, std = policy.action_mean[grip - 6:grip].double().numpy(), policy.action_std[grip - 6:grip].double().numpy()
-                print(f"{side} arm, the training demonstrations at their closing step: tool of the joints reached minus "
-                      f"tool of the joints commanded, mean {lag.round(1).tolist()} mm; commanded joints minus their mean "
-                      f"over the demonstrations, in std: {((grasp - mean) / std).round(2).tolist()}")
-            for label, items in (("training", seen), ("unseen", unseen[side])):
+            for label, items in (("training", seen[side]), ("unseen", unseen[side])):
                 qpos = policy.normalize_qpos(torch.tensor(np.stack([i[0] for i in items]), dtype=torch.float32))
                 images = policy.images_to_tensor({"top": np.stack([i[1] for i in items])}, len(items))
                 with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=train.use_bf16("auto")):

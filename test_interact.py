@@ -1628,6 +1628,24 @@ def test_experiment_extends_a_cell_made_with_fewer_steps(tmp_path, monkeypatch):
     assert (r["sim_version"], r["trained_from_step"]) == (sim_aloha.TASK_VERSIONS["slot_insertion"], 0)
 
 
+def test_a_plain_experiment_run_continues_the_committed_results(monkeypatch, capsys):
+    # a cell made with other steps, demos, rollouts or preset is redone and its result replaced: so the
+    # command's defaults must be what the committed result files were made with, or `python train.py
+    # experiment` would retrain (and overwrite) every committed cell
+    asked = []
+    monkeypatch.setattr(train_py, "experiment", lambda *a: asked.append(a) or {})
+    train_py.main(["experiment"])
+    tasks, variants, seeds, steps, results, out, demos, eval_episodes, smoke = asked[0][:9]
+    assert results == os.path.join(train_py.HERE, "results") and not smoke
+    committed = [train_py.result_path(results, t, v, s) for t in tasks for v in ("act", "interact") for s in seeds]
+    assert committed and all(os.path.exists(p) for p in committed)
+    for path in committed:
+        task = train_py.read_result(path)["task"]
+        assert train_py.finished(path, {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": "cpu",
+                                        "sim_version": sim_aloha.TASK_VERSIONS[task]}), path
+    assert "redone" not in capsys.readouterr().out
+
+
 def test_tables_mark_each_cell_with_its_steps_when_they_differ(tmp_path):
     write_result(tmp_path, "transfer_cube", "act", 0, (80, 60, 40))
     write_result(tmp_path, "transfer_cube", "interact", 0, (90, 70, 60))

@@ -35,6 +35,7 @@ from interact import (LR_SCHEDULES, MODELS, InterACT, InterACTConfig, Policy, at
 HERE = os.path.dirname(os.path.abspath(__file__))  # the repository's top: results/ is beside train.py
 EVAL_SEED_OFFSET = 1_000_000  # evaluation seeds start here; demonstrations use seeds 0, 1, 2, ...
 MODES = ("ensemble", "chunk")  # execution modes: Policy(mode=...), eval, the main job, the experiment
+CPU_STEPS = 5000  # training steps at the cpu preset: the main job's and each cell's of the committed experiment
 MODE_LABELS = {"ensemble": "temporal ensembling (the paper's)", "chunk": "open-loop chunks"}
 
 
@@ -814,7 +815,7 @@ def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_ep
         n_demos, steps, n_eval, episode_len, preset = 2, steps or 4, eval_episodes or 2, 60, "tiny"
         data_dir = os.path.join(out, "data", task_dir(task, smoke))
     else:
-        n_demos, steps, n_eval, episode_len, preset = episodes or 50, steps or 5000, eval_episodes or 50, 400, "cpu"
+        n_demos, steps, n_eval, episode_len, preset = episodes or 50, steps or CPU_STEPS, eval_episodes or 50, 400, "cpu"
         data_dir = os.path.join(out, "data", task_dir(task))
     collect(task, n_demos, data_dir, image_size=InterACTConfig.preset(preset).image_size)  # cached if there
     results = {}
@@ -909,7 +910,7 @@ def finished(path, wanted):
     return not differ
 
 
-def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), steps=3000, results="results", out="runs",
+def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), steps=CPU_STEPS, results="results", out="runs",
                demos=50, eval_episodes=50, smoke=False, precision="auto", device="auto"):
     """Train and evaluate every missing cell, then write the tables from all result files."""
     unknown = [v for v in variants if v not in VARIANTS] + [t for t in tasks if t not in sim_aloha.TASKS]
@@ -1314,7 +1315,7 @@ def parse_args(argv):
                             help="run the main job tiny, in about a minute")
     main_flags.add_argument("--seed", dest="main_seed", type=int, metavar="SEED", help="training seed (default 0)")
     main_flags.add_argument("--steps", dest="main_steps", type=positive_int, metavar="N",
-                            help="training steps per policy (default 5000; smoke 4)")
+                            help=f"training steps per policy (default {CPU_STEPS}; smoke 4)")
     add_precision_and_device(main_flags, dest_prefix="main_")
     sub = p.add_subparsers(dest="command")
 
@@ -1391,7 +1392,8 @@ def parse_args(argv):
                         "(ours: trained with 4-pixel random-shift augmentation), act_cosine and interact_cosine "
                         "(ours: a cosine learning-rate decay); default: all")
     x.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (the paper: 3)")
-    x.add_argument("--steps", type=positive_int, help="training steps per cell (default 3000; smoke 4)")
+    x.add_argument("--steps", type=positive_int, help=f"training steps per cell (default {CPU_STEPS}, the committed "
+                                                      "results' own, so that a plain run continues them; smoke 4)")
     x.add_argument("--demos", type=positive_int, help="scripted demonstrations per task (default 50; smoke 2)")
     x.add_argument("--eval-episodes", type=positive_int, help="rollouts per cell and mode (default 50; smoke 2)")
     x.add_argument("--results", help="result files and tables (default: results/ beside train.py; smoke: "
@@ -1443,7 +1445,7 @@ def main(argv=None):
             if args.tables_only:
                 paths = write_tables(results)
             else:
-                paths = experiment(args.tasks, args.variants, args.seeds, args.steps or (4 if small else 3000), results,
+                paths = experiment(args.tasks, args.variants, args.seeds, args.steps or (4 if small else CPU_STEPS), results,
                                    args.out, args.demos or (2 if small else 50),
                                    args.eval_episodes or (2 if small else 50), small, args.precision, args.device)
             print("tables: " + ", ".join(paths.values()))

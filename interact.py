@@ -24,7 +24,8 @@ Shape legend:
     D      model width (d_model)      A      action / state width, 14 = two arms x (6 joints + gripper)
     J      joints per arm, 7          C      CLS tokens of one segment (7 per arm, 5 visual)
     n_cam  cameras                    H, W   image height and width
-    h, w   feature-map size (H/32, W/32)   N = n_cam * h * w visual tokens
+    h, w   feature-map size (H/32, W/32; H/16, W/16 with backbone_layers=3)
+    N      n_cam * h * w visual tokens
     L      latent width (32)          S      a token sequence's length
 """
 import contextlib
@@ -78,6 +79,10 @@ class InterACTConfig:
     # objects must be read against the scene around them, not at the pixels the 50 demonstrations put
     # them at; 0 (default) never, and never at inference
     image_shift: int = 0
+    # ours, not the paper's: how many of ResNet18's four stages the backbone keeps. 4 (ACT's and the paper's)
+    # ends at stride 32, a 4x5 feature map of 512 channels at 120x160, each token 32 pixels of a 160-wide
+    # image (the paper's 480x640 gives 15x20); 3 ends at stride 16: 8x10 tokens of 256 channels
+    backbone_layers: int = 4
     # ACT baseline (Appendix C, "unique hyperparameters of ACT")
     act_encoder_layers: int = 4
     act_decoder_layers: int = 7
@@ -110,6 +115,8 @@ class InterACTConfig:
             raise ValueError(f"own_joint_dropout must be a fraction in [0, 1], got {self.own_joint_dropout}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.backbone_layers not in (1, 2, 3, 4):
+            raise ValueError(f"backbone_layers must be 1, 2, 3 or 4 (ResNet18's stages kept), got {self.backbone_layers!r}")
         if not isinstance(self.image_shift, int) or not 0 <= self.image_shift < min(self.image_size):
             raise ValueError(f"image_shift must be a whole number of pixels in [0, {min(self.image_size)}) "
                              f"(below the image's height and width), got {self.image_shift!r}")
@@ -321,16 +328,18 @@ class BasicBlock(nn.Module):
 
 
 class ResNet18(nn.Module):
-    """ResNet18 up to layer4 (no pooling, no fc): (B, 3, H, W) -> (B, 512, H/32, W/32)."""
+    """ResNet18 up to layer4 (no pooling, no fc): (B, 3, H, W) -> (B, 512, H/32, W/32); with layers=3 up to
+    layer3, (B, 256, H/16, W/16) (backbone_layers)."""
 
-    channels = 512
+    widths = (64, 64, 128, 256, 512)  # the stem's channels, then each stage's
 
-    def __init__(self):
+    def __init__(self, layers=4):
         super().__init__()
         self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
         self.bn1 = FrozenBatchNorm2d(64)
-        widths = [64, 64, 128, 256, 512]
-        for i in range(1, 5):
+        self.layers, self.channels = layers, self.widths[layers]
+        widths = self.widths
+        for i in range(1, layers + 1):
             stride = 1 if i == 1 else 2
             setattr(self, f"layer{i}", nn.Sequential(BasicBlock(widths[i - 1], widths[i], stride),
                                                      BasicBlock(widths[i], widths[i], 1)))
@@ -345,14 +354,17 @@ class ResNet18(nn.Module):
 
     def forward(self, x):  # (B, 3, H, W)
         x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)  # (B, 64, H/4, W/4)
-        return self.layer4(self.layer3(self.layer2(self.layer1(x))))  # (B, 512, H/32, W/32)
+        for i in range(1, self.layers + 1):
+            x = getattr(self, f"layer{i}")(x)  # layer i halves H and W (but layer1) -> (B, widths[i], ...)
+        return x  # (B, 512, H/32, W/32) with all four stages
 
 
 def load_torchvision_resnet18(backbone, path):
     """Load a torchvision resnet18 state dict (e.g. ImageNet weights saved with torch.save) from a local
-    file into `backbone`; fc is dropped, num_batches_tracked is ignored."""
+    file into `backbone`; fc and the stages the backbone does not keep are dropped, num_batches_tracked ignored."""
     state = torch.load(path, map_location="cpu", weights_only=True)
-    state = {k: v for k, v in state.items() if not k.startswith("fc.") and not k.endswith("num_batches_tracked")}
+    kept = ("conv1.", "bn1.", *(f"layer{i}." for i in range(1, backbone.layers + 1)))  # stages the backbone has
+    state = {k: v for k, v in state.items() if k.startswith(kept) and not k.endswith("num_batches_tracked")}
     backbone.load_state_dict(state, strict=True)
 
 
@@ -392,8 +404,8 @@ class VisualTokens(nn.Module):
 
     def __init__(self, cfg):
         super().__init__()
-        self.backbone = ResNet18().to(memory_format=torch.channels_last)  # see forward
-        self.project = nn.Conv2d(ResNet18.channels, cfg.d_model, 1)  # 1x1 projection to D
+        self.backbone = ResNet18(cfg.backbone_layers).to(memory_format=torch.channels_last)  # see forward
+        self.project = nn.Conv2d(self.backbone.channels, cfg.d_model, 1)  # 1x1 projection to D
         self.camera_embed = nn.Parameter(torch.randn(len(cfg.cameras), cfg.d_model) * 0.02)  # which camera
         self.shift = cfg.image_shift  # training-time augmentation, off by default
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)

@@ -18,8 +18,8 @@ import torch
 import sim_aloha
 import train as train_py
 from interact import (ACT, Attention, ChunkExecutor, Dropout, InterACT, InterACTConfig, Policy, ResNet18,
-                      TemporalEnsembler, kl_divergence, load_policy, load_torchvision_resnet18, resize_images,
-                      save_policy)
+                      TemporalEnsembler, VisualTokens, kl_divergence, load_policy, load_torchvision_resnet18,
+                      resize_images, save_policy)
 from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, LoopTimer, SafetyFilter, normalize_gripper, scripted_policy,
                        unnormalize_gripper)
 
@@ -567,6 +567,29 @@ def test_backbone_uses_torchvision_names(tmp_path):
     torch.save(state, tmp_path / "resnet18.pth")
     load_torchvision_resnet18(backbone, tmp_path / "resnet18.pth")
     assert torch.equal(backbone.state_dict()["layer3.1.conv2.weight"], state["layer3.1.conv2.weight"])
+    short = ResNet18(layers=3)  # the stride-16 backbone takes the same file, without layer4
+    load_torchvision_resnet18(short, tmp_path / "resnet18.pth")
+    assert not any(k.startswith("layer4.") for k in short.state_dict())
+    assert torch.equal(short.state_dict()["layer3.1.conv2.weight"], state["layer3.1.conv2.weight"])
+
+
+@pytest.mark.parametrize("model_cls", [InterACT, ACT])
+def test_a_stride_16_backbone_gives_four_times_the_visual_tokens_and_trains_every_parameter(model_cls):
+    h, w = InterACTConfig.preset("cpu").image_size  # 120 x 160
+    images = torch.rand(2, 1, 3, h, w)
+    for layers, (fh, fw), channels in ((4, (4, 5), 512), (3, (8, 10), 256)):
+        visual = VisualTokens(InterACTConfig.preset("cpu", backbone_layers=layers))
+        tokens, pos = visual(images)
+        assert tokens.shape == pos.shape == (2, fh * fw, 128) and visual.backbone.channels == channels
+    cfg = tiny_config(dropout=0.0, backbone_layers=3)
+    torch.manual_seed(0)
+    model = model_cls(cfg)
+    _, losses = model(*batch(cfg))
+    losses["loss"].backward()
+    dead = [n for n, p in model.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
+    assert not dead and not any(".layer4." in n for n, _ in model.named_parameters())
+    with pytest.raises(ValueError, match="backbone_layers must be 1, 2, 3 or 4.*got 5"):
+        tiny_config(backbone_layers=5)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -1697,7 +1720,8 @@ def test_smoke_experiment_end_to_end(tmp_path):
     run = os.path.join(tmp_path, "experiment_smoke", train_py.task_dir("slot_insertion"))
     assert train_py.load_checkpoint(os.path.join(run, "joint_dropout", "seed0", "checkpoint.pt"))["config"]["own_joint_dropout"] == 0.5
     for policy in ("act", "interact"):
-        for suffix, field, value in (("shift", "image_shift", 4), ("cosine", "lr_schedule", "cosine")):
+        for suffix, field, value in (("shift", "image_shift", 4), ("cosine", "lr_schedule", "cosine"),
+                                     ("s16", "backbone_layers", 3)):
             ckpt = train_py.load_checkpoint(os.path.join(run, f"{policy}_{suffix}", "seed0", "checkpoint.pt"))
             assert ckpt["config"][field] == value and ckpt["policy"] == policy
     assert "| InterACT, cosine learning rate, ours (1 seed) |" in open(tmp_path / "results_smoke" / "table1.md").read()

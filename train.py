@@ -864,12 +864,15 @@ VARIANTS = {  # name: (policy, train() switches); Table 1 rows, Table 2 rows, an
     "interact_shift": ("interact", {"overrides": {"image_shift": 4}}),
     "act_cosine": ("act", {"overrides": {"lr_schedule": "cosine"}}),  # ours: both with a cosine learning rate
     "interact_cosine": ("interact", {"overrides": {"lr_schedule": "cosine"}}),
+    "act_s16": ("act", {"overrides": {"backbone_layers": 3}}),  # ours: both with a stride-16 feature map
+    "interact_s16": ("interact", {"overrides": {"backbone_layers": 3}}),
 }
 VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no CLS tokens)",
                   "no_cross_segment": "InterACT (no CS encoder)", "no_sync": "InterACT (no sync block)",
                   "no_cvae": "InterACT (no CVAE, L1 only)", "joint_dropout": "InterACT + own-joint dropout 0.5",
                   "act_shift": "ACT + random shift 4 px", "interact_shift": "InterACT + random shift 4 px",
-                  "act_cosine": "ACT, cosine learning rate", "interact_cosine": "InterACT, cosine learning rate"}
+                  "act_cosine": "ACT, cosine learning rate", "interact_cosine": "InterACT, cosine learning rate",
+                  "act_s16": "ACT, stride-16 features", "interact_s16": "InterACT, stride-16 features"}
 # The paper's figures (human demonstrations, 480x640, GPU; 3 seeds x 50 episodes), for comparison
 PAPER_TABLE1 = {"act": {"transfer_cube": (82, 60, 50), "peg_insertion": (76, 66, 20), "slot_insertion": (96, 88)},
                 "interact": {"transfer_cube": (98, 88, 82), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
@@ -1014,7 +1017,8 @@ def write_tables(results):
               " Trained in fp32.\n")
     paths = {}
     for name, rows, paper, title in (
-            ("table1", ("act", "interact", "act_shift", "interact_shift", "act_cosine", "interact_cosine"), PAPER_TABLE1,
+            ("table1", ("act", "interact", "act_shift", "interact_shift", "act_cosine", "interact_cosine", "act_s16",
+                        "interact_s16"), PAPER_TABLE1,
              "Table 1: ACT vs InterACT"),
             ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae", "joint_dropout"), PAPER_TABLE2,
              "Table 2: ablations of InterACT")):
@@ -1343,6 +1347,9 @@ def parse_args(argv):
     t.add_argument("--image-shift", type=non_negative_int, metavar="PIXELS",
                    help="ours, not the paper's: while training, move each image by a random offset of up to PIXELS "
                         "along each axis, edges repeated (DrQ's random shift; default 0)")
+    t.add_argument("--backbone-layers", type=int, choices=[1, 2, 3, 4], metavar="N",
+                   help="ours, not the paper's: ResNet18's stages kept, 4 (default: stride 32) or 3 (stride 16, "
+                        "a 4x finer feature map)")
     t.add_argument("--lr-schedule", choices=LR_SCHEDULES,
                    help="ours, not the paper's: cosine decays every learning rate to 0 over --steps (default constant)")
     t.add_argument("--preset", choices=["cpu", "paper", "tiny"], default="cpu", help="model size (interact.py presets)")
@@ -1390,7 +1397,8 @@ def parse_args(argv):
                    help="act, interact, Table 2's ablations no_cls / no_cross_segment / no_sync, no_cvae, and "
                         "joint_dropout (ours: InterACT with own-joint dropout 0.5), act_shift and interact_shift "
                         "(ours: trained with 4-pixel random-shift augmentation), act_cosine and interact_cosine "
-                        "(ours: a cosine learning-rate decay); default: all")
+                        "(ours: a cosine learning-rate decay), act_s16 and interact_s16 (ours: ResNet18 to layer3, "
+                        "a stride-16 feature map); default: all")
     x.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (the paper: 3)")
     x.add_argument("--steps", type=positive_int, help=f"training steps per cell (default {CPU_STEPS}, the committed "
                                                       "results' own, so that a plain run continues them; smoke 4)")
@@ -1432,7 +1440,8 @@ def main(argv=None):
                   image_size=args.image_size, workers=args.workers, backbone_weights=args.backbone_weights,
                   overrides={name: value for name, value in (("own_joint_dropout", args.own_joint_dropout),
                                                              ("image_shift", args.image_shift),
-                                                             ("lr_schedule", args.lr_schedule)) if value is not None})
+                                                             ("lr_schedule", args.lr_schedule),
+                                                             ("backbone_layers", args.backbone_layers)) if value is not None})
         elif args.command == "eval":
             evaluate(args.ckpt, args.episodes, args.task, "chunk" if args.chunk_exec else "ensemble", args.chunk_steps,
                      args.episode_len, args.m, out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"),

@@ -3,6 +3,7 @@
 Every test asserts a property that could be false; all are deterministic on a CPU.
 """
 import dataclasses
+import importlib.util
 import json
 import math
 import os
@@ -987,6 +988,18 @@ def test_grasp_fit_reads_the_demonstrations_closing_step_and_the_servos_lag(demo
     assert "1 unseen demonstrations, closing at steps 100-100" in out[2]
     lag = json.loads(out[0].split("commanded, mean ")[1].split(" mm")[0])
     assert max(abs(v) for v in lag) < 3, out[0]
+
+
+def test_backbone_layers_speed_measures_both_backbones(monkeypatch):
+    # results/backbone_layers_speed.py (the README's stride-16 timings), each timed call run once: the
+    # stride-16 ACT drops layer4's 8.4M parameters
+    spec = importlib.util.spec_from_file_location("speed", os.path.join(train_py.HERE, "results", "backbone_layers_speed.py"))
+    speed = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(speed)
+    monkeypatch.setattr(train_py, "median_ms", lambda fn, repeats: fn() or 1.0)
+    full, short = speed.measure(ACT, 4, False), speed.measure(ACT, 3, False)
+    assert full["parameters_M"] == 12.58 and short["parameters_M"] == 4.16
+    assert set(full) == {"train_step_ms", "forward_b50_ms", "parameters_M"} and full["train_step_ms"] == 1.0
 
 
 def test_demonstrations_have_fixed_length_and_hold_the_cube_at_the_end(demo_dir):

@@ -996,10 +996,13 @@ def test_backbone_layers_speed_measures_both_backbones(monkeypatch):
     spec = importlib.util.spec_from_file_location("speed", os.path.join(train_py.HERE, "results", "backbone_layers_speed.py"))
     speed = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(speed)
-    monkeypatch.setattr(train_py, "median_ms", lambda fn, repeats: fn() or 1.0)
-    full, short = speed.measure(ACT, 4, False), speed.measure(ACT, 3, False)
+    calls = []
+    monkeypatch.setattr(train_py, "median_ms", lambda fn, repeats, warmup=2: calls.append(fn()) or float(len(calls)))
+    full, short = speed.measure("act", 4, "fp32"), speed.measure("act", 3, "fp32")
     assert full["parameters_M"] == 12.58 and short["parameters_M"] == 4.16
-    assert set(full) == {"train_step_ms", "forward_b50_ms", "parameters_M"} and full["train_step_ms"] == 1.0
+    assert set(full) == {"train_step_ms", "forward_b50_ms", "parameters_M"}
+    assert full["train_step_ms"] == 1.0 and full["forward_b50_ms"] == 5.0  # the step is timed first, the batch-50 pass last
+    assert len(calls) == 10  # five timings each: no latency (no compile) in this script
 
 
 def test_demonstrations_have_fixed_length_and_hold_the_cube_at_the_end(demo_dir):

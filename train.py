@@ -1108,14 +1108,15 @@ def benchmark_sim(steps=400):
     return report
 
 
-def benchmark_model(precisions):
-    """Per policy at the cpu preset, batch 8, 120x160: the training step as train() runs it, its parts, the
-    backbone's forward + backward alone (the physical reference), and inference / policy latency."""
+def benchmark_model(precisions, policies=("interact", "act"), overrides=None, latency=True):
+    """Per policy at the cpu preset (with `overrides`: InterACTConfig fields over it), batch 8, 120x160: the
+    training step as train() runs it, its parts, the backbone's forward + backward alone (the physical
+    reference), inference, and (latency) the Policy's batch-1 step in each mode, eager and compiled."""
     report = {}
-    for name in ("interact", "act"):
-        cfg = InterACTConfig.preset("cpu")
+    for name in policies:
+        cfg = InterACTConfig.preset("cpu", **(overrides or {}))
         r = report[name] = {"parameters_paper_M": round(sum(p.numel() for p in MODELS[name](InterACTConfig()).parameters()) / 1e6, 1),
-                            "parameters_cpu_M": round(sum(p.numel() for p in MODELS[name](cfg).parameters()) / 1e6, 1)}
+                            "parameters_cpu_M": round(sum(p.numel() for p in MODELS[name](cfg).parameters()) / 1e6, 2)}
         torch.manual_seed(0)
         policy = Policy(MODELS[name](cfg))
         model, optimizer = policy.model, make_optimizer(policy.model, cfg)
@@ -1150,18 +1151,19 @@ def benchmark_model(precisions):
                 r[f"inference_b1_ms_{precision}"] = median_ms(lambda: model(batch[0][:1], batch[1][:1]), 20)
                 r[f"inference_b50_ms_{precision}"] = median_ms(
                     lambda: model(batch[0][:1].expand(50, -1), batch[1][:1].expand(50, -1, -1, -1, -1)), 3)
-        r["optimizer_step_ms"] = round(r["train_step_ms_fp32"] - r["forward_backward_ms_fp32"], 1)  # + clipping
-        # what a 50 Hz robot waits for each control step, batch 1, fp32
-        image, qpos = {"top": np.zeros((h, w, 3), np.uint8)}, np.zeros(14, np.float32)
-        for mode, compiled in [(mode, False) for mode in MODES] + [("ensemble", True)]:
-            policy = Policy(model, mode=mode, compile=compiled).eval()
-            policy.reset()
-            start = time.time()
-            policy.select_action(qpos, image)  # compiles, if compiled
-            if compiled:
-                r["compile_s"] = round(time.time() - start, 1)
-            r[f"policy_step_ms_{mode}{'_compiled' if compiled else ''}"] = round(
-                median_ms(lambda: [policy.select_action(qpos, image) for _ in range(50)], 3, warmup=1) / 50, 2)
+        if "fp32" in precisions:
+            r["optimizer_step_ms"] = round(r["train_step_ms_fp32"] - r["forward_backward_ms_fp32"], 1)  # + clipping
+        if latency:  # what a 50 Hz robot waits for each control step, batch 1, fp32
+            image, qpos = {"top": np.zeros((h, w, 3), np.uint8)}, np.zeros(14, np.float32)
+            for mode, compiled in [(mode, False) for mode in MODES] + [("ensemble", True)]:
+                policy = Policy(model, mode=mode, compile=compiled).eval()
+                policy.reset()
+                start = time.time()
+                policy.select_action(qpos, image)  # compiles, if compiled
+                if compiled:
+                    r["compile_s"] = round(time.time() - start, 1)
+                r[f"policy_step_ms_{mode}{'_compiled' if compiled else ''}"] = round(
+                    median_ms(lambda: [policy.select_action(qpos, image) for _ in range(50)], 3, warmup=1) / 50, 2)
         print(f"{name:8s} {r['parameters_paper_M']}M parameters (paper config), {r['parameters_cpu_M']}M (cpu preset); "
               + "; ".join(f"{key} {value}" for key, value in r.items() if key.endswith(("ms", "_fp32", "_bf16", "chunk", "ensemble", "compiled", "_s"))))
     return report

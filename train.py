@@ -860,6 +860,7 @@ VARIANTS = {  # name: (policy, train() switches); Table 1 rows, Table 2 rows, an
     "no_sync": ("interact", {"no_sync": True}),
     "no_cvae": ("interact", {"overrides": {"use_cvae": False}}),
     "joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.5}}),  # ours: a test of the peg finding
+    "joint_dropout_cosine": ("interact", {"overrides": {"own_joint_dropout": 0.5, "lr_schedule": "cosine"}}),
     "act_shift": ("act", {"overrides": {"image_shift": 4}}),  # ours: both policies with random-shift augmentation
     "interact_shift": ("interact", {"overrides": {"image_shift": 4}}),
     "act_cosine": ("act", {"overrides": {"lr_schedule": "cosine"}}),  # ours: both with a cosine learning rate
@@ -870,6 +871,7 @@ VARIANTS = {  # name: (policy, train() switches); Table 1 rows, Table 2 rows, an
 VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no CLS tokens)",
                   "no_cross_segment": "InterACT (no CS encoder)", "no_sync": "InterACT (no sync block)",
                   "no_cvae": "InterACT (no CVAE, L1 only)", "joint_dropout": "InterACT + own-joint dropout 0.5",
+                  "joint_dropout_cosine": "InterACT + own-joint dropout 0.5, cosine learning rate",
                   "act_shift": "ACT + random shift 4 px", "interact_shift": "InterACT + random shift 4 px",
                   "act_cosine": "ACT, cosine learning rate", "interact_cosine": "InterACT, cosine learning rate",
                   "act_s16": "ACT, stride-16 features", "interact_s16": "InterACT, stride-16 features"}
@@ -1020,7 +1022,8 @@ def write_tables(results):
             ("table1", ("act", "interact", "act_shift", "interact_shift", "act_cosine", "interact_cosine", "act_s16",
                         "interact_s16"), PAPER_TABLE1,
              "Table 1: ACT vs InterACT"),
-            ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae", "joint_dropout"), PAPER_TABLE2,
+            ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae", "joint_dropout",
+                        "joint_dropout_cosine"), PAPER_TABLE2,
              "Table 2: ablations of InterACT")):
         shown = os.path.relpath(results, HERE) if os.path.abspath(results).startswith(HERE + os.sep) else results
         body = [f"# {title} (built by `python train.py experiment` from {shown}/*/*/seed*.json)\n", intro]
@@ -1115,11 +1118,11 @@ def benchmark_model(precisions, policies=("interact", "act"), overrides=None, la
     report = {}
     for name in policies:
         cfg = InterACTConfig.preset("cpu", **(overrides or {}))
-        r = report[name] = {"parameters_paper_M": round(sum(p.numel() for p in MODELS[name](InterACTConfig()).parameters()) / 1e6, 1),
-                            "parameters_cpu_M": round(sum(p.numel() for p in MODELS[name](cfg).parameters()) / 1e6, 2)}
         torch.manual_seed(0)
-        policy = Policy(MODELS[name](cfg))
-        model, optimizer = policy.model, make_optimizer(policy.model, cfg)
+        model = Policy(MODELS[name](cfg)).model
+        optimizer = make_optimizer(model, cfg)
+        r = report[name] = {"parameters_paper_M": round(sum(p.numel() for p in MODELS[name](InterACTConfig()).parameters()) / 1e6, 1),
+                            "parameters_cpu_M": round(sum(p.numel() for p in model.parameters()) / 1e6, 2)}
         b, (h, w), k = cfg.batch_size, cfg.image_size, cfg.chunk_size
         batch = (torch.randn(b, 14), torch.rand(b, 1, 3, h, w), torch.randn(b, k, 14), torch.zeros(b, k, dtype=torch.bool))
         images = batch[1].flatten(0, 1).contiguous(memory_format=torch.channels_last)
@@ -1397,7 +1400,7 @@ def parse_args(argv):
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
     x.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
                    help="act, interact, Table 2's ablations no_cls / no_cross_segment / no_sync, no_cvae, and "
-                        "joint_dropout (ours: InterACT with own-joint dropout 0.5), act_shift and interact_shift "
+                        "joint_dropout (ours: InterACT with own-joint dropout 0.5; joint_dropout_cosine: with a cosine rate too), act_shift and interact_shift "
                         "(ours: trained with 4-pixel random-shift augmentation), act_cosine and interact_cosine "
                         "(ours: a cosine learning-rate decay), act_s16 and interact_s16 (ours: ResNet18 to layer3, "
                         "a stride-16 feature map); default: all")

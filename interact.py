@@ -70,9 +70,11 @@ class InterACTConfig:
     cls_to_decoder: bool = True  # CLS tokens of the other arm and of vision join each arm's memory
     cross_segment: bool = True  # cross-segment layers between the segment-wise layers
     sync_block: bool = True  # synchronization block between the arm decoders
-    # ours, not the paper's (a test of the README's Peg Insertion finding): while training, hide each arm
-    # decoder's own joint tokens from its cross-attention in this fraction of the samples, so that it
-    # must also read the image; 0 (default) never, and at inference they are always seen
+    # ours, not the paper's (the README's finding: an arm decoder learns to reach from its own joint state
+    # rather than the image): while training, hide each arm decoder's own joint tokens from its
+    # cross-attention in this fraction of the samples, so that it must also read the image; 0 (the paper's,
+    # the default here) never, 0.5 in the cpu preset; at inference they are always seen. ACT has no arm decoders
+    # and ignores it
     own_joint_dropout: float = 0.0
     # ours, not the paper's (ACT and InterACT train without augmentation): while training, move each camera
     # image by a random whole number of pixels, up to this many along each axis (DrQ's random shift), so that
@@ -96,8 +98,9 @@ class InterACTConfig:
     lr_backbone: float = 1e-5
     weight_decay: float = 1e-4
     batch_size: int = 8
-    # ours, not the paper's: "constant" (ACT's and the paper's) or "cosine", every learning rate decayed
-    # along half a cosine from its value at step 0 to 0 at the run's last step (train.py's --steps)
+    # ours, not the paper's: "constant" (ACT's and the paper's, the default here) or "cosine" (the cpu
+    # preset's), every learning rate decayed along half a cosine from its value at step 0 to 0 at the run's
+    # last step (train.py's --steps)
     lr_schedule: str = "constant"
 
     def __post_init__(self):
@@ -130,12 +133,16 @@ class InterACTConfig:
         """Named configurations: "paper" (Appendix C), "tiny" (toy sizes), and "cpu" (the reduced one train.py runs on 2 CPU
         cores: same code path and structure, smaller sizes, 120x160 images (a 480x640 training step takes
         5 s on such a CPU), and lr 1e-4: ACT's 1e-5 is for an ImageNet-pretrained backbone, and no weights
-        can be downloaded here)."""
+        can be downloaded here). The cpu preset also trains with two things of ours that the paper does not
+        use, both measured in the README (Transfer Cube, 3 seeds each): a cosine learning-rate decay, which
+        lifted ACT's ensembled Transfer on every seed, and own-joint dropout 0.5, which took InterACT's arm
+        decoders off their own joint state and onto the image."""
         presets = {
             "paper": {},
             "cpu": dict(image_size=(120, 160), d_model=128, n_heads=4, dim_feedforward=512,
                         encoder_blocks=2, decoder_layers=2, sync_after=1, act_encoder_layers=2,
-                        act_decoder_layers=2, cvae_encoder_layers=2, lr=1e-4, lr_backbone=1e-4),
+                        act_decoder_layers=2, cvae_encoder_layers=2, lr=1e-4, lr_backbone=1e-4,
+                        lr_schedule="cosine", own_joint_dropout=0.5),
             # every structural piece (several blocks, sync between decoder layers) at toy sizes: for the
             # tests and `train.py --smoke`, which check that things connect, not that they learn
             "tiny": dict(image_size=(48, 64), d_model=32, n_heads=2, dim_feedforward=64, chunk_size=8,

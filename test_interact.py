@@ -1722,6 +1722,24 @@ def test_tables_name_the_cells_trained_in_bf16(tmp_path, monkeypatch):
         assert json.load(open(train_py.result_path(results, "slot_insertion", "act", 0)))["precision"] == precision
 
 
+def test_variants_name_their_recipe_so_that_a_preset_change_leaves_committed_cells_alone():
+    # the committed result files of act, interact and the ablations were trained at a constant rate with
+    # every joint token seen (the paper's recipe); the cpu preset now trains with a cosine rate and
+    # own-joint dropout, and the main job's two policies are the experiment's act_cosine and
+    # joint_dropout_cosine
+    cpu = InterACTConfig.preset("cpu")
+    assert (cpu.lr_schedule, cpu.own_joint_dropout) == ("cosine", 0.5)
+    assert (InterACTConfig().lr_schedule, InterACTConfig().own_joint_dropout) == ("constant", 0.0)  # Appendix C
+    recipe = {v: (lambda c: (c.lr_schedule, c.own_joint_dropout))(InterACTConfig.preset("cpu", **switches["overrides"]))
+              for v, (_, switches) in train_py.VARIANTS.items()}
+    for variant in ("act", "interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae", "act_shift",
+                    "interact_shift", "act_s16", "interact_s16"):
+        assert recipe[variant] == ("constant", 0.0), variant
+    assert recipe["interact_cosine"] == ("cosine", 0.0) and recipe["joint_dropout"] == ("constant", 0.5)
+    for variant in ("act_cosine", "joint_dropout_cosine"):
+        assert InterACTConfig.preset("cpu", **train_py.VARIANTS[variant][1]["overrides"]) == cpu, variant
+
+
 def test_smoke_experiment_end_to_end(tmp_path):
     proc = subprocess.run([sys.executable, "train.py", "experiment", "--smoke", "--tasks", "slot_insertion",
                            "--out", str(tmp_path)], capture_output=True, text=True, timeout=600,
@@ -1735,6 +1753,8 @@ def test_smoke_experiment_end_to_end(tmp_path):
     assert "| ACT + random shift 4 px, ours (1 seed) |" in open(tmp_path / "results_smoke" / "table1.md").read()
     run = os.path.join(tmp_path, "experiment_smoke", train_py.task_dir("slot_insertion"))
     assert train_py.load_checkpoint(os.path.join(run, "joint_dropout", "seed0", "checkpoint.pt"))["config"]["own_joint_dropout"] == 0.5
+    cfg = train_py.load_checkpoint(os.path.join(run, "joint_dropout_cosine", "seed0", "checkpoint.pt"))["config"]
+    assert (cfg["lr_schedule"], cfg["own_joint_dropout"]) == ("cosine", 0.5)
     for policy in ("act", "interact"):
         for suffix, field, value in (("shift", "image_shift", 4), ("cosine", "lr_schedule", "cosine"),
                                      ("s16", "backbone_layers", 3)):

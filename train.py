@@ -852,28 +852,36 @@ def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_ep
 # continued on another machine from committed result files, picks up where it stopped.
 
 
+# Every variant names its training recipe, so that the cpu preset's can change without changing what a
+# committed result file means: PAPER_RECIPE is the paper's (a constant rate, every joint token seen), the
+# cpu preset's is a cosine rate and own-joint dropout 0.5 (interact.py's preset docstring; the README).
+PAPER_RECIPE = {"lr_schedule": "constant", "own_joint_dropout": 0.0}
+CPU_RECIPE = {"lr_schedule": "cosine", "own_joint_dropout": 0.5}
 VARIANTS = {  # name: (policy, train() switches); Table 1 rows, Table 2 rows, and InterACT without the CVAE
-    "act": ("act", {}),
-    "interact": ("interact", {}),
-    "no_cls": ("interact", {"no_cls": True}),
-    "no_cross_segment": ("interact", {"no_cross_segment": True}),
-    "no_sync": ("interact", {"no_sync": True}),
-    "no_cvae": ("interact", {"overrides": {"use_cvae": False}}),
-    "joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.5}}),  # ours: a test of the peg finding
-    "joint_dropout_cosine": ("interact", {"overrides": {"own_joint_dropout": 0.5, "lr_schedule": "cosine"}}),
-    "act_shift": ("act", {"overrides": {"image_shift": 4}}),  # ours: both policies with random-shift augmentation
-    "interact_shift": ("interact", {"overrides": {"image_shift": 4}}),
-    "act_cosine": ("act", {"overrides": {"lr_schedule": "cosine"}}),  # ours: both with a cosine learning rate
-    "interact_cosine": ("interact", {"overrides": {"lr_schedule": "cosine"}}),
-    "act_s16": ("act", {"overrides": {"backbone_layers": 3}}),  # ours: both with a stride-16 feature map
-    "interact_s16": ("interact", {"overrides": {"backbone_layers": 3}}),
+    "act": ("act", {"overrides": PAPER_RECIPE}),
+    "interact": ("interact", {"overrides": PAPER_RECIPE}),
+    "no_cls": ("interact", {"no_cls": True, "overrides": PAPER_RECIPE}),
+    "no_cross_segment": ("interact", {"no_cross_segment": True, "overrides": PAPER_RECIPE}),
+    "no_sync": ("interact", {"no_sync": True, "overrides": PAPER_RECIPE}),
+    "no_cvae": ("interact", {"overrides": {**PAPER_RECIPE, "use_cvae": False}}),
+    # ours, not the paper's: the two policies as the cpu preset trains them (the main job's)
+    "act_cosine": ("act", {"overrides": CPU_RECIPE}),  # own-joint dropout does not apply to ACT
+    "joint_dropout_cosine": ("interact", {"overrides": CPU_RECIPE}),
+    # ours, the steps to it and other things tried: each alone on the paper's recipe
+    "interact_cosine": ("interact", {"overrides": {**PAPER_RECIPE, "lr_schedule": "cosine"}}),
+    "joint_dropout": ("interact", {"overrides": {**PAPER_RECIPE, "own_joint_dropout": 0.5}}),
+    "act_shift": ("act", {"overrides": {**PAPER_RECIPE, "image_shift": 4}}),  # random-shift augmentation
+    "interact_shift": ("interact", {"overrides": {**PAPER_RECIPE, "image_shift": 4}}),
+    "act_s16": ("act", {"overrides": {**PAPER_RECIPE, "backbone_layers": 3}}),  # a stride-16 feature map
+    "interact_s16": ("interact", {"overrides": {**PAPER_RECIPE, "backbone_layers": 3}}),
 }
 VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no CLS tokens)",
                   "no_cross_segment": "InterACT (no CS encoder)", "no_sync": "InterACT (no sync block)",
-                  "no_cvae": "InterACT (no CVAE, L1 only)", "joint_dropout": "InterACT + own-joint dropout 0.5",
-                  "joint_dropout_cosine": "InterACT + own-joint dropout 0.5, cosine learning rate",
+                  "no_cvae": "InterACT (no CVAE, L1 only)",
+                  "act_cosine": "ACT, cosine learning rate (the cpu preset)",
+                  "joint_dropout_cosine": "InterACT, cosine rate + own-joint dropout 0.5 (the cpu preset)",
+                  "interact_cosine": "InterACT, cosine learning rate", "joint_dropout": "InterACT + own-joint dropout 0.5",
                   "act_shift": "ACT + random shift 4 px", "interact_shift": "InterACT + random shift 4 px",
-                  "act_cosine": "ACT, cosine learning rate", "interact_cosine": "InterACT, cosine learning rate",
                   "act_s16": "ACT, stride-16 features", "interact_s16": "InterACT, stride-16 features"}
 # The paper's figures (human demonstrations, 480x640, GPU; 3 seeds x 50 episodes), for comparison
 PAPER_TABLE1 = {"act": {"transfer_cube": (82, 60, 50), "peg_insertion": (76, 66, 20), "slot_insertion": (96, 88)},
@@ -1019,11 +1027,10 @@ def write_tables(results):
               " Trained in fp32.\n")
     paths = {}
     for name, rows, paper, title in (
-            ("table1", ("act", "interact", "act_shift", "interact_shift", "act_cosine", "interact_cosine", "act_s16",
-                        "interact_s16"), PAPER_TABLE1,
+            ("table1", ("act", "interact", "act_cosine", "joint_dropout_cosine", "interact_cosine", "act_shift",
+                        "interact_shift", "act_s16", "interact_s16"), PAPER_TABLE1,
              "Table 1: ACT vs InterACT"),
-            ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae", "joint_dropout",
-                        "joint_dropout_cosine"), PAPER_TABLE2,
+            ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae", "joint_dropout"), PAPER_TABLE2,
              "Table 2: ablations of InterACT")):
         shown = os.path.relpath(results, HERE) if os.path.abspath(results).startswith(HERE + os.sep) else results
         body = [f"# {title} (built by `python train.py experiment` from {shown}/*/*/seed*.json)\n", intro]
@@ -1348,7 +1355,7 @@ def parse_args(argv):
     t.add_argument("--no-sync", action="store_true", help="Table 2 ablation: no synchronization block")
     t.add_argument("--own-joint-dropout", type=non_negative_float, metavar="P",
                    help="ours, not the paper's: hide each arm decoder's own joint tokens from it in a fraction P of "
-                        "the training samples (default 0)")
+                        "the training samples (default: the preset's, 0.5 at cpu, 0 at paper and tiny; ACT ignores it)")
     t.add_argument("--image-shift", type=non_negative_int, metavar="PIXELS",
                    help="ours, not the paper's: while training, move each image by a random offset of up to PIXELS "
                         "along each axis, edges repeated (DrQ's random shift; default 0)")
@@ -1356,7 +1363,8 @@ def parse_args(argv):
                    help="ours, not the paper's: ResNet18's stages kept, 4 (default: stride 32) or 3 (stride 16, "
                         "a 4x finer feature map)")
     t.add_argument("--lr-schedule", choices=LR_SCHEDULES,
-                   help="ours, not the paper's: cosine decays every learning rate to 0 over --steps (default constant)")
+                   help="ours, not the paper's: cosine decays every learning rate to 0 over --steps (default: the "
+                        "preset's, cosine at cpu, constant at paper and tiny)")
     t.add_argument("--preset", choices=["cpu", "paper", "tiny"], default="cpu", help="model size (interact.py presets)")
     t.add_argument("--steps", type=positive_int, default=3000, help="total optimiser steps")
     t.add_argument("--seed", type=int, default=0, help="seed of initialisation, batches and noise")
@@ -1399,11 +1407,12 @@ def parse_args(argv):
     x = sub.add_parser("experiment", help="Table 1 and Table 2 at reduced scale, cell by cell, resumable")
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
     x.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
-                   help="act, interact, Table 2's ablations no_cls / no_cross_segment / no_sync, no_cvae, and "
-                        "joint_dropout (ours: InterACT with own-joint dropout 0.5; joint_dropout_cosine: with a cosine rate too), act_shift and interact_shift "
-                        "(ours: trained with 4-pixel random-shift augmentation), act_cosine and interact_cosine "
-                        "(ours: a cosine learning-rate decay), act_s16 and interact_s16 (ours: ResNet18 to layer3, "
-                        "a stride-16 feature map); default: all")
+                   help="the paper's recipe (a constant rate, no own-joint dropout): act, interact, Table 2's "
+                        "ablations no_cls / no_cross_segment / no_sync, and no_cvae; the cpu preset's recipe (ours: "
+                        "a cosine rate, own-joint dropout 0.5): act_cosine and joint_dropout_cosine; each of ours "
+                        "alone on the paper's recipe: interact_cosine, joint_dropout, act_shift and interact_shift "
+                        "(4-pixel random-shift augmentation), act_s16 and interact_s16 (ResNet18 to layer3, a "
+                        "stride-16 feature map); default: all")
     x.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (the paper: 3)")
     x.add_argument("--steps", type=positive_int, help=f"training steps per cell (default {CPU_STEPS}, the committed "
                                                       "results' own, so that a plain run continues them; smoke 4)")

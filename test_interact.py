@@ -1730,8 +1730,10 @@ def test_variants_name_their_recipe_so_that_a_preset_change_leaves_committed_cel
     cpu = InterACTConfig.preset("cpu")
     assert (cpu.lr_schedule, cpu.own_joint_dropout) == ("cosine", 0.5)
     assert (InterACTConfig().lr_schedule, InterACTConfig().own_joint_dropout) == ("constant", 0.0)  # Appendix C
-    recipe = {v: (lambda c: (c.lr_schedule, c.own_joint_dropout))(InterACTConfig.preset("cpu", **switches["overrides"]))
-              for v, (_, switches) in train_py.VARIANTS.items()}
+    recipe = {}
+    for variant, (_, switches) in train_py.VARIANTS.items():
+        cfg = InterACTConfig.preset("cpu", **switches["overrides"])
+        recipe[variant] = (cfg.lr_schedule, cfg.own_joint_dropout)
     for variant in ("act", "interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae", "act_shift",
                     "interact_shift", "act_s16", "interact_s16"):
         assert recipe[variant] == ("constant", 0.0), variant

@@ -1738,7 +1738,7 @@ def test_variants_name_their_recipe_so_that_a_preset_change_leaves_committed_cel
                     "interact_shift", "act_s16", "interact_s16"):
         assert recipe[variant] == ("constant", 0.0), variant
     assert recipe["interact_cosine"] == ("cosine", 0.0) and recipe["joint_dropout"] == ("constant", 0.5)
-    for variant in ("act_cosine", "joint_dropout_cosine"):
+    for variant in ("act_cosine", "joint_dropout_cosine", "no_cls_cpu"):
         assert InterACTConfig.preset("cpu", **train_py.VARIANTS[variant][1]["overrides"]) == cpu, variant
 
 

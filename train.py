@@ -867,6 +867,7 @@ VARIANTS = {  # name: (policy, train() switches); Table 1 rows, Table 2 rows, an
     # ours, not the paper's: the two policies as the cpu preset trains them (the main job's)
     "act_cosine": ("act", {"overrides": CPU_RECIPE}),  # own-joint dropout does not apply to ACT
     "joint_dropout_cosine": ("interact", {"overrides": CPU_RECIPE}),
+    "no_cls_cpu": ("interact", {"no_cls": True, "overrides": CPU_RECIPE}),  # Table 2's no-CLS, on this recipe
     # ours, the steps to it and other things tried: each alone on the paper's recipe
     "interact_cosine": ("interact", {"overrides": {**PAPER_RECIPE, "lr_schedule": "cosine"}}),
     "joint_dropout": ("interact", {"overrides": {**PAPER_RECIPE, "own_joint_dropout": 0.5}}),
@@ -880,6 +881,7 @@ VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no 
                   "no_cvae": "InterACT (no CVAE, L1 only)",
                   "act_cosine": "ACT, cosine learning rate (the cpu preset)",
                   "joint_dropout_cosine": "InterACT, cosine rate + own-joint dropout 0.5 (the cpu preset)",
+                  "no_cls_cpu": "InterACT (no CLS tokens), the cpu preset's recipe",
                   "interact_cosine": "InterACT, cosine learning rate", "joint_dropout": "InterACT + own-joint dropout 0.5",
                   "act_shift": "ACT + random shift 4 px", "interact_shift": "InterACT + random shift 4 px",
                   "act_s16": "ACT, stride-16 features", "interact_s16": "InterACT, stride-16 features"}
@@ -1030,7 +1032,8 @@ def write_tables(results):
             ("table1", ("act", "interact", "act_cosine", "joint_dropout_cosine", "interact_cosine", "act_shift",
                         "interact_shift", "act_s16", "interact_s16"), PAPER_TABLE1,
              "Table 1: ACT vs InterACT"),
-            ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae", "joint_dropout"), PAPER_TABLE2,
+            ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae", "joint_dropout", "no_cls_cpu"),
+             PAPER_TABLE2,
              "Table 2: ablations of InterACT")):
         shown = os.path.relpath(results, HERE) if os.path.abspath(results).startswith(HERE + os.sep) else results
         body = [f"# {title} (built by `python train.py experiment` from {shown}/*/*/seed*.json)\n", intro]
@@ -1409,7 +1412,8 @@ def parse_args(argv):
     x.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
                    help="the paper's recipe (a constant rate, no own-joint dropout): act, interact, Table 2's "
                         "ablations no_cls / no_cross_segment / no_sync, and no_cvae; the cpu preset's recipe (ours: "
-                        "a cosine rate, own-joint dropout 0.5): act_cosine and joint_dropout_cosine; each of ours "
+                        "a cosine rate, own-joint dropout 0.5): act_cosine and joint_dropout_cosine, and no_cls_cpu "
+                        "(the no-CLS ablation on it); each of ours "
                         "alone on the paper's recipe: interact_cosine, joint_dropout, act_shift and interact_shift "
                         "(4-pixel random-shift augmentation), act_s16 and interact_s16 (ResNet18 to layer3, a "
                         "stride-16 feature map); default: all")

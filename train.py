@@ -864,7 +864,7 @@ VARIANTS = {  # name: (policy, train() switches); Table 1 rows, Table 2 rows, an
     "no_cross_segment": ("interact", {"no_cross_segment": True, "overrides": PAPER_RECIPE}),
     "no_sync": ("interact", {"no_sync": True, "overrides": PAPER_RECIPE}),
     "no_cvae": ("interact", {"overrides": {**PAPER_RECIPE, "use_cvae": False}}),
-    # ours, not the paper's: the two policies as the cpu preset trains them (the main job's)
+    # ours, not the paper's: the two policies as the cpu preset trains them (the main job's), and an ablation
     "act_cosine": ("act", {"overrides": CPU_RECIPE}),  # own-joint dropout does not apply to ACT
     "joint_dropout_cosine": ("interact", {"overrides": CPU_RECIPE}),
     "no_cls_cpu": ("interact", {"no_cls": True, "overrides": CPU_RECIPE}),  # Table 2's no-CLS, on this recipe

@@ -6,8 +6,8 @@ is compared against (Zhao et al., RSS 2023). Read top to bottom, it follows the 
     configuration     InterACTConfig: Appendix C's hyperparameters, presets "paper", "cpu", "tiny"
     primitives        sinusoidal positions, Dropout (a cheaper mask), Attention, transformer encoder and
                       decoder layers
-    backbone          ResNet18 with frozen batch norm; resize_images; random_shift (a training-time
-                      augmentation, ours); VisualTokens: images -> one visual segment
+    backbone          ResNet18 with frozen batch norm; resize_images; VisualTokens: images -> one visual
+                      segment
     Sec. 3.1          hierarchical attention encoder: segment-wise + cross-segment layers, CLS tokens
                       (Algorithm 1), stacked interleaved
     Sec. 3.2          multi-arm decoder: two arm decoders and a synchronization block (Algorithm 2)
@@ -24,7 +24,7 @@ Shape legend:
     D      model width (d_model)      A      action / state width, 14 = two arms x (6 joints + gripper)
     J      joints per arm, 7          C      CLS tokens of one segment (7 per arm, 5 visual)
     n_cam  cameras                    H, W   image height and width
-    h, w   feature-map size (H/32, W/32; H/16, W/16 with backbone_layers=3)
+    h, w   feature-map size (H/32, W/32; H/16, W/16 with backbone_layers=3, InterACT's at the cpu preset)
     N      n_cam * h * w visual tokens
     L      latent width (32)          S      a token sequence's length
 """
@@ -40,9 +40,6 @@ import torch.nn.functional as F
 
 # ----------------------------------------------------------------------------------------------------
 # Configuration (Appendix C)
-
-
-LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclasses.dataclass
@@ -70,38 +67,30 @@ class InterACTConfig:
     cls_to_decoder: bool = True  # CLS tokens of the other arm and of vision join each arm's memory
     cross_segment: bool = True  # cross-segment layers between the segment-wise layers
     sync_block: bool = True  # synchronization block between the arm decoders
-    # ours, not the paper's (the README's finding: an arm decoder learns to reach from its own joint state
+    # ours, not the paper's (results/README.md, section 2: an arm decoder learns to reach from its own joint state
     # rather than the image): while training, hide each arm decoder's own joint tokens from its
     # cross-attention in this fraction of the samples, so that it must also read the image; 0 (the paper's,
-    # the default here) never, 0.5 in the cpu preset; at inference they are always seen. ACT has no arm decoders
+    # the default here) never, 0.5 in train.py's cpu recipe; at inference they are always seen. ACT has no arm decoders
     # and ignores it
     own_joint_dropout: float = 0.0
-    # ours, not the paper's (ACT and InterACT train without augmentation): while training, move each camera
-    # image by a random whole number of pixels, up to this many along each axis (DrQ's random shift), so that
-    # objects must be read against the scene around them, not at the pixels the 50 demonstrations put
-    # them at; 0 (default) never, and never at inference
-    image_shift: int = 0
-    # ours, not the paper's: how many of ResNet18's four stages the backbone keeps. 4 (ACT's and the paper's)
-    # ends at stride 32, a 4x5 feature map of 512 channels at 120x160, each token 32 pixels of a 160-wide
-    # image (the paper's 480x640 gives 15x20); 3 ends at stride 16: 8x10 tokens of 256 channels
+    # how many of ResNet18's four stages InterACT's backbone keeps. 4 (the paper's) ends at stride 32: 15x20
+    # tokens at 480x640, so 300 visual tokens outnumber the 7 + 7 + 5 CLS tokens and 7 joint tokens of an
+    # arm decoder's memory. At the cpu preset's 120x160 it would leave a 4x5 map: 20 visual tokens beside
+    # 20 others, and an arm decoder gave the image 0.52 of its attention at initialisation. The cpu preset
+    # keeps 3 stages (stride 16, 8x10 = 80 tokens of 256 channels): 0.77 (results/README.md, section 1)
     backbone_layers: int = 4
     # ACT baseline (Appendix C, "unique hyperparameters of ACT")
     act_encoder_layers: int = 4
-    act_decoder_layers: int = 7
+    # ACT's published code builds 7 decoder layers, but only the first one's output reaches the head, so
+    # the ACT the paper measured had one live decoder layer; LeRobot builds 1 for that reason. Here the
+    # head reads the last layer, so every layer built is trained
+    act_decoder_layers: int = 1
+    act_backbone_layers: int = 4  # ResNet18 stages of ACT's backbone (ACT's: all four, stride 32)
     # CVAE, as in ACT; use_cvae=False trains L1 only with no latent token, as the public InterACT code
     use_cvae: bool = True
     latent_dim: int = 32
     cvae_encoder_layers: int = 4
     kl_weight: float = 10.0  # beta
-    # optimisation (Appendix C and ACT): AdamW, no schedule
-    lr: float = 1e-5
-    lr_backbone: float = 1e-5
-    weight_decay: float = 1e-4
-    batch_size: int = 8
-    # ours, not the paper's: "constant" (ACT's and the paper's, the default here) or "cosine" (the cpu
-    # preset's), every learning rate decayed along half a cosine from its value at step 0 to 0 at the run's
-    # last step (train.py's --steps)
-    lr_schedule: str = "constant"
 
     def __post_init__(self):
         self.cameras = tuple(self.cameras)
@@ -116,13 +105,9 @@ class InterACTConfig:
             raise ValueError("cameras must name at least one camera, got ()")
         if not 0 <= self.own_joint_dropout <= 1:
             raise ValueError(f"own_joint_dropout must be a fraction in [0, 1], got {self.own_joint_dropout}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
-        if self.backbone_layers not in (1, 2, 3, 4):
-            raise ValueError(f"backbone_layers must be 1, 2, 3 or 4 (ResNet18's stages kept), got {self.backbone_layers!r}")
-        if not isinstance(self.image_shift, int) or not 0 <= self.image_shift < min(self.image_size):
-            raise ValueError(f"image_shift must be a whole number of pixels in [0, {min(self.image_size)}) "
-                             f"(below the image's height and width), got {self.image_shift!r}")
+        for name in ("backbone_layers", "act_backbone_layers"):
+            if getattr(self, name) not in (1, 2, 3, 4):
+                raise ValueError(f"{name} must be 1, 2, 3 or 4 (ResNet18's stages kept), got {getattr(self, name)!r}")
 
     @property
     def arm_dim(self):  # J: values per arm (6 joints + gripper)
@@ -130,25 +115,21 @@ class InterACTConfig:
 
     @classmethod
     def preset(cls, name, **overrides):
-        """Named configurations: "paper" (Appendix C), "tiny" (toy sizes), and "cpu" (the reduced one train.py runs on 2 CPU
-        cores: same code path and structure, smaller sizes, 120x160 images (a 480x640 training step takes
-        5 s on such a CPU), and lr 1e-4: ACT's 1e-5 is for an ImageNet-pretrained backbone, and no weights
-        can be downloaded here). The cpu preset also trains with two things of ours that the paper does not
-        use, both measured in the README (Transfer Cube, 3 seeds each): a cosine learning-rate decay, which
-        lifted ACT's ensembled Transfer on every seed, and own-joint dropout 0.5, which took InterACT's arm
-        decoders off their own joint state and onto the image."""
+        """Named configurations: "paper" (Appendix C), "tiny" (toy sizes), and "cpu" (the reduced one train.py
+        runs on 2 CPU cores: the same code path and structure, smaller sizes and 120x160 images; a 480x640
+        training step takes 5 s on such a CPU). InterACT's backbone stops at layer3 there (backbone_layers),
+        so that its arm decoders' memory is mostly image at 120x160. How a model is trained (learning rate,
+        schedule, own-joint dropout) is train.py's recipe, not the model's config."""
         presets = {
             "paper": {},
             "cpu": dict(image_size=(120, 160), d_model=128, n_heads=4, dim_feedforward=512,
-                        encoder_blocks=2, decoder_layers=2, sync_after=1, act_encoder_layers=2,
-                        act_decoder_layers=2, cvae_encoder_layers=2, lr=1e-4, lr_backbone=1e-4,
-                        lr_schedule="cosine", own_joint_dropout=0.5),
+                        backbone_layers=3, encoder_blocks=2, decoder_layers=2, sync_after=1, act_encoder_layers=2,
+                        act_decoder_layers=2, cvae_encoder_layers=2),
             # every structural piece (several blocks, sync between decoder layers) at toy sizes: for the
             # tests and `train.py --smoke`, which check that things connect, not that they learn
             "tiny": dict(image_size=(48, 64), d_model=32, n_heads=2, dim_feedforward=64, chunk_size=8,
                          encoder_blocks=2, decoder_layers=2, sync_after=1, n_cls_arm=3, n_cls_visual=2,
-                         act_encoder_layers=2, act_decoder_layers=2, cvae_encoder_layers=1, latent_dim=4,
-                         lr=1e-4, lr_backbone=1e-4),
+                         act_encoder_layers=2, act_decoder_layers=2, cvae_encoder_layers=1, latent_dim=4),
         }
         if name not in presets:
             raise ValueError(f"unknown preset {name!r}, expected one of {sorted(presets)}")
@@ -159,11 +140,17 @@ class InterACTConfig:
 
     @classmethod
     def from_dict(cls, d):
+        """The inverse of to_dict. Fields added since a dict was written take their defaults; the training
+        settings that older configs held (train.py's recipes hold them now) are dropped."""
         fields = {f.name for f in dataclasses.fields(cls)}
+        d = {k: v for k, v in d.items() if k not in RETIRED_FIELDS}
         unknown = set(d) - fields
         if unknown:
             raise ValueError(f"unknown config fields {sorted(unknown)}, expected a subset of {sorted(fields)}")
         return cls(**d)
+
+
+RETIRED_FIELDS = ("lr", "lr_backbone", "weight_decay", "batch_size", "lr_schedule", "image_shift")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -187,8 +174,8 @@ def sinusoid_2d(h, w, d):
 
     The x10 is ours. DETR's own normalisation ((i + 1) / n * 2 pi, no factor) leaves most channels
     nearly constant across the cpu preset's 4x5 feature map, and measured worse: ACT trained 5000 steps on
-    the main job's data grasped the cube in 10% of 50 rollouts with it, 38% with x10 (README, "What we
-    tried"). The price: in the fastest channel the first and last row (and column) coincide; the
+    the main job's data grasped the cube in 10% of 50 rollouts with it, 38% with x10 (commit 0990391's
+    README, "What we tried"). The price: in the fastest channel the first and last row (and column) coincide; the
     slower channels still tell them apart (test_sinusoid_2d_tells_every_position_apart)."""
     half = d // 2
     y = torch.linspace(0, 2 * math.pi, h)[:, None].expand(h, w)  # (h, w)
@@ -387,19 +374,6 @@ def resize_images(images, size):
     return out.reshape(*lead, 3, *size)
 
 
-def random_shift(images, pad):
-    """(..., 3, H, W) -> the same shape, each image moved by its own random whole-pixel offset in
-    [-pad, pad] along each axis, the edge pixels repeated into the gap (Kostrikov et al., DrQ, 2020:
-    pad by replication, crop back at a random place). Offsets come from torch's global generator."""
-    if pad == 0:
-        return images
-    h, w = images.shape[-2:]
-    flat = images.reshape(-1, *images.shape[-3:])  # (n, 3, H, W)
-    padded = F.pad(flat, (pad, pad, pad, pad), mode="replicate")  # (n, 3, H + 2 pad, W + 2 pad)
-    top, left = torch.randint(0, 2 * pad + 1, (2, len(flat))).tolist()
-    return torch.stack([img[:, i:i + h, j:j + w] for img, i, j in zip(padded, top, left)]).reshape(images.shape)
-
-
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -409,19 +383,16 @@ class VisualTokens(nn.Module):
     "convert and flatten the images along the spatial dimension"). Images come in [0, 1] and are
     ImageNet-normalised here, so every caller feeds the same thing."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg, backbone_layers):
         super().__init__()
-        self.backbone = ResNet18(cfg.backbone_layers).to(memory_format=torch.channels_last)  # see forward
+        self.backbone = ResNet18(backbone_layers).to(memory_format=torch.channels_last)  # see forward
         self.project = nn.Conv2d(self.backbone.channels, cfg.d_model, 1)  # 1x1 projection to D
         self.camera_embed = nn.Parameter(torch.randn(len(cfg.cameras), cfg.d_model) * 0.02)  # which camera
-        self.shift = cfg.image_shift  # training-time augmentation, off by default
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images):  # (B, n_cam, 3, H, W)
         b, n_cam = images.shape[:2]
-        if self.training and self.shift:
-            images = random_shift(images, self.shift)  # (B, n_cam, 3, H, W), each image moved on its own
         x = (images.flatten(0, 1) - self.mean) / self.std  # (B * n_cam, 3, H, W)
         # channels-last memory layout: the same numbers, convolutions 1.2-1.4x faster on a CPU (oneDNN)
         x = x.contiguous(memory_format=torch.channels_last)
@@ -452,8 +423,14 @@ class HierarchicalAttentionEncoder(nn.Module):
         super().__init__()
         d, j = cfg.d_model, cfg.arm_dim
         self.cfg = cfg
-        self.joint_embed = nn.Linear(1, d)  # one token per joint, one shared embedding (Sec. 3.1) ...
-        self.joint_id = nn.Parameter(torch.randn(2 * j, d) * 0.02)  # ... plus which joint it is
+        # Sec. 3.1: "each raw joint position is embedded into a single token through a linear layer". We give
+        # every joint its own linear map (a weight and a bias per joint, nn.Linear(1, D)'s initialisation), so
+        # a token says which joint it is as strongly as what value it holds. One shared Linear(1, D) with a
+        # small learned joint embedding (the official code's form) makes equal values nearly the same token:
+        # permuting an arm's joints then moved its CLS outputs by 0.02 of what other values do, against 0.9-1.0
+        # here (test_joint_tokens_tell_the_joints_apart; train.py's probe; results/README.md, section 1)
+        self.joint_weight = nn.Parameter(torch.empty(2 * j, d).uniform_(-1, 1))  # (2J, D)
+        self.joint_bias = nn.Parameter(torch.empty(2 * j, d).uniform_(-1, 1))  # (2J, D)
         self.cls_tokens = nn.ParameterDict({
             "arm1": nn.Parameter(torch.randn(cfg.n_cls_arm, d) * 0.02),
             "arm2": nn.Parameter(torch.randn(cfg.n_cls_arm, d) * 0.02),
@@ -474,7 +451,7 @@ class HierarchicalAttentionEncoder(nn.Module):
         the names in ENCODER_OUTPUTS: each segment's CLS tokens and its other tokens, encoded."""
         cfg, b = self.cfg, qpos.shape[0]
         c_arm, c_vis, j = cfg.n_cls_arm, cfg.n_cls_visual, cfg.arm_dim
-        joints = self.joint_embed(qpos[..., None]) + self.joint_id  # (B, 2J, D)
+        joints = qpos[..., None] * self.joint_weight + self.joint_bias  # (B, 2J, D): joint i's own linear map
         arms = torch.stack([  # Algorithm 1 line 6: S_i' = [CLS_i, S_i]
             torch.cat([self.cls_tokens["arm1"].expand(b, -1, -1), joints[:, :j]], 1),
             torch.cat([self.cls_tokens["arm2"].expand(b, -1, -1), joints[:, j:]], 1)], 1)  # (B, 2, C+J, D)
@@ -604,7 +581,7 @@ class MultiArmDecoder(nn.Module):
             masses = weights.split([size for _, size in names], dim=-1)  # per group (B, layers, k, size)
             self.recording[arm] = {name: m.sum(-1) for (name, _), m in zip(names, masses)}
 
-    def synchronize(self, x, query_pos):  # Algorithm 2 lines 17-21
+    def synchronize(self, x, query_pos):  # Algorithm 2 lines 17-20
         k = x[0].shape[1]
         both = torch.cat(x, 1)  # (B, 2k, D): concatenated arm outputs
         pos = torch.cat([query_pos[a] + self.arm_embed[a] for a in range(2)], 1)  # (B, 2k, D)
@@ -709,7 +686,7 @@ class InterACT(ActionChunkingModel):
     def __init__(self, cfg=None):
         cfg = cfg or InterACTConfig()
         super().__init__(cfg)
-        self.visual = VisualTokens(cfg)
+        self.visual = VisualTokens(cfg, cfg.backbone_layers)
         self.encoder = HierarchicalAttentionEncoder(cfg)
         self.latent_proj = nn.Linear(cfg.latent_dim, cfg.d_model) if cfg.use_cvae else None
         self.decoder = MultiArmDecoder(cfg)
@@ -731,7 +708,7 @@ class ACT(ActionChunkingModel):
         cfg = cfg or InterACTConfig()
         super().__init__(cfg)
         d = cfg.d_model
-        self.visual = VisualTokens(cfg)
+        self.visual = VisualTokens(cfg, cfg.act_backbone_layers)
         self.latent_proj = nn.Linear(cfg.latent_dim, d) if cfg.use_cvae else None
         self.qpos_proj = nn.Linear(cfg.state_dim, d)
         n_extra = 2 if cfg.use_cvae else 1
@@ -849,7 +826,7 @@ class TemporalEnsembler:
 
 class ChunkExecutor:
     """The other mode: query once, execute the first `steps` actions of the chunk open loop, query
-    again (LeRobot measured this above ensembling on transfer cube, REFERENCE.md sec. 2). Same
+    again (LeRobot measured this above ensembling on transfer cube: 87.6% against 70.8%). Same
     interface as TemporalEnsembler, for a batch of episodes."""
 
     def __init__(self, chunk_size, steps=None):
@@ -917,7 +894,7 @@ class Policy(nn.Module):
     compile=True runs the model's queries through torch.compile (PyTorch's inductor, which needs a C++
     compiler on a CPU) with the weights frozen into the compiled graph as constants, so that oneDNN packs
     the convolutions' weights once instead of at every call: at the cpu preset on a 2-core CPU a batch-1
-    query takes about half the time (README, "Evaluation speed and policy latency"), after a first query
+    query takes about half the time (results/README.md, section 6), after a first query
     that compiles (10-35 s). One graph per batch size: a query for fewer episodes than reset's batch
     size (some already ended, or not due a chunk) is padded up to it. For a trained model at run time:
     the compiled graph keeps the weights of its first query, so a model trained or loaded after that

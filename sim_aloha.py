@@ -72,7 +72,7 @@ TASK_VERSIONS = {"transfer_cube": 1, "peg_insertion": 1, "slot_insertion": 2}
 CAMERAS = ("top", "left_wrist", "right_wrist", "angle")
 
 DT = 0.02  # control period (50 Hz)
-PHYSICS_DT = 0.002  # do not raise with solref 0.01: grasps fail above it (REFERENCE.md sec. 3)
+PHYSICS_DT = 0.002  # do not raise with solref 0.01: grasps fail and the sim goes unstable at 0.004 s
 SUBSTEPS = round(DT / PHYSICS_DT)
 HOLD_STEPS = 10  # control steps the final "held" condition of transfer_cube must last
 
@@ -196,7 +196,7 @@ def _look_at(pos, target, up=(0, 0, 1)):
 
 
 def _arm_xml(side):
-    """One ViperX-300-like arm. Link offsets are REFERENCE.md sec. 3's. Every link collides (MuJoCo skips
+    """One ViperX-300-like arm. Link offsets are the ViperX 300's (ACT's sim). Every link collides (MuJoCo skips
     a body's parent and child); the two fingers of a gripper are excluded from each other."""
     x, yaw = (-ARM_BASE_X, 0) if side == "left" else (ARM_BASE_X, np.pi)
     r, mass, damping = "3.14159", LINK_MASS, dict(zip(ARM_JOINTS, SERVO_DAMPING))
@@ -270,7 +270,7 @@ def _task_xml(task):
 
 
 def build_mjcf(task, image_size=(480, 640)):
-    """The scene as ACT's (REFERENCE.md sec. 3): a dark 1.22 x 0.76 m table centred at (0, 0.6), black
+    """The scene as ACT's (its assets/scene.xml): a dark 1.22 x 0.76 m table centred at (0, 0.6), black
     background, three directional lights, cameras placed and aimed as there."""
     h, w = image_size
     arm_actuators = "".join(
@@ -391,6 +391,18 @@ class AlohaEnv:
                 self.data.qpos[adr:adr + 2] = (x, y)
                 self.data.qpos[adr + 3:adr + 7] = (1, 0, 0, 0)
         return poses
+
+    def place(self, name, xy):
+        """Put the free object `name` at table position xy (x, y), upright, keeping its height: a controlled
+        change of one thing at t = 0 (train.py's probe). Returns the observation."""
+        if name not in self.object_qadr:
+            raise ValueError(f"unknown object {name!r}, expected one of {sorted(self.object_qadr)}")
+        adr = self.object_qadr[name]
+        self.data.qpos[adr:adr + 2] = xy
+        self.data.qpos[adr + 3:adr + 7] = (1, 0, 0, 0)
+        self.object_poses[name] = tuple(xy)
+        mujoco.mj_forward(self.model, self.data)
+        return self._observe()
 
     def object_pose(self, name):
         """Position (3,) and quaternion (4,) of a free object ("cube", "peg", "socket", "beam")."""

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 
+import lerobot_dataset
 import sim_aloha
 import train as train_py
 from interact import (ACT, Attention, ChunkExecutor, Dropout, InterACT, InterACTConfig, Policy, ResNet18,
@@ -55,8 +56,11 @@ def test_paper_defaults_are_appendix_c():
     assert (cfg.d_model, cfg.n_heads, cfg.dim_feedforward, cfg.dropout, cfg.chunk_size) == (512, 8, 3200, 0.1, 50)
     assert (cfg.encoder_blocks, cfg.decoder_layers, cfg.sync_layers) == (3, 4, 1)
     assert (cfg.n_cls_arm, cfg.n_cls_visual, cfg.latent_dim, cfg.kl_weight) == (7, 5, 32, 10.0)
-    assert (cfg.lr, cfg.batch_size, cfg.state_dim, cfg.cameras) == (1e-5, 8, 14, ("top",))
-    assert (cfg.act_encoder_layers, cfg.act_decoder_layers) == (4, 7)
+    assert (cfg.state_dim, cfg.cameras) == (14, ("top",))
+    assert (train_py.LEARNING_RATES["paper"], train_py.BATCH_SIZE, train_py.WEIGHT_DECAY) == (1e-5, 8, 1e-4)  # and ACT's
+    # ACT as published: 4 encoder layers, and one live decoder layer (its code builds 7, of which only the
+    # first reaches the head)
+    assert (cfg.act_encoder_layers, cfg.act_decoder_layers, cfg.backbone_layers, cfg.act_backbone_layers) == (4, 1, 4, 4)
     assert cfg.cls_to_decoder and cfg.cross_segment and cfg.sync_block
     assert InterACTConfig.preset("paper") == cfg
     with pytest.raises(ValueError, match="unknown preset 'gpu'"):
@@ -236,53 +240,6 @@ def test_own_joint_dropout_hides_each_arms_joint_tokens_from_its_decoder_while_t
     assert all(s.all() for s in seen) and torch.equal(out_eval, plain)
     with pytest.raises(ValueError, match=r"own_joint_dropout must be a fraction in \[0, 1\], got 1.5"):
         tiny_config(own_joint_dropout=1.5)
-
-
-def test_random_shift_moves_each_image_by_a_whole_offset_within_pad_and_repeats_the_edges():
-    from interact import random_shift
-    pad, n, h, w = 3, 200, 12, 16
-    images = torch.zeros(n, 1, 3, h, w)
-    images[..., 6, 8] = 1.0  # one bright pixel, every channel
-    torch.manual_seed(0)
-    out = random_shift(images, pad)
-    assert out.shape == images.shape
-    assert torch.equal(out.sum((-1, -2)), images.sum((-1, -2)))  # a whole-pixel move: nothing blurred or lost
-    where = out[:, 0, 0].flatten(1).argmax(1)  # (n,)
-    dy, dx = where // w - 6, where % w - 8
-    assert dy.abs().max() == pad and dx.abs().max() == pad  # every offset within pad, and the extremes drawn
-    assert len(set(zip(dy.tolist(), dx.tolist()))) == (2 * pad + 1) ** 2  # all (2 pad + 1)^2 offsets drawn
-    ramp = torch.arange(w, dtype=torch.float32).expand(50, 1, 3, h, w)  # value = column
-    moved = random_shift(ramp, pad)
-    offset = moved[:, 0, 0, 0, pad] - pad  # (50,) in [-pad, pad]; column pad is inside the image for any offset
-    expected = (torch.arange(w, dtype=torch.float32)[None] + offset[:, None]).clamp(0, w - 1)  # (50, W): edges repeated
-    assert torch.equal(moved, expected[:, None, None, None, :].expand_as(moved))
-    assert (offset < 0).any() and (offset > 0).any()
-    assert torch.equal(random_shift(images, 0), images)
-
-
-def test_image_shift_moves_the_images_of_training_forward_passes_only():
-    from interact import random_shift
-    cfg = tiny_config(dropout=0.0, use_cvae=False, image_shift=2)  # the shift is the only randomness left
-    plain = dataclasses.replace(cfg, image_shift=0)
-    qpos, images, actions, is_pad = batch(cfg, b=4)
-    for Model in (InterACT, ACT):
-        torch.manual_seed(0)
-        shifted = Model(cfg)
-        reference = Model(plain)
-        reference.load_state_dict(shifted.state_dict())
-        for model in (shifted, reference):
-            model.eval()
-        torch.testing.assert_close(shifted(qpos, images)[0], reference(qpos, images)[0], rtol=0, atol=0)
-        for model in (shifted, reference):
-            model.train()
-        torch.manual_seed(1)
-        out = shifted(qpos, images, actions, is_pad)[0]
-        torch.manual_seed(1)
-        torch.testing.assert_close(out, reference(qpos, random_shift(images, 2), actions, is_pad)[0])  # the same draw
-        assert (out - reference(qpos, images, actions, is_pad)[0]).abs().max() > 1e-4, Model.__name__
-    for bad in (-1, 2.5, 48):
-        with pytest.raises(ValueError, match=rf"image_shift must be a whole number of pixels in \[0, 48\).*got {bad}"):
-            tiny_config(image_shift=bad)
 
 
 def test_sinusoid_2d_tells_every_position_apart():
@@ -574,23 +531,47 @@ def test_backbone_uses_torchvision_names(tmp_path):
     assert torch.equal(short.state_dict()["layer3.1.conv2.weight"], state["layer3.1.conv2.weight"])
 
 
-@pytest.mark.parametrize("model_cls", [InterACT, ACT])
-def test_a_stride_16_backbone_gives_four_times_the_visual_tokens_and_trains_every_parameter(model_cls):
-    h, w = InterACTConfig.preset("cpu").image_size  # 120 x 160
-    images = torch.rand(2, 1, 3, h, w)
-    for layers, (fh, fw), channels in ((4, (4, 5), 512), (3, (8, 10), 256)):
-        visual = VisualTokens(InterACTConfig.preset("cpu", backbone_layers=layers))
+def test_the_cpu_preset_gives_interact_a_stride_16_map_and_act_a_stride_32_map():
+    cfg = InterACTConfig.preset("cpu")  # 120 x 160
+    images = torch.rand(2, 1, 3, *cfg.image_size)
+    for model_cls, (fh, fw), channels in ((InterACT, (8, 10), 256), (ACT, (4, 5), 512)):
+        torch.manual_seed(0)
+        visual = model_cls(cfg).visual
         tokens, pos = visual(images)
-        assert tokens.shape == pos.shape == (2, fh * fw, 128) and visual.backbone.channels == channels
-    cfg = tiny_config(dropout=0.0, backbone_layers=3)
+        assert tokens.shape == pos.shape == (2, fh * fw, 128) and visual.backbone.channels == channels, model_cls
+    tiny = tiny_config(dropout=0.0, backbone_layers=3, act_backbone_layers=3)
+    for model_cls in (InterACT, ACT):
+        torch.manual_seed(0)
+        model = model_cls(tiny)
+        _, losses = model(*batch(tiny))
+        losses["loss"].backward()
+        dead = [n for n, p in model.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
+        assert not dead and not any(".layer4." in n for n, _ in model.named_parameters())
+    with pytest.raises(ValueError, match="act_backbone_layers must be 1, 2, 3 or 4.*got 5"):
+        tiny_config(act_backbone_layers=5)
+
+
+def test_joint_tokens_tell_the_joints_apart():
+    # permuting arm1's six joint values must move its CLS summary (all that arm2's decoder sees of it) and its
+    # actions by a good part of what other values do: with one shared Linear(1, D) and small joint embeddings
+    # the ratios were 0.02-0.05, the encoder reading the set of values more than which joint holds which
+    cfg = InterACTConfig.preset("cpu")
+    g = torch.Generator().manual_seed(1)
+    qpos, images = torch.randn(16, 14, generator=g), torch.rand(16, 1, 3, *cfg.image_size, generator=g)
     torch.manual_seed(0)
-    model = model_cls(cfg)
-    _, losses = model(*batch(cfg))
-    losses["loss"].backward()
-    dead = [n for n, p in model.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
-    assert not dead and not any(".layer4." in n for n, _ in model.named_parameters())
-    with pytest.raises(ValueError, match="backbone_layers must be 1, 2, 3 or 4.*got 5"):
-        tiny_config(backbone_layers=5)
+    ratios = train_py.joint_permutation_ratio(InterACT(cfg).eval(), qpos, images)
+    assert ratios["cls_arm1"] >= 0.3 and ratios["actions"] >= 0.3, ratios
+    torch.manual_seed(0)
+    assert train_py.joint_permutation_ratio(ACT(cfg).eval(), qpos, images)["actions"] >= 0.3
+
+
+def test_ridge_r2_known_answers():
+    g = np.random.default_rng(0)
+    x = g.normal(size=(400, 20))
+    y = x[:, :3] @ g.normal(size=(3, 2))  # a linear function of x: R^2 near 1
+    assert train_py.ridge_r2(x[:200], y[:200], x[200:], y[200:], alpha=1e-4) > 0.99
+    noise = g.normal(size=(400, 2))  # unrelated to x: R^2 near 0 or below
+    assert train_py.ridge_r2(x[:200], noise[:200], x[200:], noise[200:]) < 0.05
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -961,6 +942,72 @@ def demo_dir(tmp_path_factory):
     return out
 
 
+class ReachingPolicy:
+    """A stand-in for Policy in the follow probe: at every step each picking arm commands, by IK, the tool at its
+    object's grasp point (follow=True) or at a fixed point (False), its gripper closed."""
+
+    def __init__(self, made, task, follow):
+        self.made, self.task, self.follow = made, task, follow
+        self.model = type("M", (), {"cfg": InterACTConfig.preset("tiny")})()
+
+    def reset(self, batch_size):
+        self.live = list(range(batch_size))
+
+    def keep(self, rows):
+        self.live = [i for i, keep in zip(self.live, rows) if keep]
+
+    def select_action(self, qpos, images):
+        actions = np.array(qpos, dtype=float)
+        for row, i in enumerate(self.live):
+            env = self.made[i]
+            for side, obj, point in sim_aloha.PICKS[self.task]:
+                target = (np.array([*env.object_poses[obj], 0.02]) if self.follow else np.array([0.1, 0.5, 0.05])) + point
+                arm = sim_aloha.ARMS.index(side)
+                q = sim_aloha.ArmIK(env, side).solve(qpos[row][7 * arm:7 * arm + 6], target,
+                                                      sim_aloha.gripper_orientation(side, np.pi / 2), iters=100)
+                actions[row, 7 * arm:7 * arm + 6], actions[row, 7 * arm + 6] = q, 0.0
+        return actions
+
+
+@pytest.mark.parametrize("task", ["transfer_cube", "peg_insertion"])
+def test_follow_probe_gives_1_for_an_arm_that_reaches_its_object_and_0_for_one_that_does_not(task, monkeypatch):
+    made = []
+
+    class Recorded(AlohaEnv):  # the probe's environments, for the stand-in policy to read
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            made.append(self)
+
+    monkeypatch.setattr(sim_aloha, "AlohaEnv", Recorded)
+    for follow, expected in ((True, 1.0), (False, 0.0)):
+        made.clear()
+        out = train_py.object_following(ReachingPolicy(made, task, follow), task, seeds=[3], max_steps=2)
+        assert set(out) == {f"{side} ({obj})" for side, obj, _ in sim_aloha.PICKS[task]}
+        for arm in out.values():
+            assert arm["n"] == 1 and abs(arm["x"][0] - expected) < 0.02 and abs(arm["y"][0] - expected) < 0.02, (follow, out)
+    moved = AlohaEnv(task, cameras=())
+    moved.reset(seed=3)
+    obj = sim_aloha.PICKS[task][0][1]
+    before = {name: moved.object_pose(name)[0].copy() for name in moved.object_qadr}
+    moved.place(obj, (0.05, 0.45))
+    assert np.allclose(moved.object_pose(obj)[0][:2], (0.05, 0.45)) and moved.object_poses[obj] == (0.05, 0.45)
+    assert all(np.allclose(moved.object_pose(n)[0], p) for n, p in before.items() if n != obj)  # nothing else moved
+    with pytest.raises(ValueError, match="unknown object 'ball'"):
+        moved.place("ball", (0, 0))
+    with pytest.raises(train_py.CommandError, match="the follow probe needs a task whose arms pick objects"):
+        train_py.object_following(None, "slot_insertion", seeds=[0])
+
+
+def test_probe_command_on_a_checkpoint(tmp_path, demo_dir, capsys):
+    ckpt = train_py.train(demo_dir, policy_name="interact", out=str(tmp_path / "i"), steps=1, preset="tiny", log_every=1)
+    train_py.main(["probe", "--ckpt", ckpt, "--data", demo_dir, "--rollouts", "1", "--json", str(tmp_path / "p.json")])
+    report = json.load(open(tmp_path / "p.json"))["interact"]
+    assert set(report) == {"joints", "attention", "readback", "follow"}
+    assert set(report["attention"]["arm2"]) == {"latent", "other_cls", "own_joints", "visual_cls", "visual"}
+    assert abs(sum(report["attention"]["arm1"].values()) - 1) < 0.01
+    assert report["follow"]["right (cube)"]["n"] <= 1 and "interact: {" in capsys.readouterr().out
+
+
 def test_collect_writes_successful_episodes_in_act_layout(demo_dir):
     files = train_py.episode_files(demo_dir)
     assert len(files) == 2
@@ -990,19 +1037,16 @@ def test_grasp_fit_reads_the_demonstrations_closing_step_and_the_servos_lag(demo
     assert max(abs(v) for v in lag) < 3, out[0]
 
 
-def test_backbone_layers_speed_measures_both_backbones(monkeypatch):
-    # results/backbone_layers_speed.py (the README's stride-16 timings), each timed call run once: the
-    # stride-16 ACT drops layer4's 8.4M parameters
-    spec = importlib.util.spec_from_file_location("speed", os.path.join(train_py.HERE, "results", "backbone_layers_speed.py"))
-    speed = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(speed)
-    calls = []
-    monkeypatch.setattr(train_py, "median_ms", lambda fn, repeats, warmup=2: calls.append(fn()) or float(len(calls)))
-    full, short = speed.measure("act", 4, "fp32"), speed.measure("act", 3, "fp32")
-    assert full["parameters_M"] == 12.58 and short["parameters_M"] == 4.16
-    assert set(full) == {"train_step_ms", "forward_b50_ms", "parameters_M"}
-    assert full["train_step_ms"] == 1.0 and full["forward_b50_ms"] == 5.0  # the step is timed first, the batch-50 pass last
-    assert len(calls) == 10  # five timings each: no latency (no compile) in this script
+def test_probe_options_script_measures_every_option():
+    # results/probe_options.py (results/README.md, section 1) on 2 samples: every joint-token form and memory
+    spec = importlib.util.spec_from_file_location("options", os.path.join(train_py.HERE, "results", "probe_options.py"))
+    options = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(options)
+    figures = options.measure(samples=2)
+    assert len(figures) == 10 and set(figures["ACT"]) == {"actions"}
+    before = figures["shared Linear(1, D) + 0.02 joint embedding; 4x5 map, CLS 7/7/5"]
+    after = figures["a linear map per joint; 8x10 map (stride 16), CLS 7/7/5"]  # what the cpu preset builds
+    assert before["cls_arm1"] < 0.1 < 0.5 < after["cls_arm1"] and before["visual"] < after["visual"]
 
 
 def test_demonstrations_have_fixed_length_and_hold_the_cube_at_the_end(demo_dir):
@@ -1016,11 +1060,6 @@ def test_demonstrations_have_fixed_length_and_hold_the_cube_at_the_end(demo_dir)
     held = all(frozenset(("cube", f"left/finger_{f}")) in contacts for f in "ab")
     assert held and env.data.qpos[env.object_qadr["cube"] + 2] > 0.04  # still in the left gripper, in the air
     assert not any(frozenset(("cube", f"right/finger_{f}")) in contacts for f in "ab")
-
-
-def test_collect_refuses_cached_episodes_of_another_length(demo_dir):
-    with pytest.raises(train_py.CommandError, match="has 400 steps, expected episode_len=300"):
-        train_py.collect("transfer_cube", 2, demo_dir, image_size=(48, 64), episode_len=300, quiet=True)
 
 
 def test_episode_file_roundtrip(tmp_path, demo_dir):
@@ -1046,17 +1085,39 @@ def test_act_hdf5_episode_reads_back_identically(tmp_path, demo_dir):
     assert set(back) == set(ep) and all(np.array_equal(back[k], ep[k]) for k in ep)
 
 
-def test_train_cli_stores_our_training_switches_in_the_checkpoint(tmp_path, demo_dir, capsys):
+def test_train_cli_recipe_and_a_checkpoint_in_out_is_never_silently_replaced(tmp_path, demo_dir, capsys):
     out = str(tmp_path / "o")
-    common = ["train", "--data", demo_dir, "--preset", "tiny", "--steps", "1", "--out"]
-    train_py.main(common + [out, "--image-shift", "3", "--own-joint-dropout", "0.5"])
-    cfg = train_py.load_checkpoint(os.path.join(out, "checkpoint.pt"))["config"]
-    assert (cfg["image_shift"], cfg["own_joint_dropout"]) == (3, 0.5)
-    train_py.main(common + [str(tmp_path / "plain")])
-    assert train_py.load_checkpoint(str(tmp_path / "plain" / "checkpoint.pt"))["config"]["image_shift"] == 0
-    with pytest.raises(SystemExit):  # the tiny preset's images are 48x64
-        train_py.main(common + [str(tmp_path / "big"), "--image-shift", "48"])
-    assert "image_shift must be a whole number of pixels in [0, 48)" in capsys.readouterr().err
+    common = ["train", "--data", demo_dir, "--preset", "tiny", "--steps", "1", "--out", out]
+    train_py.main(common + ["--recipe", "cpu", "--policy", "act"])
+    ckpt = os.path.join(out, "checkpoint.pt")
+    ckpt_dict = train_py.load_checkpoint(ckpt)
+    assert (ckpt_dict["training"]["lr_schedule"], ckpt_dict["config"]["own_joint_dropout"]) == ("cosine", 0.5)
+    kept = open(ckpt, "rb").read()
+    with pytest.raises(SystemExit) as exit_info:  # another policy into the same directory, without --overwrite
+        train_py.main(common)
+    assert exit_info.value.code == 2 and open(ckpt, "rb").read() == kept
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "already holds a checkpoint (1 steps of act); --resume continues it, --overwrite" in err
+    train_py.main(common + ["--overwrite", "--recipe", "paper"])
+    replaced = train_py.load_checkpoint(ckpt)
+    assert replaced["policy"] == "interact" and replaced["training"]["lr_schedule"] == "constant"
+    assert len(open(os.path.join(out, "log.jsonl")).readlines()) == 1  # the log is the new run's alone
+
+
+def test_collect_refuses_a_directory_of_another_task_or_size(tmp_path, capsys):
+    out = str(tmp_path / "d")
+    train_py.collect("transfer_cube", 1, out, image_size=(24, 32), episode_len=300, quiet=True)
+    assert json.load(open(os.path.join(out, "collect.json")))["task"] == "transfer_cube"
+    for argv, field in ((["--task", "peg_insertion"], "'task': 'transfer_cube'"),
+                        (["--task", "transfer_cube", "--image-size", "48", "64"], "'image_size': [24, 32]")):
+        with pytest.raises(SystemExit):
+            train_py.main(["collect", *argv, "--episodes", "1", "--out", out, "--episode-len", "300"])
+        err = capsys.readouterr().err
+        assert field in err and "choose another --out" in err and err.count("\n") == 1
+    assert len(train_py.episode_files(out)) == 1
+    os.remove(os.path.join(out, "collect.json"))  # an older collect's directory: its episodes' arrays are checked
+    with pytest.raises(train_py.CommandError, match=r"'episode_len': 300\}, this call asks for \{'episode_len': 400"):
+        train_py.collect("transfer_cube", 1, out, image_size=(24, 32), episode_len=400, quiet=True)
 
 
 def test_hdf5_without_h5py_says_so(tmp_path, monkeypatch):
@@ -1117,19 +1178,16 @@ def test_resume_gives_identical_weights(tmp_path, demo_dir):
                            first["model"]["model.decoder.heads.0.weight"])
 
 
-def test_cosine_schedule_decays_every_learning_rate_and_resumes_where_it_was_killed(tmp_path, demo_dir, monkeypatch):
-    cfg = tiny_config(lr=1e-3, lr_backbone=2e-4, lr_schedule="cosine")
-    optimizer = train_py.make_optimizer(InterACT(cfg), cfg)
+def test_cosine_schedule_decays_the_learning_rate_and_resumes_where_it_was_killed(tmp_path, demo_dir, monkeypatch):
+    optimizer = train_py.make_optimizer(InterACT(tiny_config()), 1e-3)
     for step, factor in ((0, 1.0), (5, 0.5), (10, 0.0)):
-        train_py.set_learning_rate(optimizer, cfg, step, 10)
-        assert [g["lr"] for g in optimizer.param_groups] == pytest.approx([1e-3 * factor, 2e-4 * factor], abs=1e-12)
-    train_py.set_learning_rate(optimizer, tiny_config(lr=1e-3, lr_backbone=2e-4), 5, 10)  # constant: the bases
-    assert [g["lr"] for g in optimizer.param_groups] == [1e-3, 2e-4]
-    with pytest.raises(ValueError, match="lr_schedule.*'linear'"):
-        tiny_config(lr_schedule="linear")
+        train_py.set_learning_rate(optimizer, 1e-3, "cosine", step, 10)
+        assert [g["lr"] for g in optimizer.param_groups] == pytest.approx([1e-3 * factor], abs=1e-12)
+    train_py.set_learning_rate(optimizer, 1e-3, "constant", 5, 10)  # constant: the base
+    assert [g["lr"] for g in optimizer.param_groups] == [1e-3]
 
     common = dict(data=demo_dir, policy_name="act", seed=3, save_every=3, log_every=1, preset="tiny", steps=6,
-                  overrides={"lr_schedule": "cosine"})
+                  recipe="cpu")
     straight = train_py.train(out=str(tmp_path / "straight"), **common)
     logged = [json.loads(line)["lr"] for line in open(tmp_path / "straight" / "log.jsonl")]
     assert logged == pytest.approx([1e-4 * 0.5 * (1 + math.cos(math.pi * s / 6)) for s in range(6)])
@@ -1150,10 +1208,10 @@ def test_cosine_schedule_decays_every_learning_rate_and_resumes_where_it_was_kil
     monkeypatch.setattr(train_py, "batches", real_batches)
     resumed = train_py.train(out=str(tmp_path / "killed"), resume=True, **common)
     a, b = (torch.load(path, weights_only=True) for path in (straight, resumed))
-    assert a["config"]["lr_schedule"] == "cosine" and a["step"] == b["step"] == 6
+    assert a["training"]["lr_schedule"] == "cosine" and a["step"] == b["step"] == 6
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
-    constant = torch.load(train_py.train(out=str(tmp_path / "constant"), **{**common, "overrides": {}}), weights_only=True)
+    constant = torch.load(train_py.train(out=str(tmp_path / "constant"), **{**common, "recipe": "paper"}), weights_only=True)
     assert not torch.equal(constant["model"]["model.head.weight"], a["model"]["model.head.weight"])  # it did decay
 
 
@@ -1237,9 +1295,38 @@ def test_eval_records_figure2_attention_for_one_rollout(tmp_path, demo_dir):
             assert set(step[arm]) == {"latent", "own_joints", "other_cls", "visual_cls", "visual"}
             assert sum(step[arm].values()) == pytest.approx(1, abs=1e-3)
     assert data["seed"] == train_py.EVAL_SEED_OFFSET and isinstance(data["reached_at"], dict)
+    # the summary over both rollouts: nothing reached in 12 steps, so one phase, of 12 steps each
+    mean, std, n = data["phases"]["to touch"]["arm2"]["visual"]
+    assert set(data["phases"]) == {"to touch"} and n == 2 and 0 < mean < 1 and std >= 0
     act = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "a"), steps=1, preset="tiny")
     with pytest.raises(train_py.CommandError, match="needs an InterACT checkpoint"):
         train_py.evaluate(act, episodes=1, episode_len=5, attention=path, quiet=True)
+
+
+def test_attention_phases_cut_at_the_subtasks_and_summarize_across_rollouts():
+    def steps(values):  # one arm-group value a step; the other groups take the rest
+        return [{"t": t, **{arm: {"visual": v, "other_cls": 1 - v} for arm in ("arm1", "arm2")}} for t, v in enumerate(values)]
+    subtasks = ("touch", "lift", "transfer")
+    # touched after step 1 (reached_at 2), lifted after step 3: steps 0-1, 2-3, 4-5
+    one = train_py.attention_phases(steps([0.1, 0.3, 0.5, 0.7, 0.9, 0.9]), {"reached_at": {"touch": 2, "lift": 4}}, subtasks)
+    assert list(one) == ["to touch", "to lift", "to transfer"]
+    assert [one[p]["arm1"]["visual"] for p in one] == pytest.approx([0.2, 0.6, 0.9])
+    never = train_py.attention_phases(steps([0.4, 0.6]), {"reached_at": {}}, subtasks)  # no subtask: one phase
+    assert list(never) == ["to touch"] and never["to touch"]["arm2"]["visual"] == pytest.approx(0.5)
+    summary = train_py.summarize_phases([one, never])
+    assert summary["to touch"]["arm1"]["visual"] == pytest.approx([0.35, np.std([0.2, 0.5], ddof=1), 2], abs=1e-4)
+    assert summary["to transfer"]["arm1"]["visual"] == pytest.approx([0.9, 0.0, 1])  # only one rollout got there
+
+
+def test_figure2_table_is_built_from_the_cells_attention_phases(tmp_path):
+    phases = {"to touch": {arm: {"other_cls": [0.2, 0.1, 50], "visual_cls": [0.1, 0.1, 50], "visual": [0.7, 0.1, 50]}
+                           for arm in ("arm1", "arm2")}}
+    write_result(tmp_path, "transfer_cube", "interact", 0, (1, 2, 3), attention_phases=phases)
+    write_result(tmp_path, "transfer_cube", "interact", 1, (1, 2, 3), attention_phases={
+        "to touch": {arm: {"other_cls": [0.4, 0.1, 50], "visual_cls": [0.1, 0.1, 50], "visual": [0.5, 0.1, 50]}
+                     for arm in ("arm1", "arm2")}})
+    table = open(train_py.write_tables(str(tmp_path))["figure2"]).read()
+    assert "| transfer_cube | to touch | 0.40 ± 0.14 | 0.40 ± 0.14 | 2 / 100 |" in table  # (0.3 + 0.5) / 2
 
 
 def test_eval_trace_holds_every_step_of_every_rollout(tmp_path, demo_dir):
@@ -1335,7 +1422,7 @@ def test_animated_png_holds_every_frame(tmp_path):
     (["train", "--data", "d", "--steps", "-1"], "--steps: must be a whole number >= 1, got -1"),
     (["train", "--data", "d", "--batch-size", "0"], "--batch-size: must be a whole number >= 1, got 0"),
     (["train", "--data", "d", "--lr", "nan"], "--lr: must be a finite number > 0, got nan"),
-    (["train", "--data", "d", "--image-shift", "-1"], "--image-shift: must be a whole number >= 0, got -1"),
+    (["train", "--data", "d", "--recipe", "fast"], "invalid choice: 'fast'"),
     (["collect", "--task", "transfer_cube", "--out", "x", "--image-size", "0", "0"], "--image-size: must be a whole"),
     (["collect", "--task", "transfer_cube", "--out", "x", "--cameras", "nosuchcam"], "invalid choice: 'nosuchcam'"),
     (["eval", "--ckpt", "c.pt", "--batch", "0"], "--batch: must be a whole number >= 1, got 0"),
@@ -1573,46 +1660,52 @@ def test_backbone_weights_are_loaded_before_training(tmp_path, demo_dir):
         train_py.train(demo_dir, out=str(tmp_path / "p"), steps=1, preset="tiny", backbone_weights=str(tmp_path / "missing.pth"))
 
 
-def write_result(results, task, variant, seed, ensemble, chunk=None, **fields):
+def write_result(results, task, variant, seed, ensemble, chunk=None, recipe="cpu", **fields):
     names = sim_aloha.SUBTASKS[task]
-    r = {"task": task, "variant": variant, "seed": seed, "steps": 100, "eval_episodes": 50,
-         "success": {"ensemble": dict(zip(names, ensemble)), "chunk": dict(zip(names, chunk or ensemble))}, **fields}
-    path = train_py.result_path(str(results), task, variant, seed)
+    r = {"task": task, "recipe": recipe, "variant": variant, "seed": seed, "steps": 100, "demos": 50,
+         "eval_episodes": 50, "success": {"ensemble": dict(zip(names, ensemble)), "chunk": dict(zip(names, chunk or ensemble))},
+         **fields}
+    path = train_py.result_path(str(results), recipe, task, variant, seed)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     json.dump(r, open(path, "w"))
 
 
+def table_row(text, label):  # the cells of the Markdown row that starts with label
+    line = next(l for l in text.splitlines() if l.startswith(f"| {label}"))
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
 def test_tables_are_built_from_result_files(tmp_path):
     write_result(tmp_path, "transfer_cube", "act", 0, (80, 60, 40))
-    write_result(tmp_path, "transfer_cube", "act", 1, (90, 70, 60))
+    write_result(tmp_path, "transfer_cube", "act", 1, (90, 70, 60), precision="bf16")
     write_result(tmp_path, "transfer_cube", "act", 2, (100, 80, 50), chunk=(10, 10, 10))
     write_result(tmp_path, "peg_insertion", "interact", 0, (88, 70, 30))
     write_result(tmp_path, "transfer_cube", "no_sync", 0, (74, 50, 20))
+    write_result(tmp_path, "transfer_cube", "act", 0, (10, 10, 10), recipe="paper")
+    os.makedirs(tmp_path / "archive" / "transfer_cube" / "act")  # not a recipe: not read
+    json.dump({"task": "transfer_cube"}, open(tmp_path / "archive" / "transfer_cube" / "act" / "seed0.json", "w"))
     paths = train_py.write_tables(str(tmp_path))
     table1 = open(paths["table1"]).read()
-    ensemble, chunk = table1.split("## open-loop chunks")
-    def row(text, label):  # the cells of the row that starts with label
-        line = next(l for l in text.splitlines() if l.startswith(f"| {label}"))
-        return [c.strip() for c in line.strip().strip("|").split("|")]
-    # mean and sample std of (80, 90, 100) = 90 ± 10; (60, 70, 80) = 70 ± 10; (40, 60, 50) = 50 ± 10
-    assert row(ensemble, "ACT, ours")[1:4] == ["90 ± 10", "70 ± 10", "50 ± 10"]
-    assert "(seeds per task: 3/0)" in row(ensemble, "ACT, ours")[0]  # 3 transfer seeds, no peg cell
-    assert "(seeds per task: 0/1)" in row(ensemble, "InterACT, ours")[0]
-    assert row(ensemble, "ACT, ours")[4:7] == ["–", "–", "–"]  # no ACT peg cell yet
-    assert row(ensemble, "ACT, paper")[1:4] == ["82", "60", "50"]
-    assert row(ensemble, "InterACT, ours")[4:7] == ["88", "70", "30"]  # one seed: its value
-    # chunk mode: (80, 90, 10) -> mean 60, sample std 43.6
-    assert row(chunk, "ACT, ours")[1] == "60 ± 44"
+    cpu, paper = table1.split("## Recipe `paper`")
+    ensemble, chunk = cpu.split("### open-loop chunks")
+    # mean and sample std of (80, 90, 100) = 90 ± 10; (60, 70, 80) = 70 ± 10; (40, 60, 50) = 50 ± 10; 3 seeds,
+    # of two precisions
+    assert table_row(ensemble, "ACT, ours")[1:4] == ["90 ± 10 (3, bf16/fp32)", "70 ± 10 (3, bf16/fp32)", "50 ± 10 (3, bf16/fp32)"]
+    assert table_row(ensemble, "ACT, ours")[4:7] == ["–", "–", "–"]  # no ACT peg cell yet
+    assert table_row(ensemble, "ACT, paper")[1:4] == ["82", "60", "50"]
+    assert table_row(ensemble, "InterACT, ours")[4:7] == ["88 (1, fp32)", "70 (1, fp32)", "30 (1, fp32)"]
+    assert table_row(chunk, "ACT, ours")[1] == "60 ± 44 (3, bf16/fp32)"  # (80, 90, 10): mean 60, sample std 43.6
+    assert table_row(paper, "ACT, ours")[1] == "10 (1, fp32)"  # the other recipe's cells stay apart
     table2 = open(paths["table2"]).read()
-    assert row(table2, "InterACT (no sync block), ours")[1:4] == ["74", "50", "20"]
-    assert row(table2, "InterACT (no sync block), paper")[1:4] == ["74", "54", "54"]
-    assert "InterACT (no CVAE, L1 only), ours" in table2
+    assert table_row(table2, "InterACT (no sync block), ours")[1:4] == ["74 (1, fp32)", "50 (1, fp32)", "20 (1, fp32)"]
+    assert table_row(table2, "InterACT (no sync block), paper")[1:4] == ["74", "54", "54"]
+    assert "Recipe `paper`" not in table2  # no ablation on that recipe
 
 
 def test_experiment_skips_finished_cells_and_resumes_after_a_kill(tmp_path, monkeypatch):
     results, out = str(tmp_path / "results"), str(tmp_path / "runs")
     write_result(results, "transfer_cube", "act", 0, (1, 2, 3), steps=3, demos=2, eval_episodes=1,
-                 preset="tiny")  # finished, maybe on another machine
+                 preset="tiny", sim_version=sim_aloha.TASK_VERSIONS["transfer_cube"])  # finished, maybe elsewhere
     calls, real_evaluate = [], train_py.evaluate
 
     def killed_in_eval(*args, **kw):
@@ -1623,21 +1716,22 @@ def test_experiment_skips_finished_cells_and_resumes_after_a_kill(tmp_path, monk
                   out=out, demos=2, eval_episodes=1, smoke=True)
     with pytest.raises(KeyboardInterrupt):
         train_py.experiment(**common)
-    assert not os.path.exists(train_py.result_path(results, "transfer_cube", "interact", 0))
-    log = os.path.join(out, "experiment_smoke", train_py.task_dir("transfer_cube"), "interact", "seed0", "log.jsonl")
+    assert not os.path.exists(train_py.result_path(results, "cpu", "transfer_cube", "interact", 0))
+    log = os.path.join(out, "experiment_smoke", "cpu", train_py.task_dir("transfer_cube"), "interact", "seed0", "log.jsonl")
     trained = open(log).read()
     monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: calls.append(a[3] if len(a) > 3 else a) or
                         real_evaluate(*a, **kw))
     train_py.experiment(**common)
-    assert json.load(open(train_py.result_path(results, "transfer_cube", "act", 0)))["success"]["ensemble"] == \
+    assert json.load(open(train_py.result_path(results, "cpu", "transfer_cube", "act", 0)))["success"]["ensemble"] == \
         {"touch": 1, "lift": 2, "transfer": 3}  # the finished cell was left alone
-    r = json.load(open(train_py.result_path(results, "transfer_cube", "interact", 0)))
+    r = json.load(open(train_py.result_path(results, "cpu", "transfer_cube", "interact", 0)))
     assert r["steps"] == 3 and set(r["success"]) == {"ensemble", "chunk"} and len(calls) == 2
+    assert (r["recipe"], r["variant"], r["training"]["lr_schedule"]) == ("cpu", "interact", "cosine")
     assert open(log).read() == trained  # resumed from the checkpoint: no step trained again
     assert {e["seed"] for e in r["per_episode"]["ensemble"]} == {train_py.EVAL_SEED_OFFSET}
 
 
-def test_experiment_extends_a_cell_made_with_fewer_steps(tmp_path, monkeypatch):
+def test_experiment_refuses_a_result_of_other_settings_and_redo_extends_it(tmp_path, monkeypatch):
     results, out = str(tmp_path / "results"), str(tmp_path / "runs")
     monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: {"seeds": [0], "success": {"lift": 0, "insert": 0},
                                                                "per_episode": []})
@@ -1645,124 +1739,69 @@ def test_experiment_extends_a_cell_made_with_fewer_steps(tmp_path, monkeypatch):
                   eval_episodes=1, smoke=True)
     train_py.experiment(steps=2, **common)
     train_py.experiment(steps=2, **common)  # finished: nothing trained
-    log = os.path.join(out, "experiment_smoke", train_py.task_dir("slot_insertion"), "act", "seed0", "log.jsonl")
+    log = os.path.join(out, "experiment_smoke", "cpu", train_py.task_dir("slot_insertion"), "act", "seed0", "log.jsonl")
     assert [json.loads(line)["step"] for line in open(log)] == [1, 2]
-    train_py.experiment(steps=3, **common)  # a result of 2 steps is not one of 3: trained on from step 2
+    path = train_py.result_path(results, "cpu", "slot_insertion", "act", 0)
+    kept = open(path).read()
+    with pytest.raises(train_py.CommandError, match=r"made with \{'steps': 2\}, this run asks for \{'steps': 3\}; --redo"):
+        train_py.experiment(steps=3, **common)
+    assert open(path).read() == kept  # nothing lost
+    train_py.experiment(steps=3, redo=True, **common)  # a result of 2 steps is not one of 3: trained on from step 2
     assert [json.loads(line)["step"] for line in open(log)] == [1, 2, 3]
-    r = json.load(open(train_py.result_path(results, "slot_insertion", "act", 0)))
-    assert (r["steps"], r["trained_from_step"]) == (3, 2)
-    ckpt = os.path.join(os.path.dirname(log), "checkpoint.pt")
-    with pytest.raises(train_py.CommandError, match="trained 3 steps, more than the 2"):
-        train_py.train(os.path.join(out, "data", train_py.task_dir("slot_insertion", smoke=True)), policy_name="act",
-                       out=os.path.dirname(ckpt),
-                       steps=2, preset="tiny", resume=True)
-    # the task's sim changes: the cell starts again, on new demonstrations, not from the old checkpoint
-    monkeypatch.setitem(sim_aloha.TASK_VERSIONS, "slot_insertion", sim_aloha.TASK_VERSIONS["slot_insertion"] + 1)
-    train_py.experiment(steps=3, **common)
-    assert [json.loads(line)["step"] for line in open(log)] == [1, 2, 3]  # the version-2 run, untouched
-    new_log = os.path.join(out, "experiment_smoke", train_py.task_dir("slot_insertion"), "act", "seed0", "log.jsonl")
-    assert new_log != log and [json.loads(line)["step"] for line in open(new_log)] == [1, 2, 3]
-    assert os.path.isdir(os.path.join(out, "data", train_py.task_dir("slot_insertion", smoke=True)))
-    r = json.load(open(train_py.result_path(results, "slot_insertion", "act", 0)))
-    assert (r["sim_version"], r["trained_from_step"]) == (sim_aloha.TASK_VERSIONS["slot_insertion"], 0)
+    assert (json.load(open(path))["steps"], json.load(open(path))["trained_from_step"]) == (3, 2)
+    # the paper recipe's cell is another cell, in another place
+    train_py.experiment(steps=2, recipe="paper", **common)
+    r = json.load(open(train_py.result_path(results, "paper", "slot_insertion", "act", 0)))
+    assert (r["recipe"], r["training"]["lr_schedule"], r["config"]["own_joint_dropout"]) == ("paper", "constant", 0.0)
+    with pytest.raises(train_py.CommandError, match="unknown recipe 'fast'"):
+        train_py.experiment(steps=2, recipe="fast", **common)
 
 
-def test_a_plain_experiment_run_continues_the_committed_results(monkeypatch, capsys):
-    # a cell made with other steps, demos, rollouts or preset is redone and its result replaced: so the
-    # command's defaults must be what the committed result files were made with, or `python train.py
-    # experiment` would retrain (and overwrite) every committed cell
+def test_a_plain_experiment_writes_under_runs_and_the_committed_cells_are_finished(monkeypatch):
     asked = []
     monkeypatch.setattr(train_py, "experiment", lambda *a: asked.append(a) or {})
     train_py.main(["experiment"])
-    tasks, variants, seeds, steps, results, out, demos, eval_episodes, smoke = asked[0][:9]
-    assert results == os.path.join(train_py.HERE, "results") and not smoke
-    committed = [train_py.result_path(results, t, v, s) for t in tasks for v in ("act", "interact") for s in seeds]
-    assert committed and all(os.path.exists(p) for p in committed)
+    tasks, variants, seeds, steps, recipe, results, out, demos, eval_episodes, smoke = asked[0][:10]
+    assert results == os.path.join("runs", "results") and (recipe, smoke) == ("cpu", False)
+    # `experiment --results results` continues the committed cells: each is finished for the defaults
+    committed = glob_results = [p for r in train_py.RECIPES for p in
+                                sorted(__import__("glob").glob(os.path.join(train_py.HERE, "results", r, "*", "*", "seed*.json")))]
+    assert len(glob_results) >= 10
     for path in committed:
-        task = train_py.read_result(path)["task"]
+        r = train_py.read_result(path)
+        assert r["variant"] in train_py.VARIANTS and path == train_py.result_path(
+            os.path.join(train_py.HERE, "results"), r["recipe"], r["task"], r["variant"], r["seed"])
         assert train_py.finished(path, {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": "cpu",
-                                        "sim_version": sim_aloha.TASK_VERSIONS[task]}), path
-    assert "redone" not in capsys.readouterr().out
+                                        "recipe": r["recipe"], "sim_version": sim_aloha.TASK_VERSIONS[r["task"]]}), path
 
 
-def test_tables_mark_each_cell_with_its_steps_when_they_differ(tmp_path):
-    write_result(tmp_path, "transfer_cube", "act", 0, (80, 60, 40))
-    write_result(tmp_path, "transfer_cube", "interact", 0, (90, 70, 60))
-    path = train_py.result_path(str(tmp_path), "transfer_cube", "interact", 0)
-    json.dump({**json.load(open(path)), "steps": 500}, open(path, "w"))
-    table1 = open(train_py.write_tables(str(tmp_path))["table1"]).read()
-    assert "| ACT, ours (1 seed) | 80 [100] | 60 [100] | 40 [100] |" in table1
-    assert "| InterACT, ours (1 seed) | 90 [500] |" in table1 and "100/500 training steps" in table1
-
-
-def test_tables_mark_values_from_an_older_sim_version(tmp_path, monkeypatch):
-    write_result(tmp_path, "slot_insertion", "act", 0, (100, 60))
-    write_result(tmp_path, "slot_insertion", "act", 1, (100, 40), sim_version=2)
-    monkeypatch.setitem(sim_aloha.TASK_VERSIONS, "slot_insertion", 1)  # no run older than the sim: nothing marked
-    assert "| ACT, ours (2 seeds) | 100 ± 0 | 50 ± 14 |" in open(train_py.write_tables(str(tmp_path))["table1"]).read()
-    monkeypatch.setitem(sim_aloha.TASK_VERSIONS, "slot_insertion", 2)  # seed 0's result has no version: 1
-    table1 = open(train_py.write_tables(str(tmp_path))["table1"]).read()
-    assert "| ACT, ours (2 seeds) | 100 ± 0 (sim v1) | 50 ± 14 (sim v1) |" in table1 and "slot_insertion v2" in table1
-
-
-def test_tables_name_the_cells_trained_in_bf16(tmp_path, monkeypatch):
-    write_result(tmp_path, "transfer_cube", "act", 0, (80, 60, 40))  # no precision recorded: fp32
-    assert "Trained in fp32.\n" in open(train_py.write_tables(str(tmp_path))["table1"]).read()
-    write_result(tmp_path, "transfer_cube", "act", 2, (90, 70, 50), precision="bf16")
-    table1 = open(train_py.write_tables(str(tmp_path))["table1"]).read()
-    assert "Trained in fp32, except in bfloat16 autocast: transfer_cube act seed 2.\n" in table1
-    # the runner records the precision it trained with
-    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: {"seeds": [0], "success": {"lift": 0, "insert": 0},
-                                                               "per_episode": []})
-    for precision in ("bf16", "fp32"):
-        results = str(tmp_path / precision)
-        train_py.experiment(tasks=("slot_insertion",), variants=("act",), seeds=(0,), steps=1, results=results,
-                            out=str(tmp_path / "runs" / precision), demos=2, eval_episodes=1, smoke=True,
-                            precision=precision)
-        assert json.load(open(train_py.result_path(results, "slot_insertion", "act", 0)))["precision"] == precision
-
-
-def test_variants_name_their_recipe_so_that_a_preset_change_leaves_committed_cells_alone():
-    # the committed result files of act, interact and the ablations were trained at a constant rate with
-    # every joint token seen (the paper's recipe); the cpu preset now trains with a cosine rate and
-    # own-joint dropout, and the main job's two policies are the experiment's act_cosine and
-    # joint_dropout_cosine
-    cpu = InterACTConfig.preset("cpu")
-    assert (cpu.lr_schedule, cpu.own_joint_dropout) == ("cosine", 0.5)
-    assert (InterACTConfig().lr_schedule, InterACTConfig().own_joint_dropout) == ("constant", 0.0)  # Appendix C
-    recipe = {}
-    for variant, (_, switches) in train_py.VARIANTS.items():
-        cfg = InterACTConfig.preset("cpu", **switches["overrides"])
-        recipe[variant] = (cfg.lr_schedule, cfg.own_joint_dropout)
-    for variant in ("act", "interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae", "act_shift",
-                    "interact_shift", "act_s16", "interact_s16"):
-        assert recipe[variant] == ("constant", 0.0), variant
-    assert recipe["interact_cosine"] == ("cosine", 0.0) and recipe["joint_dropout"] == ("constant", 0.5)
-    for variant in ("act_cosine", "joint_dropout_cosine", "no_cls_cpu"):
-        assert InterACTConfig.preset("cpu", **train_py.VARIANTS[variant][1]["overrides"]) == cpu, variant
+def test_recipes_and_variants():
+    assert train_py.RECIPES == {"paper": {"lr_schedule": "constant", "own_joint_dropout": 0.0},
+                                "cpu": {"lr_schedule": "cosine", "own_joint_dropout": 0.5}}
+    assert InterACTConfig.preset("cpu").own_joint_dropout == InterACTConfig().own_joint_dropout == 0.0  # the recipe's
+    assert set(train_py.VARIANTS) == {"act", "interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae",
+                                      "no_joint_dropout"}
+    # a config written when it held the training settings still loads
+    old = {**InterACTConfig.preset("cpu").to_dict(), "lr": 1e-4, "lr_schedule": "cosine", "batch_size": 8}
+    assert InterACTConfig.from_dict(old) == InterACTConfig.preset("cpu")
+    with pytest.raises(ValueError, match=r"unknown config fields \['colour'\]"):
+        InterACTConfig.from_dict({**old, "colour": 1})
 
 
 def test_smoke_experiment_end_to_end(tmp_path):
     proc = subprocess.run([sys.executable, "train.py", "experiment", "--smoke", "--tasks", "slot_insertion",
-                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=600,
-                          cwd=os.path.dirname(os.path.abspath(__file__)))
+                           "--variants", *train_py.VARIANTS, "--out", str(tmp_path)], capture_output=True, text=True,
+                          timeout=600, cwd=os.path.dirname(os.path.abspath(__file__)))
     assert proc.returncode == 0, proc.stderr[-2000:]
-    for variant in train_py.VARIANTS:
-        r = json.load(open(train_py.result_path(str(tmp_path / "results_smoke"), "slot_insertion", variant, 0)))
+    for variant, (policy, switches) in train_py.VARIANTS.items():
+        r = json.load(open(train_py.result_path(str(tmp_path / "results_smoke"), "cpu", "slot_insertion", variant, 0)))
         assert set(r["success"]["ensemble"]) == {"lift", "insert"} and r["variant"] == variant
+        expected = {"own_joint_dropout": 0.5, "cls_to_decoder": not switches.get("no_cls", False),
+                    "cross_segment": not switches.get("no_cross_segment", False),
+                    "sync_block": not switches.get("no_sync", False), **switches.get("overrides", {})}
+        assert {k: r["config"][k] for k in expected} == expected and r["training"]["lr_schedule"] == "cosine", variant
     table2 = open(tmp_path / "results_smoke" / "table2.md").read()
-    assert "no CVAE" in table2 and "own-joint dropout" in table2
-    assert "| ACT + random shift 4 px, ours (1 seed) |" in open(tmp_path / "results_smoke" / "table1.md").read()
-    run = os.path.join(tmp_path, "experiment_smoke", train_py.task_dir("slot_insertion"))
-    assert train_py.load_checkpoint(os.path.join(run, "joint_dropout", "seed0", "checkpoint.pt"))["config"]["own_joint_dropout"] == 0.5
-    cfg = train_py.load_checkpoint(os.path.join(run, "joint_dropout_cosine", "seed0", "checkpoint.pt"))["config"]
-    assert (cfg["lr_schedule"], cfg["own_joint_dropout"]) == ("cosine", 0.5)
-    for policy in ("act", "interact"):
-        for suffix, field, value in (("shift", "image_shift", 4), ("cosine", "lr_schedule", "cosine"),
-                                     ("s16", "backbone_layers", 3)):
-            ckpt = train_py.load_checkpoint(os.path.join(run, f"{policy}_{suffix}", "seed0", "checkpoint.pt"))
-            assert ckpt["config"][field] == value and ckpt["policy"] == policy
-    assert "| InterACT, cosine learning rate, ours (1 seed) |" in open(tmp_path / "results_smoke" / "table1.md").read()
+    assert "no CVAE" in table2 and "no own-joint dropout" in table2
 
 
 def test_empty_data_directory_is_an_error(tmp_path, capsys):
@@ -1801,3 +1840,143 @@ def test_readme_python_blocks_run(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # a block that writes files writes them here
     for i, block in enumerate(blocks):
         exec(compile(block, f"README.md, python block {i + 1}", "exec"), {})
+
+
+def test_readme_commands_parse_and_the_manual_stays_short():
+    here = os.path.dirname(os.path.abspath(__file__))
+    text = open(os.path.join(here, "README.md")).read()
+    assert len(text.splitlines()) <= 300
+    blocks = re.findall(r"^```(\w*)\n(.*?)^```$", text, re.S | re.M)  # (language, body), fences paired in order
+    lines = [l.split("#")[0].strip() for language, body in blocks if not language for l in body.splitlines()]
+    commands = [l for l in lines if l.startswith("python train.py")]
+    assert len(commands) >= 8
+    for line in commands:  # every flag a command of the manual names exists (optional ones in [...] too)
+        words = re.sub(r"[\[\]|]", " ", line).replace("\\", " ").split()[2:]
+        words = [w for w in words if w != "..."]
+        train_py.parse_args(words)
+
+
+# ---------------------------------------------------------------------------------------------------
+# LeRobot datasets (lerobot_dataset.py): with PyAV and pyarrow installed; skipped, saying so, without them
+
+
+def lerobot_episodes(n=2, t=24, size=(24, 32)):
+    """Episodes whose frame t is a gray level of 8 t with a bright square: a frame read at the wrong time is off by 8."""
+    g = np.random.default_rng(0)
+    out = []
+    for e in range(n):
+        frames = np.zeros((t + e, *size, 3), np.uint8) + (8 * np.arange(t + e, dtype=np.uint8))[:, None, None, None]
+        frames[:, 4:12, 4:12] = 250
+        out.append({"observations/qpos": g.normal(size=(t + e, 14)).astype(np.float32),
+                    "action": g.normal(size=(t + e, 14)).astype(np.float32), "observations/images/top": frames})
+    return out
+
+
+def write_lerobot(root, episodes, version="v3.0"):
+    writer = lerobot_dataset.LeRobotWriter(str(root), "Do the task.", ["top"], episodes[0]["observations/images/top"].shape[1:3],
+                                           version=version)
+    for episode in episodes:
+        writer.add(episode)
+    writer.close()
+    return str(root)
+
+
+@pytest.mark.parametrize("version", ["v3.0", "v2.1"])
+def test_lerobot_round_trip_reads_back_and_trains(tmp_path, version):
+    pytest.importorskip("av", reason="PyAV is optional: LeRobot datasets need it")
+    pytest.importorskip("pyarrow", reason="pyarrow is optional: LeRobot datasets need it")
+    episodes = lerobot_episodes()
+    root = write_lerobot(tmp_path / "ds", episodes, version)
+    assert json.load(open(os.path.join(root, "meta", "info.json")))["codebase_version"] == version
+    data = train_py.EpisodeData(root, ("top",))
+    assert len(data.episodes) == 2 and list(data.lengths) == [24, 25]
+    for e, episode in enumerate(episodes):
+        assert np.array_equal(data.qpos[e], episode["observations/qpos"]) and np.array_equal(data.actions[e], episode["action"])
+        for t in (0, 7, len(episode["action"]) - 1):  # each frame within the codec's error, and not its neighbour's
+            error = np.abs(data.frame(e, "top", t).astype(int) - episode["observations/images/top"][t]).mean()
+            assert error < 3, (e, t, error)
+    every = np.concatenate([ep["observations/qpos"] for ep in episodes])
+    np.testing.assert_allclose(data.stats["qpos_mean"], every.mean(0), atol=1e-5)  # the dataset's stats.json
+    ckpt = train_py.train(root, policy_name="act", out=str(tmp_path / "run"), steps=2, preset="tiny")
+    assert train_py.load_checkpoint(ckpt)["step"] == 2
+
+
+def test_collect_writes_a_lerobot_v3_dataset_that_trains(tmp_path, capsys):
+    pytest.importorskip("av", reason="PyAV is optional: LeRobot datasets need it")
+    pa = pytest.importorskip("pyarrow", reason="pyarrow is optional: LeRobot datasets need it")
+    import pyarrow.parquet as pq
+    root = str(tmp_path / "ds")
+    train_py.main(["collect", "--task", "transfer_cube", "--episodes", "2", "--out", root, "--format", "lerobot",
+                   "--image-size", "24", "32", "--episode-len", "300"])
+    info = json.load(open(os.path.join(root, "meta", "info.json")))
+    assert (info["codebase_version"], info["fps"], info["total_episodes"], info["total_frames"]) == ("v3.0", 50, 2, 600)
+    assert info["splits"] == {"train": "0:2"} and info["features"]["observation.images.top"]["dtype"] == "video"
+    assert info["features"]["observation.images.top"]["info"]["video.codec"] == "av1"
+    for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+        assert info["features"][key]["shape"] == [1]
+    episodes = pq.read_table(os.path.join(root, "meta", "episodes", "chunk-000", "file-000.parquet")).to_pylist()
+    assert [(e["dataset_from_index"], e["dataset_to_index"]) for e in episodes] == [(0, 300), (300, 600)]
+    assert episodes[1]["videos/observation.images.top/from_timestamp"] == pytest.approx(6.0)
+    tasks = pq.read_table(os.path.join(root, "meta", "tasks.parquet"))
+    assert tasks.column("task").to_pylist() == [train_py.TASK_DESCRIPTIONS["transfer_cube"]]
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]  # LeRobot reads it with pandas
+    data = pq.read_table(os.path.join(root, "data", "chunk-000", "file-000.parquet"))
+    assert data.schema.field("observation.state").type == pa.list_(pa.float32(), 14)
+    assert os.path.isfile(os.path.join(root, "videos", "observation.images.top", "chunk-000", "file-000.mp4"))
+    train_py.main(["train", "--data", root, "--cameras", "top", "--preset", "tiny", "--steps", "2", "--out", str(tmp_path / "r")])
+    assert "steps 0..2" in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # the dataset is written whole: not into a directory that has one
+        train_py.main(["collect", "--task", "transfer_cube", "--episodes", "2", "--out", root, "--format", "lerobot"])
+    assert "is not empty" in capsys.readouterr().err
+
+
+def test_lerobot_image_features_read_back_exactly(tmp_path):
+    pytest.importorskip("av", reason="PyAV is optional: LeRobot datasets need it")
+    pa = pytest.importorskip("pyarrow", reason="pyarrow is optional: LeRobot datasets need it")
+    import pyarrow.parquet as pq
+    episodes = lerobot_episodes(n=1, t=6)
+    root = write_lerobot(tmp_path / "ds", episodes)
+    shutil.rmtree(os.path.join(root, "videos"))  # the frames as PNG bytes in the data file instead
+    path = os.path.join(root, "data", "chunk-000", "file-000.parquet")
+    frames = episodes[0]["observations/images/top"]
+    png = [{"bytes": train_py.png_bytes(f), "path": f"frame_{i:06d}.png"} for i, f in enumerate(frames)]
+    pq.write_table(pq.read_table(path).append_column("observation.images.top", pa.array(png)), path)
+    info_path = os.path.join(root, "meta", "info.json")
+    info = json.load(open(info_path))
+    info["features"]["observation.images.top"] = {"dtype": "image", "shape": [3, 24, 32], "names": ["channels", "height", "width"]}
+    json.dump(info, open(info_path, "w"))
+    data = train_py.EpisodeData(root, ("top",))
+    assert all(np.array_equal(data.frame(0, "top", t), frames[t]) for t in range(6))
+    assert data.episodes[0].shape("observations/images/top") == (6, 24, 32, 3)
+
+
+def test_lerobot_bad_datasets_give_one_line_errors(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("av", reason="PyAV is optional: LeRobot datasets need it")
+    pytest.importorskip("pyarrow", reason="pyarrow is optional: LeRobot datasets need it")
+    import pyarrow.parquet as pq
+    root = write_lerobot(tmp_path / "ds", lerobot_episodes())
+
+    def error(directory):
+        with pytest.raises(SystemExit):
+            train_py.main(["train", "--data", directory, "--preset", "tiny", "--steps", "1", "--out", str(tmp_path / "o")])
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1, err
+        return err
+
+    info_path = os.path.join(root, "meta", "info.json")
+    info = json.load(open(info_path))
+    json.dump({**info, "codebase_version": "v2.0"}, open(info_path, "w"))
+    assert "codebase_version 'v2.0' is not supported" in error(root)
+    json.dump(info, open(info_path, "w"))
+    episodes_path = os.path.join(root, "meta", "episodes", "chunk-000", "file-000.parquet")
+    table = pq.read_table(episodes_path)
+    rows = table.to_pylist()
+    rows[1]["dataset_from_index"], rows[1]["dataset_to_index"] = 5000, 5025  # past the data file's rows
+    pq.write_table(table.from_pylist(rows, schema=table.schema), episodes_path)
+    assert "(episode 1): rows 5000..5025 (index) of 25 frames expected" in error(root)
+    pq.write_table(table, episodes_path)
+    monkeypatch.setitem(sys.modules, "av", None)  # import av now fails
+    assert "decoded (and written) with PyAV (pip install av)" in error(root)
+    monkeypatch.undo()
+    os.remove(info_path)
+    assert "has a meta/ folder but no meta/info.json" in error(root)

@@ -28,8 +28,9 @@ import time
 import numpy as np
 import torch
 
+import lerobot_dataset
 import sim_aloha
-from interact import (LR_SCHEDULES, MODELS, InterACT, InterACTConfig, Policy, atomic_save,
+from interact import (MODELS, InterACT, InterACTConfig, Policy, atomic_save,
                       load_torchvision_resnet18, policy_from_checkpoint, record_attention, resize_images)
 
 HERE = os.path.dirname(os.path.abspath(__file__))  # the repository's top: results/ is beside train.py
@@ -196,41 +197,86 @@ def episode_files(directory):
 # collect: scripted demonstrations, successful ones only, each `episode_len` control steps long (ACT's 400)
 
 
-def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=0.0, episode_len=400, quiet=False):
-    os.makedirs(out, exist_ok=True)
+def scripted_episode(env, seed, noise):
+    """The scripted policy's episode on `seed`, `env.episode_len` control steps (ACT's fixed length: past success
+    the script holds its final pose), as {name: array} in ACT's layout; None if it did not succeed."""
+    obs, _ = env.reset(seed=seed)
+    policy = sim_aloha.scripted_policy(env, noise=noise, seed=seed)
+    frames = {"qpos": [], "qvel": [], "action": [], **{c: [] for c in env.cameras}}
+    for _ in range(env.episode_len):
+        action = policy(obs)
+        for key in ("qpos", "qvel"):
+            frames[key].append(obs[key])
+        for cam in env.cameras:
+            frames[cam].append(obs["images"][cam])
+        frames["action"].append(action)
+        obs, _, _, _, info = env.step(action)  # the env steps on after success; info["success"] stays
+    if not info["success"]:
+        return None
+    return {"observations/qpos": np.array(frames["qpos"], np.float32),
+            "observations/qvel": np.array(frames["qvel"], np.float32),
+            "action": np.array(frames["action"], np.float32), "sim": np.array(True),
+            **{f"observations/images/{c}": np.array(frames[c], np.uint8) for c in env.cameras}}
+
+
+TASK_DESCRIPTIONS = {"transfer_cube": "Pick up the cube with the right arm and transfer it to the left arm.",
+                     "peg_insertion": "Insert the peg into the socket.",
+                     "slot_insertion": "Lift the beam with both arms and put it into the slot."}
+
+
+def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=0.0, episode_len=400, quiet=False,
+            format="episodes"):
+    """Record `episodes` successful scripted episodes of `task` into `out`, failed ones dropped. "episodes": a
+    directory an episode (write_episode); those already there are kept and counted, if they are what this call
+    would record: `out`/collect.json names the task, and every other setting is checked against it (or, without
+    it, against the first episode's arrays). "lerobot": a LeRobot v3.0 dataset (lerobot_dataset.py), written whole."""
+    if format not in ("episodes", "lerobot"):
+        raise CommandError(f"format must be episodes or lerobot, got {format!r}")
+    start, failures = time.time(), 0
     env = sim_aloha.AlohaEnv(task, cameras=cameras, image_size=image_size, episode_len=episode_len)
-    have, seed, failures, start = len(episode_files(out)), 0, 0, time.time()
-    for path in episode_files(out):  # cached episodes must be what this call would record
-        length = episode_length(path)
-        if length != episode_len:
-            raise CommandError(f"{path} has {length} steps, expected episode_len={episode_len} (recorded by an "
-                               f"older version?); delete {out} or choose another --out")
-    while have < episodes:
-        path = os.path.join(out, f"episode_{seed:06d}")
-        if os.path.exists(path):
+    if format == "lerobot":
+        if os.path.exists(out) and os.listdir(out):
+            raise CommandError(f"{out} is not empty; a LeRobot dataset is written whole into a new directory")
+        writer, seed = lerobot_dataset.LeRobotWriter(out, TASK_DESCRIPTIONS[task], list(cameras), image_size), 0
+        while len(writer.episodes) < episodes:
+            episode = scripted_episode(env, seed, noise)
             seed += 1
-            continue
-        obs, _ = env.reset(seed=seed)
-        policy = sim_aloha.scripted_policy(env, noise=noise, seed=seed)
-        frames = {"qpos": [], "qvel": [], "action": [], **{c: [] for c in cameras}}
-        for _ in range(episode_len):  # a fixed length, as ACT: past success the script holds its final pose
-            action = policy(obs)
-            for key in ("qpos", "qvel"):
-                frames[key].append(obs[key])
-            for cam in cameras:
-                frames[cam].append(obs["images"][cam])
-            frames["action"].append(action)
-            obs, _, _, _, info = env.step(action)  # the env steps on after success; info["success"] stays
-        seed += 1
-        if not info["success"]:
-            failures += 1
-            continue
-        episode = {"observations/qpos": np.array(frames["qpos"], np.float32),
-                   "observations/qvel": np.array(frames["qvel"], np.float32),
-                   "action": np.array(frames["action"], np.float32), "sim": np.array(True)}
-        episode.update({f"observations/images/{c}": np.array(frames[c], np.uint8) for c in cameras})
-        write_episode(path, episode)
-        have += 1
+            if episode is None:
+                failures += 1
+            else:
+                writer.add(episode)
+        writer.close()
+        have = len(writer.episodes)
+    else:
+        os.makedirs(out, exist_ok=True)
+        settings = {"task": task, "cameras": sorted(cameras), "image_size": list(image_size), "episode_len": episode_len,
+                    "noise": noise}
+        manifest, cached = os.path.join(out, "collect.json"), episode_files(out)
+        recorded = settings
+        if os.path.exists(manifest):
+            with open(manifest) as f:
+                recorded = json.load(f)
+        elif cached:  # recorded before collect.json was written: what its first episode's arrays tell
+            first = open_episode(cached[0])
+            images = sorted(n for n in first.names() if n.startswith("observations/images/"))
+            recorded = {**settings, "cameras": [n.split("/")[-1] for n in images], "episode_len": first.shape("action")[0],
+                        "image_size": list(first.shape(images[0])[1:3]) if images else None}
+        differ = {k: recorded.get(k) for k in settings if recorded.get(k) != settings[k]}
+        if differ:
+            raise CommandError(f"{out} holds episodes recorded with {differ}, this call asks for "
+                               f"{({k: settings[k] for k in differ})}; choose another --out or delete {out}")
+        write_json(manifest, settings)
+        have, seed = len(cached), 0
+        while have < episodes:
+            path = os.path.join(out, f"episode_{seed:06d}")
+            if not os.path.exists(path):
+                episode = scripted_episode(env, seed, noise)
+                if episode is None:
+                    failures += 1
+                else:
+                    write_episode(path, episode)
+                    have += 1
+            seed += 1
     env.close()
     if not quiet:
         print(f"collect: {have} episodes of {task} in {out} ({failures} failed scripted episodes dropped, "
@@ -293,11 +339,17 @@ class EpisodeData(torch.utils.data.Dataset):
     normalised. Frames are read when an item asks for them, and resized by area averaging."""
 
     def __init__(self, directory, cameras, chunk_size=50, image_size=None):
-        files = episode_files(directory) if os.path.isdir(directory) else []
+        given_stats = None
+        if os.path.isdir(directory) and lerobot_dataset.is_lerobot(directory):  # a LeRobot dataset (v2.1, v3.0)
+            self.episodes = lerobot_dataset.open_episodes(directory)
+            files, given_stats = [e.path for e in self.episodes], lerobot_dataset.read_stats(directory)
+        else:
+            files = episode_files(directory) if os.path.isdir(directory) else []
+            self.episodes = [open_episode(f) for f in files]
         if not files:
-            raise CommandError(f"no episodes (episode directories or *.hdf5) in {directory!r}; run `python train.py collect` first")
+            raise CommandError(f"no episodes (episode directories, *.hdf5 or a LeRobot dataset) in {directory!r}; "
+                               f"run `python train.py collect` first")
         self.files, self.cameras, self.chunk_size = files, tuple(cameras), chunk_size
-        self.episodes = [open_episode(f) for f in files]
         qpos_stats, action_stats = RunningStats(), RunningStats()
         self.qpos, self.actions = [], []
         for path, episode in zip(files, self.episodes):
@@ -307,6 +359,9 @@ class EpisodeData(torch.utils.data.Dataset):
             qpos_stats.add(arrays["observations/qpos"])
             action_stats.add(arrays["action"])
         (qpos_mean, qpos_std), (action_mean, action_std) = qpos_stats.mean_std(), action_stats.mean_std()
+        if given_stats is not None:  # the dataset's own meta/stats.json, as LeRobot uses it
+            qpos_mean, qpos_std, action_mean, action_std = (given_stats[k] for k in
+                                                            ("qpos_mean", "qpos_std", "action_mean", "action_std"))
         self.stats = {"qpos_mean": qpos_mean, "qpos_std": np.clip(qpos_std, 1e-2, None),
                       "action_mean": action_mean, "action_std": np.clip(action_std, 1e-2, None)}
         self.lengths = np.array([len(a) for a in self.actions])
@@ -421,23 +476,33 @@ def build_config(preset, cameras, image_size, no_cls=False, no_cross_segment=Fal
                                  **overrides)
 
 
-def make_optimizer(model, cfg):
-    """AdamW (ACT's), the backbone at its own learning rate. fused: one kernel for all parameters, 4x faster
-    than the per-parameter loop on a CPU, the same maths."""
-    backbone = [p for n, p in model.named_parameters() if "backbone" in n]
-    others = [p for n, p in model.named_parameters() if "backbone" not in n]
-    return torch.optim.AdamW([{"params": others, "lr": cfg.lr}, {"params": backbone, "lr": cfg.lr_backbone}],
-                             weight_decay=cfg.weight_decay, fused=True)
+# How a model is trained; interact.py's config says what it is. AdamW as ACT (batch 8, weight decay 1e-4) at the
+# preset's learning rate: the paper's 1e-5 is for an ImageNet-pretrained backbone (Appendix C), the cpu and tiny
+# presets train theirs from scratch at 1e-4. A recipe adds the schedule and own-joint dropout: "paper" is the
+# paper's (a constant rate, every joint token seen), "cpu" ours (a cosine decay to 0 at the last step, so the
+# step count is part of the recipe, and own-joint dropout 0.5; both measured in results/README.md, section 2).
+# The experiment's result files live under results/<recipe>/ and say their recipe, so a committed cell keeps
+# its meaning when a recipe changes.
+LEARNING_RATES = {"paper": 1e-5, "cpu": 1e-4, "tiny": 1e-4}
+BATCH_SIZE, WEIGHT_DECAY = 8, 1e-4
+RECIPES = {"paper": {"lr_schedule": "constant", "own_joint_dropout": 0.0},
+           "cpu": {"lr_schedule": "cosine", "own_joint_dropout": 0.5}}
+DEFAULT_RECIPES = {"cpu": "cpu", "paper": "paper", "tiny": "paper"}  # each preset's own
 
 
-def set_learning_rate(optimizer, cfg, step, steps):
-    """Each parameter group's learning rate at `step` (0-based) of a `steps`-step run: its base (cfg.lr,
-    cfg.lr_backbone, in make_optimizer's order) times 1 ("constant") or, "cosine", half a cosine from 1
-    at step 0 towards 0 at the last step. A cosine run resumed with more `steps` than it began with goes
-    on along the longer run's curve: its rate jumps back up."""
-    factor = 0.5 * (1 + math.cos(math.pi * step / steps)) if cfg.lr_schedule == "cosine" else 1.0
-    for group, base in zip(optimizer.param_groups, (cfg.lr, cfg.lr_backbone)):
-        group["lr"] = base * factor
+def make_optimizer(model, lr):
+    """AdamW (ACT's) over every parameter. fused: one kernel for all of them, 4x faster than the per-parameter
+    loop on a CPU, the same maths."""
+    return torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=WEIGHT_DECAY, fused=True)
+
+
+def set_learning_rate(optimizer, lr, schedule, step, steps):
+    """The learning rate at `step` (0-based) of a `steps`-step run: `lr` ("constant") or, "cosine", `lr` times
+    half a cosine from 1 at step 0 towards 0 at the last step. A cosine run resumed with more `steps` than it
+    began with goes on along the longer run's curve: its rate jumps back up."""
+    factor = 0.5 * (1 + math.cos(math.pi * step / steps)) if schedule == "cosine" else 1.0
+    for group in optimizer.param_groups:
+        group["lr"] = lr * factor
 
 
 def load_checkpoint(path):
@@ -455,14 +520,16 @@ def load_checkpoint(path):
 
 
 def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset="cpu", seed=0, cameras=("top",),
-          batch_size=None, lr=None, no_cls=False, no_cross_segment=False, no_sync=False, resume=False,
+          batch_size=None, lr=None, recipe=None, no_cls=False, no_cross_segment=False, no_sync=False, resume=False,
           save_every=500, log_every=100, device="auto", precision="auto", overrides=None, image_size=None, workers=0,
-          backbone_weights=None):
+          backbone_weights=None, overwrite=False):
     """Train `policy_name` on the episodes in `data`; writes <out>/checkpoint.pt and <out>/log.jsonl and
-    returns the checkpoint's path. `overrides`: InterACTConfig fields over the preset's. `image_size`
+    returns the checkpoint's path. `recipe`: a name of RECIPES (default: the preset's own, DEFAULT_RECIPES);
+    `lr`, `batch_size`: over the preset's; `overrides`: InterACTConfig fields over the preset's. `image_size`
     (H, W): frames are resized to it on load (default: as recorded); it is stored in the checkpoint and
     Policy resizes camera frames to it at run time. `workers`: loader processes reading frames ahead.
-    `backbone_weights`: a torchvision ResNet18 state-dict file loaded into the backbone before step 0."""
+    `backbone_weights`: a torchvision ResNet18 state-dict file loaded into the backbone before step 0. A
+    checkpoint already in `out` is continued (`resume`) or replaced (`overwrite`), else it is an error."""
     bf16 = use_bf16(precision)
     rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
     device = pick_device(device)
@@ -486,16 +553,28 @@ def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset=
         raise CommandError(f"image_size must be (H, W) with H, W >= 1, got {image_size}")
     if backbone_weights is not None and not os.path.isfile(backbone_weights):
         raise CommandError(f"backbone weights {backbone_weights!r} do not exist")
+    if preset not in LEARNING_RATES:
+        raise CommandError(f"unknown preset {preset!r}, expected one of {sorted(LEARNING_RATES)}")
+    recipe = recipe or DEFAULT_RECIPES[preset]
+    if recipe not in RECIPES:
+        raise CommandError(f"unknown recipe {recipe!r}, expected one of {sorted(RECIPES)}")
+    training = {"recipe": recipe, "lr": lr or LEARNING_RATES[preset], "lr_schedule": RECIPES[recipe]["lr_schedule"],
+                "batch_size": batch_size or BATCH_SIZE, "weight_decay": WEIGHT_DECAY}
     dataset = EpisodeData(data, tuple(cameras), image_size=image_size)
     try:  # built once, at the training image size
         cfg = build_config(preset, cameras, dataset.image_size, no_cls, no_cross_segment, no_sync,
-                           **{**({"lr": lr, "lr_backbone": lr} if lr is not None else {}), **(overrides or {})})
+                           **{"own_joint_dropout": RECIPES[recipe]["own_joint_dropout"], **(overrides or {})})
     except (ValueError, TypeError) as e:
         raise CommandError(str(e)) from e
-    batch_size = batch_size or cfg.batch_size
+    batch_size = training["batch_size"]
     dataset.chunk_size = cfg.chunk_size  # the targets' length, known once the config is
-    os.makedirs(out, exist_ok=True)
     ckpt_path = os.path.join(out, "checkpoint.pt")
+    if os.path.exists(ckpt_path) and not (resume or overwrite):
+        raise CommandError(f"{ckpt_path} already holds a checkpoint ({load_checkpoint(ckpt_path)['step']} steps of "
+                           f"{load_checkpoint(ckpt_path)['policy']}); --resume continues it, --overwrite replaces it")
+    if overwrite and os.path.exists(os.path.join(out, "log.jsonl")):
+        os.remove(os.path.join(out, "log.jsonl"))  # the log is of the run that replaces it
+    os.makedirs(out, exist_ok=True)
 
     torch.manual_seed(seed)
     policy = Policy(MODELS[policy_name](cfg), dataset.stats).to(device)
@@ -504,12 +583,12 @@ def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset=
             load_torchvision_resnet18(policy.model.visual.backbone, backbone_weights)
         except Exception as e:  # not a state dict, or not a ResNet18's
             raise CommandError(f"cannot load backbone weights {backbone_weights!r}: {type(e).__name__}: {first_line(e)}") from e
-    optimizer = make_optimizer(policy.model, cfg)
+    optimizer = make_optimizer(policy.model, training["lr"])
     start = 0
     if resume and os.path.exists(ckpt_path):
         ckpt = load_checkpoint(ckpt_path)
         trained_with = InterACTConfig.from_dict(ckpt["config"]).to_dict()  # fields added since take their defaults
-        if trained_with != cfg.to_dict() or ckpt["policy"] != policy_name:
+        if trained_with != cfg.to_dict() or ckpt["policy"] != policy_name or ckpt.get("training") != training:
             raise CommandError(f"{ckpt_path} was trained with another configuration; use another --out or drop --resume")
         policy.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -523,7 +602,7 @@ def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset=
 
     def save(step):
         if rank == 0:  # the plain module's state_dict, never the DDP wrapper's
-            atomic_save({"config": cfg.to_dict(), "policy": policy_name, "model": policy.state_dict(),
+            atomic_save({"config": cfg.to_dict(), "training": training, "policy": policy_name, "model": policy.state_dict(),
                          "optimizer": optimizer.state_dict(), "step": step, "seed": seed,
                          "stats": {k: getattr(policy, k).cpu() for k in dataset.stats},
                          "rng": {"seed": seed, "derived_from": "seed, rank, step"}}, ckpt_path)  # see step_seed
@@ -546,7 +625,7 @@ def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset=
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         torch.nn.utils.clip_grad_norm_(policy.model.parameters(), 10.0)
-        set_learning_rate(optimizer, cfg, step, steps)
+        set_learning_rate(optimizer, training["lr"], training["lr_schedule"], step, steps)
         optimizer.step()
         done = step + 1
         if rank == 0 and (done % log_every == 0 or done == steps):
@@ -591,8 +670,8 @@ def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episod
     episode_len steps); finished episodes leave the batch. Returns one record per episode: its seed,
     the subtasks it reached and the step each was first reached at, its length, (record_actions) its
     actions; and (video_episodes) the first camera's frames of the first `video_episodes` episodes.
-    `attention`: a list to append, for the first episode, the arm decoders' attention mass on each
-    memory group at every step the model is queried (Figure 2; InterACT only). `trace`: a list to
+    `attention`: a dict to fill, {episode's index: [{"t": step, arm: {group: mass}}, ...]}, with each arm
+    decoder's attention mass on each memory group at every step the model is queried (Figure 2; InterACT only). `trace`: a list to
     append every step of every episode to (step_trace)."""
     cam = policy.model.cfg.cameras[0]
     obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
@@ -608,9 +687,11 @@ def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episod
             images = {c: np.stack([obs[i]["images"][c] for i in live]) for c in policy.model.cfg.cameras}
             rec.clear()
             actions = policy.select_action(qpos, images)  # (B_live, 14)
-            if rec and live[0] == 0:  # in lockstep every live episode is queried at the same steps: row 0
-                attention.append({"t": t, **{arm: {g: round(m[0].mean().item(), 5) for g, m in groups.items()}
-                                             for arm, groups in rec.items()}})
+            if rec:  # (B_live, layers, k) per group: each live episode's mean over layers and queries
+                means = {arm: {g: m.mean((1, 2)).tolist() for g, m in groups.items()} for arm, groups in rec.items()}
+                for row, i in enumerate(live):
+                    attention.setdefault(i, []).append({"t": t, **{arm: {g: round(v[row], 5) for g, v in groups.items()}
+                                                                   for arm, groups in means.items()}})
             still = []
             for row, i in enumerate(live):
                 obs[i], _, terminated, truncated, info = envs[i].step(actions[row])
@@ -638,12 +719,14 @@ def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episod
 
 def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chunk_steps=None, episode_len=400, m=0.01,
              out=None, save_frames=None, video=None, attention=None, trace=None, batch=50, device="auto",
-             precision="auto", quiet=False, record_actions=False, compile=False):
+             precision="auto", quiet=False, record_actions=False, compile=False, phases=False):
     """`episodes` rollouts on seeds EVAL_SEED_OFFSET + 0, 1, ..., `batch` at a time. Returns (and writes to
     `out`) the success rate of each subtask and every episode's seed and subtasks. `save_frames`: a PNG of
     the first rollout every 25 steps; `video`: an animated PNG of the first 4 rollouts, in real time;
     `attention`: a JSON file (and a PNG beside it, with matplotlib) of the first rollout's decoder
-    attention on the CLS tokens at every query, with the steps each subtask was reached (Figure 2);
+    attention on each memory group at every query, with the steps each subtask was reached (Figure 2's
+    illustration), and every rollout's mean attention in each phase of the task (attention_phases);
+    `phases`: return that across-episode summary as results["attention_phases"] (InterACT only);
     `trace`: a JSON-lines file of every step of every rollout (step_trace), written as each batch ends.
     `compile`: the policy's queries through torch.compile (Policy's compile=True; the first query compiles)."""
     if episodes < 1 or batch < 1 or episode_len < 1:
@@ -660,7 +743,7 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
     envs = [sim_aloha.AlohaEnv(task, cameras=cfg.cameras, image_size=cfg.image_size, episode_len=episode_len)
             for _ in range(min(batch, episodes))]
     names, final = envs[0].subtask_names, envs[0].subtask_names[-1]
-    records, ended, start = [], [], time.time()
+    records, ended, start, per_phase = [], [], time.time(), []
     if trace:
         open(trace, "w").close()  # emptied: each batch appends its episodes
     for first in range(0, episodes, len(envs)):
@@ -675,13 +758,16 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
                       f"{elapsed:.0f} s, ETA {elapsed / fraction - elapsed:.0f} s", flush=True)
 
         n_video = (4 if video else 1 if save_frames else 0) if first == 0 else 0
-        attention_steps = [] if attention and first == 0 else None
+        phases = phases and isinstance(policy.model, InterACT)
+        attention_steps = {} if attention or phases else None
         traced = [] if trace else None
         with torch.autocast(policy.qpos_mean.device.type, dtype=torch.bfloat16, enabled=use_bf16(precision)):
             wave, frames = rollout(policy, envs[:len(seeds)], seeds, episode_len, record_actions, n_video, progress,
                                    attention_steps, traced)
         if attention_steps is not None:
-            write_attention(attention, attention_steps, wave[0], task, mode)
+            per_phase += [attention_phases(attention_steps[i], r, names) for i, r in enumerate(wave)]
+            if first == 0:
+                first_steps = attention_steps[0]
         if trace:
             with open(trace, "a") as f:
                 f.writelines(json.dumps(step) + "\n" for step in sorted(traced, key=lambda s: (s["seed"], s["t"])))
@@ -699,6 +785,10 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
                "success": {n: 100.0 * sum(r["subtasks"][n] for r in records) / episodes for n in names},
                "seconds": round(time.time() - start, 1),
                "per_episode": [{k: v for k, v in r.items() if k != "actions"} for r in records]}
+    if per_phase:
+        results["attention_phases"] = summarize_phases(per_phase)
+        if attention:
+            write_attention(attention, first_steps, records[0], task, mode, results["attention_phases"])
     if out:
         write_json(out, results)
     if not quiet:
@@ -721,10 +811,41 @@ def pyplot(what):
     return plt
 
 
-def write_attention(path, steps, record, task, mode):
-    """Figure 2 for one rollout: JSON of each arm decoder's attention mass per memory group at every
-    query, and the step each subtask was reached; with matplotlib, a plot of the mass on the CLS tokens."""
-    data = {"task": task, "mode": mode, "seed": record["seed"], "reached_at": record["reached_at"], "steps": steps}
+def attention_phases(steps, record, subtasks):
+    """One rollout's attention (rollout's per-step records) averaged within the phases of its task:
+    {phase: {arm: {group: mean mass}}}. Phase k, "to <subtask k>", runs from the step subtask k - 1 was reached
+    (0 for the first) to the step subtask k was (or the episode's end), so that episodes of different timing
+    align; a phase the episode never entered is absent."""
+    out, start = {}, 0
+    for name in subtasks:
+        end = record["reached_at"].get(name)
+        inside = [s for s in steps if start <= s["t"] < (end if end is not None else math.inf)]
+        if inside:
+            out[f"to {name}"] = {arm: {g: float(np.mean([s[arm][g] for s in inside])) for g in inside[0][arm]}
+                                 for arm in ("arm1", "arm2")}
+        if end is None:
+            break
+        start = end
+    return out
+
+
+def summarize_phases(per_episode):
+    """[attention_phases of each rollout] -> {phase: {arm: {group: [mean, std, rollouts]}}} over the rollouts
+    that entered the phase."""
+    out = {}
+    for phase in dict.fromkeys(p for e in per_episode for p in e):  # in the task's order
+        entered = [e[phase] for e in per_episode if phase in e]
+        out[phase] = {arm: {g: [*(round(float(v), 4) for v in mean_std([e[arm][g] for e in entered])), len(entered)]
+                            for g in entered[0][arm]} for arm in ("arm1", "arm2")}
+    return out
+
+
+def write_attention(path, steps, record, task, mode, phases):
+    """Figure 2: JSON of one rollout's attention per memory group at every query, with the step each subtask
+    was reached, and `phases` (summarize_phases over every rollout); with matplotlib, a plot of the first
+    rollout's mass on the CLS tokens."""
+    data = {"task": task, "mode": mode, "seed": record["seed"], "reached_at": record["reached_at"], "steps": steps,
+            "phases": phases}
     write_json(path, data)
     plt = pyplot(f"{path} written; its plot")
     if plt is None:
@@ -768,10 +889,13 @@ def _png_pixels(image):  # (H, W, 3) uint8 -> zlib-compressed scanlines, each wi
     return zlib.compress(b"".join(b"\x00" + row.tobytes() for row in np.ascontiguousarray(image)))
 
 
+def png_bytes(image):
+    """A (H, W, 3) uint8 array as the bytes of a PNG file, with the standard library (zlib) only."""
+    return _png_header(*image.shape[:2]) + _png_chunk(b"IDAT", _png_pixels(image)) + _png_chunk(b"IEND", b"")
+
+
 def write_png(path, image):
-    """A (H, W, 3) uint8 array as PNG, with the standard library (zlib) only."""
-    png = _png_header(*image.shape[:2]) + _png_chunk(b"IDAT", _png_pixels(image)) + _png_chunk(b"IEND", b"")
-    atomic_save(png, path, save=_write_bytes)
+    atomic_save(png_bytes(image), path, save=_write_bytes)
 
 
 def write_apng(path, frames, fps=25):
@@ -803,6 +927,162 @@ def write_json(path, obj):
 
 
 # ----------------------------------------------------------------------------------------------------
+# probe: what a model reads, untrained (the cpu preset, both policies) or trained (a checkpoint). Printed and
+# written as JSON; results/README.md, section 1, gives the figures before and after each change.
+#   joints     permuting one arm's six joint values moves that arm's CLS outputs and actions by this fraction of
+#              what another frame's six values move them by (1: the joints are told apart; 0: only their set counts)
+#   attention  each arm decoder's attention share per memory group (record_attention), on demonstration frames
+#   readback   R^2 of a ridge regression from the other arm's CLS tokens to an arm's own joint values, on held-out
+#              episodes: how much of an arm's own state reaches its decoder past own-joint dropout
+#   follow     (a checkpoint) the task's objects moved 2 cm along x, then along y, at t = 0, nothing else changed:
+#              d(tool) / d(object) of each picking arm's commanded tool position where its gripper command first
+#              closes (1: the arm goes where the object is; 0: to the same place wherever it lies)
+
+
+def joint_permutation_ratio(model, qpos, images):
+    """qpos (B, A) normalised, images (B, n_cam, 3, H, W) -> {"actions": r, "cls_arm1": r (InterACT)}: arm1's
+    outputs moved by permuting its six joint values (each takes the next one's), over those moved by the six
+    values of the frame half the batch away."""
+    j = model.cfg.arm_dim - 1  # six joints, the gripper left alone
+    permuted, other = qpos.clone(), qpos.clone()
+    permuted[:, :j] = qpos[:, :j].roll(1, 1)
+    other[:, :j] = qpos[:, :j].roll(len(qpos) // 2, 0)
+    outputs = {"actions": lambda q: model(q, images)[0][..., :model.cfg.arm_dim]}
+    if isinstance(model, InterACT):
+        visual = model.visual(images)
+        outputs["cls_arm1"] = lambda q: model.encoder(q, *visual)["cls_arm1"][0]
+    ratios = {}
+    with torch.no_grad():
+        for name, f in outputs.items():
+            base = f(qpos)
+            ratios[name] = round(((f(permuted) - base).norm() / (f(other) - base).norm()).item(), 3)
+    return ratios
+
+
+def attention_shares(model, qpos, images):
+    """{arm: {group: share}}: each arm decoder's cross-attention mass per memory group, over every layer, query
+    and frame."""
+    with torch.no_grad(), record_attention(model) as rec:
+        model(qpos, images)
+    return {arm: {g: round(m.float().mean().item(), 3) for g, m in groups.items()} for arm, groups in rec.items()}
+
+
+def ridge_r2(x_train, y_train, x_test, y_test, alpha=1.0):
+    """R^2 (mean over y's columns) on the test rows of a ridge regression fitted on standardised train rows."""
+    mean, std = x_train.mean(0), x_train.std(0) + 1e-6
+    a, b = (x_train - mean) / std, (x_test - mean) / std
+    w = np.linalg.solve(a.T @ a + alpha * len(a) * np.eye(a.shape[1]), a.T @ (y_train - y_train.mean(0)))
+    pred = b @ w + y_train.mean(0)
+    return float(np.mean(1 - ((y_test - pred) ** 2).sum(0) / ((y_test - y_test.mean(0)) ** 2).sum(0).clip(1e-9)))
+
+
+def own_state_readback(model, qpos, images, episode):
+    """{arm: R^2} of predicting each arm's own normalised joint values from the OTHER arm's encoded CLS tokens,
+    fitted on frames of even-numbered episodes, tested on the odd ones (`episode` (B,) each frame's)."""
+    with torch.no_grad():
+        enc = model.encoder(qpos, *model.visual(images))
+    train, test, j = episode % 2 == 0, episode % 2 == 1, model.cfg.arm_dim
+    out = {}
+    for arm, other, own in (("arm1", "cls_arm2", slice(0, j)), ("arm2", "cls_arm1", slice(j, 2 * j))):
+        x, y = enc[other][0].flatten(1).float().numpy(), qpos[:, own].numpy()
+        out[arm] = round(ridge_r2(x[train], y[train], x[test], y[test]), 3)
+    return out
+
+
+def object_following(policy, task, seeds, shift=0.02, max_steps=250):
+    """{arm: {"x": (mean, std), "y": (mean, std), "n": seeds}}: per seed, (tool at +shift - tool at -shift) /
+    (2 shift) along each axis, for each arm that picks an object in `task` (sim_aloha.PICKS), all its objects
+    moved together; ensembled rollouts, each stopped once every picking arm's gripper command closed."""
+    if task not in sim_aloha.PICKS:
+        raise CommandError(f"the follow probe needs a task whose arms pick objects ({sorted(sim_aloha.PICKS)}), got {task!r}")
+    picks, cfg = sim_aloha.PICKS[task], policy.model.cfg
+    moves = [(axis, sign) for axis in (0, 1) for sign in (-1, 1)]
+    runs = [(seed, axis, sign) for seed in seeds for axis, sign in moves]
+    envs = [sim_aloha.AlohaEnv(task, cfg.cameras, cfg.image_size) for _ in runs]
+    iks = {side: sim_aloha.ArmIK(envs[0], side) for side, _, _ in picks}
+    obs, closed = [], [{} for _ in runs]  # closed[run][side]: the commanded tool position where it first closed
+    for env, (seed, axis, sign) in zip(envs, runs):
+        env.reset(seed=seed)
+        for _, obj, _ in picks:
+            xy = np.array(env.object_poses[obj], dtype=float)
+            xy[axis] += sign * shift
+            o = env.place(obj, xy)
+        obs.append(o)
+    policy.reset(batch_size=len(runs))
+    live = list(range(len(runs)))
+    for t in range(max_steps):
+        actions = policy.select_action(np.stack([obs[i]["qpos"] for i in live]),
+                                       {c: np.stack([obs[i]["images"][c] for i in live]) for c in cfg.cameras})
+        still = []
+        for row, i in enumerate(live):
+            for side, _, _ in picks:
+                grip = sim_aloha.GRIPPER_INDICES[sim_aloha.ARMS.index(side)]
+                if side not in closed[i] and actions[row][grip] < 0.5:
+                    closed[i][side] = iks[side].forward(actions[row][grip - 6:grip])[0]
+            obs[i] = envs[i].step(actions[row])[0]
+            still.append(len(closed[i]) < len(picks))
+        if not all(still):
+            policy.keep(still)
+            live = [i for i, s in zip(live, still) if s]
+        if not live:
+            break
+    for env in envs:
+        env.close()
+    out = {}
+    for side, obj, _ in picks:
+        slopes = {}
+        for axis, name in ((0, "x"), (1, "y")):
+            per_seed = []
+            for n in range(len(seeds)):
+                lo, hi = (closed[runs.index((seeds[n], axis, sign))].get(side) for sign in (-1, 1))
+                if lo is not None and hi is not None:
+                    per_seed.append((hi[axis] - lo[axis]) / (2 * shift))
+            slopes[name] = [round(float(v), 2) for v in mean_std(per_seed)] if per_seed else None
+            slopes["n"] = len(per_seed)
+        out[f"{side} ({obj})"] = slopes
+    return out
+
+
+def probe(ckpt=None, task="transfer_cube", data=None, rollouts=8, json_path=None, frames_every=20):
+    """Run the probes (see above) on a checkpoint, or on both policies untrained at the cpu preset; print
+    them and write them to `json_path`. `data`: the task's demonstrations (default: the main job's, collected
+    if missing), whose frames the joints, attention and readback probes use."""
+    data = data or os.path.join("runs", "data", task_dir(task))
+    if ckpt is None:
+        collect(task, 50, data, image_size=InterACTConfig.preset("cpu").image_size, quiet=True)  # cached
+    dataset = EpisodeData(data, ("top",))
+    if ckpt is not None:
+        c = load_checkpoint(ckpt)
+        policies = {c["policy"]: policy_from_checkpoint(c)}
+    else:
+        policies = {}
+        for name in ("act", "interact"):
+            torch.manual_seed(0)
+            policies[name] = Policy(MODELS[name](InterACTConfig.preset("cpu")), dataset.stats)
+    dataset.image_size = next(iter(policies.values())).model.cfg.image_size
+    items = [(e, t) for e in range(len(dataset)) for t in range(0, int(dataset.lengths[e]), frames_every)]
+    qpos_raw, images, _, _ = collate_items([dataset[item] for item in items])
+    episode = np.array([e for e, _ in items])
+    report = {"checkpoint": ckpt, "task": task, "data": data, "frames": len(items)}
+    for name, policy in policies.items():
+        model = policy.model.eval()
+        qpos = policy.normalize_qpos(qpos_raw)
+        some = np.linspace(0, len(items) - 1, 64).astype(int)  # frames from every episode: the batch's "other
+        # frame" (half the batch away) is of another episode
+        r = {"joints": joint_permutation_ratio(model, qpos[some], images[some])}
+        if isinstance(model, InterACT):
+            r["attention"] = attention_shares(model, qpos[some], images[some])
+            r["readback"] = own_state_readback(model, qpos, images, episode)
+        if ckpt is not None and task in sim_aloha.PICKS and rollouts:
+            r["follow"] = object_following(policy, task, [EVAL_SEED_OFFSET + i for i in range(rollouts)])
+        report[name] = r
+        print(f"{name}: " + json.dumps(r))
+    if json_path:
+        write_json(json_path, report)
+    return report
+
+
+# ----------------------------------------------------------------------------------------------------
 # The main job: the reduced Table-1 experiment on Transfer Cube
 
 
@@ -821,7 +1101,7 @@ def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_ep
     results = {}
     for name in ("act", "interact"):
         run_dir = os.path.join(out, f"{name}_smoke" if smoke else name)
-        ckpt = train(data_dir, policy_name=name, out=run_dir, steps=steps, preset=preset, seed=seed, save_every=500,
+        ckpt = train(data_dir, policy_name=name, out=run_dir, steps=steps, preset=preset, seed=seed, resume=True,
                      log_every=max(1, min(100, steps // 4)), device=device, precision=precision)
         # both execution modes on the same seeds: temporal ensembling (the paper's) and open-loop chunks
         results[name] = {mode: evaluate(ckpt, n_eval, task, mode=mode, episode_len=episode_len, device=device,
@@ -852,39 +1132,19 @@ def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_ep
 # continued on another machine from committed result files, picks up where it stopped.
 
 
-# Every variant names its training recipe, so that the cpu preset's can change without changing what a
-# committed result file means: PAPER_RECIPE is the paper's (a constant rate, every joint token seen), the
-# cpu preset's is a cosine rate and own-joint dropout 0.5 (interact.py's preset docstring; the README).
-PAPER_RECIPE = {"lr_schedule": "constant", "own_joint_dropout": 0.0}
-CPU_RECIPE = {"lr_schedule": "cosine", "own_joint_dropout": 0.5}
-VARIANTS = {  # name: (policy, train() switches); Table 1 rows, Table 2 rows, and InterACT without the CVAE
-    "act": ("act", {"overrides": PAPER_RECIPE}),
-    "interact": ("interact", {"overrides": PAPER_RECIPE}),
-    "no_cls": ("interact", {"no_cls": True, "overrides": PAPER_RECIPE}),
-    "no_cross_segment": ("interact", {"no_cross_segment": True, "overrides": PAPER_RECIPE}),
-    "no_sync": ("interact", {"no_sync": True, "overrides": PAPER_RECIPE}),
-    "no_cvae": ("interact", {"overrides": {**PAPER_RECIPE, "use_cvae": False}}),
-    # ours, not the paper's: the two policies as the cpu preset trains them (the main job's), and an ablation
-    "act_cosine": ("act", {"overrides": CPU_RECIPE}),  # own-joint dropout does not apply to ACT
-    "joint_dropout_cosine": ("interact", {"overrides": CPU_RECIPE}),
-    "no_cls_cpu": ("interact", {"no_cls": True, "overrides": CPU_RECIPE}),  # Table 2's no-CLS, on this recipe
-    # ours, the steps to it and other things tried: each alone on the paper's recipe
-    "interact_cosine": ("interact", {"overrides": {**PAPER_RECIPE, "lr_schedule": "cosine"}}),
-    "joint_dropout": ("interact", {"overrides": {**PAPER_RECIPE, "own_joint_dropout": 0.5}}),
-    "act_shift": ("act", {"overrides": {**PAPER_RECIPE, "image_shift": 4}}),  # random-shift augmentation
-    "interact_shift": ("interact", {"overrides": {**PAPER_RECIPE, "image_shift": 4}}),
-    "act_s16": ("act", {"overrides": {**PAPER_RECIPE, "backbone_layers": 3}}),  # a stride-16 feature map
-    "interact_s16": ("interact", {"overrides": {**PAPER_RECIPE, "backbone_layers": 3}}),
+VARIANTS = {  # name: (policy, train() switches over the recipe's); Table 1's rows, Table 2's, InterACT without the CVAE
+    "act": ("act", {}),
+    "interact": ("interact", {}),
+    "no_cls": ("interact", {"no_cls": True}),
+    "no_cross_segment": ("interact", {"no_cross_segment": True}),
+    "no_sync": ("interact", {"no_sync": True}),
+    "no_cvae": ("interact", {"overrides": {"use_cvae": False}}),
+    # ours: the cpu recipe's own-joint dropout measured against none (results/README.md, section 2)
+    "no_joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.0}}),
 }
 VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no CLS tokens)",
                   "no_cross_segment": "InterACT (no CS encoder)", "no_sync": "InterACT (no sync block)",
-                  "no_cvae": "InterACT (no CVAE, L1 only)",
-                  "act_cosine": "ACT, cosine learning rate (the cpu preset)",
-                  "joint_dropout_cosine": "InterACT, cosine rate + own-joint dropout 0.5 (the cpu preset)",
-                  "no_cls_cpu": "InterACT (no CLS tokens), the cpu preset's recipe",
-                  "interact_cosine": "InterACT, cosine learning rate", "joint_dropout": "InterACT + own-joint dropout 0.5",
-                  "act_shift": "ACT + random shift 4 px", "interact_shift": "InterACT + random shift 4 px",
-                  "act_s16": "ACT, stride-16 features", "interact_s16": "InterACT, stride-16 features"}
+                  "no_cvae": "InterACT (no CVAE, L1 only)", "no_joint_dropout": "InterACT (no own-joint dropout)"}
 # The paper's figures (human demonstrations, 480x640, GPU; 3 seeds x 50 episodes), for comparison
 PAPER_TABLE1 = {"act": {"transfer_cube": (82, 60, 50), "peg_insertion": (76, 66, 20), "slot_insertion": (96, 88)},
                 "interact": {"transfer_cube": (98, 88, 82), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
@@ -900,8 +1160,8 @@ def task_dir(task, smoke=False):
     return f"{task}_v{sim_aloha.TASK_VERSIONS[task]}" + ("_smoke" if smoke else "")
 
 
-def result_path(results, task, variant, seed):
-    return os.path.join(results, task, variant, f"seed{seed}.json")
+def result_path(results, recipe, task, variant, seed):
+    return os.path.join(results, recipe, task, variant, f"seed{seed}.json")
 
 
 def read_result(path):
@@ -911,56 +1171,66 @@ def read_result(path):
         return {"sim_version": 1, "precision": "fp32", **json.load(f)}
 
 
-def finished(path, wanted):
-    """Whether the result file at `path` exists and was made with the `wanted` steps, demos, rollouts,
-    preset and sim version. A result made with others is redone (and replaced): its checkpoint, if still
-    there and not past `steps`, is trained on from where it stopped, so 2000 steps can be extended to
-    5000; of another sim version there is none (task_dir), so the cell starts again."""
+def finished(path, wanted, redo=False):
+    """Whether the result file at `path` exists and was made with the `wanted` settings (steps, demos,
+    rollouts, preset, recipe, sim version). One made with others is an error naming the field, unless
+    `redo`: then it is redone and replaced, its checkpoint, if still there and not past `steps`, trained on
+    from where it stopped (2000 steps extended to 5000); of another sim version there is none (task_dir)."""
     if not os.path.exists(path):
         return False
     r = read_result(path)
     differ = {k: r.get(k) for k, v in wanted.items() if r.get(k) != v}
+    if differ and not redo:
+        raise CommandError(f"{path} was made with {differ}, this run asks for {({k: wanted[k] for k in differ})}; "
+                           f"--redo replaces it, or give another --results")
     if differ:
         print(f"{path}: made with {differ}, this run asks for {({k: wanted[k] for k in differ})}: redone")
     return not differ
 
 
-def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), steps=CPU_STEPS, results="results", out="runs",
-               demos=50, eval_episodes=50, smoke=False, precision="auto", device="auto"):
-    """Train and evaluate every missing cell, then write the tables from all result files."""
+def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), steps=CPU_STEPS, recipe="cpu",
+               results=os.path.join("runs", "results"), out="runs", demos=50, eval_episodes=50, smoke=False,
+               precision="auto", device="auto", redo=False):
+    """Train and evaluate every missing cell of `recipe`, then write the tables from all result files."""
     unknown = [v for v in variants if v not in VARIANTS] + [t for t in tasks if t not in sim_aloha.TASKS]
     if unknown:
         raise CommandError(f"unknown tasks or variants {unknown}; tasks: {list(sim_aloha.TASKS)}, "
                            f"variants: {list(VARIANTS)}")
+    if recipe not in RECIPES:
+        raise CommandError(f"unknown recipe {recipe!r}, expected one of {sorted(RECIPES)}")
     preset, episode_len = ("tiny", 60) if smoke else ("cpu", 400)
     cells = [(t, v, s) for t in tasks for v in variants for s in seeds]
-    wanted = {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": preset}
-    todo = [c for c in cells if not finished(result_path(results, *c),
-                                             {**wanted, "sim_version": sim_aloha.TASK_VERSIONS[c[0]]})]
-    print(f"experiment: {len(cells)} cells, {len(cells) - len(todo)} already have a result in {results}/")
+    wanted = {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": preset, "recipe": recipe}
+    todo = [c for c in cells if not finished(result_path(results, recipe, *c),
+                                             {**wanted, "sim_version": sim_aloha.TASK_VERSIONS[c[0]]}, redo)]
+    print(f"experiment: {len(cells)} cells, {len(cells) - len(todo)} already have a result in {results}/{recipe}/")
     for n, (task, variant, seed) in enumerate(todo):
         start = time.time()
         data = os.path.join(out, "data", task_dir(task, smoke))
         collect(task, demos, data, image_size=InterACTConfig.preset(preset).image_size, quiet=True)  # cached
         policy_name, switches = VARIANTS[variant]
-        run_dir = os.path.join(out, "experiment_smoke" if smoke else "experiment", task_dir(task), variant, f"seed{seed}")
+        run_dir = os.path.join(out, "experiment_smoke" if smoke else "experiment", recipe, task_dir(task), variant,
+                               f"seed{seed}")
         ckpt = os.path.join(run_dir, "checkpoint.pt")
         begun = load_checkpoint(ckpt)["step"] if os.path.exists(ckpt) else 0  # a killed or shorter run's
-        print(f"cell {n + 1}/{len(todo)}: {task} {variant} seed {seed}, steps {begun}..{steps}", flush=True)
+        print(f"cell {n + 1}/{len(todo)}: {recipe} {task} {variant} seed {seed}, steps {begun}..{steps}", flush=True)
         ckpt = train(data, policy_name=policy_name, out=run_dir, steps=steps, preset=preset, seed=seed, resume=True,
-                     log_every=max(1, steps // 10), device=device, precision=precision, **switches)
+                     log_every=max(1, steps // 10), device=device, precision=precision, recipe=recipe, **switches)
         trained = time.time()
         evals = {mode: evaluate(ckpt, eval_episodes, task, mode=mode, episode_len=episode_len, device=device,
-                                precision=precision, quiet=True) for mode in MODES}
-        result = {"task": task, "sim_version": sim_aloha.TASK_VERSIONS[task], "variant": variant, "seed": seed,
-                  "steps": steps, "trained_from_step": begun,
+                                precision=precision, quiet=True, phases=mode == "ensemble") for mode in MODES}
+        result = {"task": task, "sim_version": sim_aloha.TASK_VERSIONS[task], "recipe": recipe, "variant": variant,
+                  "seed": seed, "steps": steps, "trained_from_step": begun,
                   "demos": demos, "preset": preset, "precision": "bf16" if use_bf16(precision) else "fp32",
                   "eval_episodes": eval_episodes, "eval_seeds": evals["ensemble"]["seeds"],
                   "success": {mode: evals[mode]["success"] for mode in MODES},
                   "per_episode": {mode: evals[mode]["per_episode"] for mode in MODES},
+                  **({"attention_phases": evals["ensemble"]["attention_phases"]}  # Figure 2, across episodes
+                     if "attention_phases" in evals["ensemble"] else {}),
                   "train_minutes": round((trained - start) / 60, 1),  # of steps trained_from_step..steps
-                  "eval_minutes": round((time.time() - trained) / 60, 1)}
-        path = result_path(results, task, variant, seed)
+                  "eval_minutes": round((time.time() - trained) / 60, 1),
+                  **{k: load_checkpoint(ckpt)[k] for k in ("config", "training")}}  # the model, how it was trained
+        path = result_path(results, recipe, task, variant, seed)
         os.makedirs(os.path.dirname(path), exist_ok=True)
         write_json(path, result)
         print(f"  {path}: " + "; ".join(f"{mode} " + " ".join(f"{k} {v:.0f}" for k, v in result["success"][mode].items())
@@ -969,11 +1239,12 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
 
 
 def load_results(results):
-    """{(task, variant): [result, ...]} from every <results>/<task>/<variant>/seed*.json."""
+    """{(recipe, task, variant): [result, ...]} from every <results>/<recipe>/<task>/<variant>/seed*.json."""
     cells = {}
-    for path in sorted(glob.glob(os.path.join(results, "*", "*", "seed*.json"))):
+    paths = [p for recipe in RECIPES for p in glob.glob(os.path.join(results, recipe, "*", "*", "seed*.json"))]
+    for path in sorted(paths):
         r = read_result(path)
-        cells.setdefault((r["task"], r["variant"]), []).append(r)
+        cells.setdefault((r["recipe"], r["task"], r["variant"]), []).append(r)
     return cells
 
 
@@ -983,90 +1254,146 @@ def mean_std(values):
     return values.mean(), values.std(ddof=1) if len(values) > 1 else 0.0
 
 
-def table_markdown(cells, rows, paper, mode, tasks, mixed_steps=False):
-    """One Markdown table: a row per variant (ours as mean ± std over seeds, then the paper's figures),
-    the subtask columns of each task; `mixed_steps`: cells were trained for different steps, so each
-    value says its own. A value with runs of an older version of its task's sim says so: "(sim v1)"."""
+def table_markdown(cells, rows, paper, mode, tasks):
+    """One Markdown table of one recipe's cells {(task, variant): runs}: a row per variant (ours as mean ± std
+    over seeds, with the seeds' count and precision, then the paper's figures), the subtask columns of each task."""
     header = "| | " + " | ".join(f"{t} {s}" for t in tasks for s in sim_aloha.SUBTASKS[t]) + " |"
     lines = [header, "|---" * (1 + sum(len(sim_aloha.SUBTASKS[t]) for t in tasks)) + "|"]
     for variant in rows:
-        ours, theirs, n = [], [], []  # n: the seeds of each task
+        ours, theirs = [], []
         for task in tasks:
             runs = cells.get((task, variant), [])
-            n.append(len(runs))
-            steps = "/".join(str(k) for k in sorted({r["steps"] for r in runs}))
-            old = sorted({r["sim_version"] for r in runs if r["sim_version"] < sim_aloha.TASK_VERSIONS[task]})
-            marks = (f" [{steps}]" if mixed_steps else "") + (f" (sim v{'/'.join(map(str, old))})" if old else "")
+            precision = "/".join(sorted({r["precision"] for r in runs}))
             for i, sub in enumerate(sim_aloha.SUBTASKS[task]):
                 if runs:
                     m, s = mean_std([r["success"][mode][sub] for r in runs])
-                    ours.append((f"{m:.0f} ± {s:.0f}" if len(runs) > 1 else f"{m:.0f}") + marks)
+                    ours.append(f"{m:.0f} ± {s:.0f} ({len(runs)}, {precision})" if len(runs) > 1 else
+                                f"{m:.0f} (1, {precision})")
                 else:
                     ours.append("–")
                 theirs.append(str(paper[variant][task][i]) if variant in paper else "–")
-        seeds = f"{n[0]} seed{'s' * (n[0] != 1)}" if len(set(n)) == 1 else f"seeds per task: {'/'.join(map(str, n))}"
-        lines.append(f"| {VARIANT_LABELS[variant]}, ours ({seeds}) | " + " | ".join(ours) + " |")
+        lines.append(f"| {VARIANT_LABELS[variant]}, ours | " + " | ".join(ours) + " |")
         if variant in paper:
             lines.append(f"| {VARIANT_LABELS[variant]}, paper | " + " | ".join(theirs) + " |")
     return "\n".join(lines)
 
 
 def write_tables(results):
-    """<results>/table1.md and table2.md (and success.png with matplotlib) from the result files."""
+    """<results>/table1.md and table2.md (and table1.png with matplotlib) from the result files: a section
+    per recipe, Table 1 ACT against InterACT, Table 2 InterACT against its ablations."""
     cells = load_results(results)
-    tasks = [t for t in sim_aloha.TASKS if any(task == t for task, _ in cells)] or list(sim_aloha.TASKS)
-    seeds = sorted({r["seed"] for runs in cells.values() for r in runs})
-    steps = sorted({r["steps"] for runs in cells.values() for r in runs})
-    episodes = sorted({r["eval_episodes"] for runs in cells.values() for r in runs})
-    intro = (f"Success (%) of each subtask, mean ± sample std over the training seeds {seeds} (a single seed: "
-             f"its value), {'/'.join(map(str, steps))} training steps{' ([N]: that cell N steps)' if len(steps) > 1 else ''}, "
-             f"{'/'.join(map(str, episodes))} rollouts per cell and mode on unseen seeds. Ours: scripted demonstrations in sim_aloha.py, 120x160 images, "
-             f"a CPU; the paper's: human demonstrations, 480x640, 3 seeds. Sim versions: "
-             + ", ".join(f"{t} v{sim_aloha.TASK_VERSIONS[t]}" for t in tasks)
-             + " (a value marked (sim vN) has runs of an older version, not yet redone).")
-    bf16 = [f"{r['task']} {r['variant']} seed {r['seed']}" for runs in cells.values() for r in runs if r["precision"] == "bf16"]
-    intro += (f" Trained in fp32, except in bfloat16 autocast: {', '.join(bf16)}.\n" if bf16 else
-              " Trained in fp32.\n")
+    recipes = [r for r in ("cpu", "paper") if any(key[0] == r for key in cells)]
+    tasks = [t for t in sim_aloha.TASKS if any(key[1] == t for key in cells)] or list(sim_aloha.TASKS)
+    shown = os.path.relpath(results, HERE) if os.path.abspath(results).startswith(HERE + os.sep) else results
+    intro = ("Success (%) of each subtask: mean ± sample std over training seeds, then (seeds, precision); "
+             "rollouts on unseen seeds. Ours: scripted demonstrations in sim_aloha.py, 120x160 images, a CPU; the "
+             "paper's: human demonstrations, 480x640, 3 seeds x 50 rollouts. Sim versions: "
+             + ", ".join(f"{t} v{sim_aloha.TASK_VERSIONS[t]}" for t in tasks) + ".\n")
     paths = {}
     for name, rows, paper, title in (
-            ("table1", ("act", "interact", "act_cosine", "joint_dropout_cosine", "interact_cosine", "act_shift",
-                        "interact_shift", "act_s16", "interact_s16"), PAPER_TABLE1,
-             "Table 1: ACT vs InterACT"),
-            ("table2", ("no_cls", "no_cross_segment", "no_sync", "interact", "no_cvae", "joint_dropout", "no_cls_cpu"),
-             PAPER_TABLE2,
-             "Table 2: ablations of InterACT")):
-        shown = os.path.relpath(results, HERE) if os.path.abspath(results).startswith(HERE + os.sep) else results
-        body = [f"# {title} (built by `python train.py experiment` from {shown}/*/*/seed*.json)\n", intro]
-        for mode in MODES:
-            body += [f"\n## {MODE_LABELS[mode]}\n", table_markdown(cells, rows, paper, mode, tasks, len(steps) > 1), ""]
+            ("table1", ("act", "interact"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
+            ("table2", ("interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae", "no_joint_dropout"),
+             PAPER_TABLE2, "Table 2: ablations of InterACT")):
+        body = [f"# {title} (built by `python train.py experiment` from {shown}/<recipe>/<task>/<variant>/seed*.json)\n",
+                intro]
+        for recipe in recipes:
+            mine = {(t, v): runs for (rc, t, v), runs in cells.items() if rc == recipe}
+            if not any(v in rows for _, v in mine):
+                continue
+            kinds = sorted({(r["steps"], r["demos"], r["eval_episodes"]) for runs in mine.values() for r in runs})
+            body.append(f"\n## Recipe `{recipe}` ({RECIPES[recipe]}; steps, demos, rollouts: "
+                        + ", ".join("/".join(map(str, k)) for k in kinds) + ")\n")
+            for mode in MODES:
+                body += [f"\n### {MODE_LABELS[mode]}\n", table_markdown(mine, rows, paper, mode, tasks), ""]
         paths[name] = os.path.join(results, f"{name}.md")
         os.makedirs(results, exist_ok=True)
         atomic_save("\n".join(body).encode(), paths[name], save=_write_bytes)
-    plot_success(cells, tasks, os.path.join(results, "success.png"))
-    return paths
+    plot_success(cells, tasks, os.path.join(results, "table1.png"))
+    figure2 = write_figure2(cells, tasks, results)
+    return {**paths, **({"figure2": figure2} if figure2 else {})}
 
 
-def plot_success(cells, tasks, path):
+def write_figure2(cells, tasks, results, recipe="cpu"):
+    """Figure 2 across episodes, from the attention_phases of the InterACT cells of `recipe`: <results>/figure2.md,
+    each arm decoder's share on the CLS tokens (the other arm's and the visual ones) in each phase, mean over
+    seeds of the per-seed means, ± the mean within-seed std across rollouts; and, with matplotlib,
+    figure2.png with every memory group. Returns the table's path, or None without such cells."""
+    rows, figure = [], {}
+    for task in tasks:
+        runs = [r for r in cells.get((recipe, task, "interact"), []) if "attention_phases" in r]
+        if not runs:
+            continue
+        phases = list(dict.fromkeys(p for r in runs for p in r["attention_phases"]))
+        figure[task] = (runs, phases)
+        for phase in phases:
+            line = []
+            for arm in ("arm1", "arm2"):
+                stats = [r["attention_phases"][phase][arm] for r in runs if phase in r["attention_phases"]]
+                cls = [st["other_cls"][0] + st["visual_cls"][0] for st in stats]
+                spread = np.mean([np.hypot(st["other_cls"][1], st["visual_cls"][1]) for st in stats])
+                line.append(f"{np.mean(cls):.2f} ± {spread:.2f}")
+            n = sum(r["attention_phases"][phase]["arm1"]["visual"][2] for r in runs if phase in r["attention_phases"])
+            rows.append(f"| {task} | {phase} | {line[0]} | {line[1]} | {len(runs)} / {n} |")
+    if not rows:
+        return None
+    path = os.path.join(results, "figure2.md")
+    body = ["# Figure 2 across episodes (built by `python train.py experiment` from the InterACT cells' attention_phases)\n",
+            f"Each arm decoder's cross-attention share on the CLS tokens (the other arm's and the visual ones), recipe "
+            f"`{recipe}`, temporal ensembling: within each phase of each rollout the mean over steps, layers and "
+            "queries; then the mean over the rollouts of a seed, and over seeds. ± is the spread across rollouts "
+            "(within a seed, averaged over seeds). A phase runs from one subtask reached to the next.\n",
+            "| task | phase | arm1 (left) decoder | arm2 (right) decoder | seeds / rollouts |", "|---|---|---|---|---|", *rows, ""]
+    atomic_save("\n".join(body).encode(), path, save=_write_bytes)
+    plt = pyplot(f"{path} written; figure2.png")
+    if plt is not None:
+        fig, axes = plt.subplots(len(figure), 2, figsize=(9, 2.8 * len(figure)), squeeze=False)
+        for (task, (runs, phases)), row in zip(figure.items(), axes):
+            for ax, arm in zip(row, ("arm1", "arm2")):
+                for group in runs[0]["attention_phases"][phases[0]][arm]:
+                    values = [[r["attention_phases"][p][arm][group] for r in runs if p in r["attention_phases"]]
+                              for p in phases]  # per phase: [mean, std, n] of each seed
+                    ax.errorbar(range(len(phases)), [np.mean([v[0] for v in vs]) for vs in values],
+                                yerr=[np.mean([v[1] for v in vs]) for vs in values], marker="o", capsize=3, label=group)
+                ax.set_xticks(range(len(phases)))
+                ax.set_xticklabels(phases, fontsize=8)
+                ax.set_ylim(0, 1)
+                ax.set_title(f"{task}: {arm} ({'left' if arm == 'arm1' else 'right'}) decoder", fontsize=9)
+            row[0].set_ylabel("attention share")
+        axes[0][1].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(os.path.join(results, "figure2.png"), dpi=100)
+        plt.close(fig)
+    return path
+
+
+def plot_success(cells, tasks, path, recipe="cpu"):
+    """Table 1 as bars: per task and subtask, ACT and InterACT on `recipe` (mean, the seeds' spread as error
+    bars and each seed as a dot), the paper's figures as hatched bars beside them; temporal ensembling."""
     plt = pyplot(f"the tables are written; the plot {path}")
     if plt is None:
         return
-    variants = [v for v in VARIANTS if any((t, v) in cells for t in tasks)]
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3), squeeze=False)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3.2), squeeze=False)
+    colors = {"act": "tab:blue", "interact": "tab:orange"}
     for ax, task in zip(axes[0], tasks):
-        subs = sim_aloha.SUBTASKS[task]
-        for j, variant in enumerate(variants):
-            runs = cells.get((task, variant), [])
+        subs = np.arange(len(sim_aloha.SUBTASKS[task]))
+        for j, variant in enumerate(("act", "interact")):
+            runs = cells.get((recipe, task, variant), [])
+            x = subs + (2 * j - 1.5) * 0.2
             if runs:
-                stats = [mean_std([r["success"]["ensemble"][s] for r in runs]) for s in subs]
-                ax.bar(np.arange(len(subs)) + j / (len(variants) + 1), [m for m, _ in stats],
-                       1 / (len(variants) + 1), yerr=[s for _, s in stats], label=VARIANT_LABELS[variant])
-        ax.set_xticks(np.arange(len(subs)) + 0.4)
-        ax.set_xticklabels(subs)
-        ax.set_ylim(0, 100)
-        ax.set_title(f"{task} (temporal ensembling)", fontsize=9)
-    axes[0][0].set_ylabel("success (%)")
-    axes[0][-1].legend(fontsize=6)
-    fig.tight_layout()
+                values = np.array([[r["success"]["ensemble"][s] for s in sim_aloha.SUBTASKS[task]] for r in runs])
+                ax.bar(x, values.mean(0), 0.2, yerr=values.std(0, ddof=1) if len(runs) > 1 else None,
+                       color=colors[variant], label=f"{VARIANT_LABELS[variant]}, ours (dots: seeds)")
+                ax.plot(np.repeat(x[None], len(runs), 0).ravel(), values.ravel(), "k.", markersize=3)
+            ax.bar(x + 0.2, PAPER_TABLE1[variant][task], 0.2, color=colors[variant], alpha=0.35, hatch="//",
+                   label=f"{VARIANT_LABELS[variant]}, paper")
+        ax.set_xticks(subs)
+        ax.set_xticklabels(sim_aloha.SUBTASKS[task])
+        ax.set_ylim(0, 105)
+        ax.set_title(task.replace("_", " "), fontsize=10)
+    axes[0][0].set_ylabel("success (%), temporal ensembling")
+    legend = {label: handle for ax in axes[0] for handle, label in zip(*ax.get_legend_handles_labels())}
+    fig.legend(legend.values(), legend.keys(), loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
@@ -1130,10 +1457,10 @@ def benchmark_model(precisions, policies=("interact", "act"), overrides=None, la
         cfg = InterACTConfig.preset("cpu", **(overrides or {}))
         torch.manual_seed(0)
         model = Policy(MODELS[name](cfg)).model
-        optimizer = make_optimizer(model, cfg)
+        optimizer = make_optimizer(model, LEARNING_RATES["cpu"])
         r = report[name] = {"parameters_paper_M": round(sum(p.numel() for p in MODELS[name](InterACTConfig()).parameters()) / 1e6, 1),
                             "parameters_cpu_M": round(sum(p.numel() for p in model.parameters()) / 1e6, 2)}
-        b, (h, w), k = cfg.batch_size, cfg.image_size, cfg.chunk_size
+        b, (h, w), k = BATCH_SIZE, cfg.image_size, cfg.chunk_size
         batch = (torch.randn(b, 14), torch.rand(b, 1, 3, h, w), torch.randn(b, k, 14), torch.zeros(b, k, dtype=torch.bool))
         images = batch[1].flatten(0, 1).contiguous(memory_format=torch.channels_last)
         for precision in precisions:
@@ -1235,24 +1562,52 @@ def benchmark_data(gigabytes=6.0, steps=40, directory=os.path.join("runs", "benc
     results = {"dataset_gb": round(size_gb, 2), "episodes": n_episodes, "cameras": len(cams), "recorded": [480, 640],
                "trained_at": [120, 160], "policy": "act", "steps": steps}
     for workers in (0, 2):
-        out = os.path.join(directory, f"train_w{workers}")
-        cmd = [sys.executable, os.path.abspath(__file__), "train", "--data", directory, "--policy", "act",
-               "--cameras", *cams, "--image-size", "120", "160", "--steps", str(steps), "--log-every", "10",
-               "--save-every", str(steps), "--workers", str(workers), "--out", out]
-        proc, peak = subprocess.Popen(cmd, stdout=subprocess.DEVNULL), 0.0
-        while proc.poll() is None:
-            peak = max(peak, tree_rss_mb(proc.pid))
-            time.sleep(0.2)
-        if proc.returncode:
-            raise CommandError(f"benchmark training failed (exit {proc.returncode}): {' '.join(cmd)}")
-        log = [json.loads(line) for line in open(os.path.join(out, "log.jsonl"))]
-        first, last = log[0], log[-1]  # per-step average from the first logged step on, past the warm-up
-        ms = (last["ms_per_step"] * last["step"] - first["ms_per_step"] * first["step"]) / (last["step"] - first["step"])
+        peak, ms = peak_training(directory, os.path.join(directory, f"train_w{workers}"), cams, steps, workers)
         results[f"workers_{workers}"] = {"peak_rss_mb": round(peak), "ms_per_step": round(ms)}
         print(f"data: --workers {workers}: peak resident memory {peak:.0f} MiB (trainer + loaders), {ms:.0f} ms/step "
               f"(ACT, 4 cameras at 120x160, batch 8)")
     shutil.rmtree(directory)
     return results
+
+
+def peak_training(data, out, cameras, steps, workers):
+    """`train` ACT on `data` at 120x160 in a subprocess: its peak resident memory (MiB, with its loader
+    processes) and ms per step past the first logged step."""
+    cmd = [sys.executable, os.path.abspath(__file__), "train", "--data", data, "--policy", "act", "--cameras", *cameras,
+           "--image-size", "120", "160", "--steps", str(steps), "--log-every", "10", "--save-every", str(steps),
+           "--workers", str(workers), "--out", out, "--overwrite"]
+    proc, peak = subprocess.Popen(cmd, stdout=subprocess.DEVNULL), 0.0
+    while proc.poll() is None:
+        peak = max(peak, tree_rss_mb(proc.pid))
+        time.sleep(0.2)
+    if proc.returncode:
+        raise CommandError(f"benchmark training failed (exit {proc.returncode}): {' '.join(cmd)}")
+    log = [json.loads(line) for line in open(os.path.join(out, "log.jsonl"))]
+    first, last = log[0], log[-1]  # per-step average from the first logged step on, past the warm-up
+    return peak, (last["ms_per_step"] * last["step"] - first["ms_per_step"] * first["step"]) / (last["step"] - first["step"])
+
+
+def benchmark_lerobot(directory=os.path.join("runs", "benchmark_lerobot"), steps=40, reads=200):
+    """A LeRobot v3.0 dataset of the hub's ALOHA sim size (50 Transfer Cube episodes of 400 frames, 480x640
+    top camera; collected there once, kept): frames decoded per second at random (episode, step) places,
+    resized to 120x160 as training reads them, and training's peak resident memory and ms per step."""
+    if not os.path.isdir(directory):
+        collect("transfer_cube", 50, directory, image_size=(480, 640), format="lerobot")
+    data = EpisodeData(directory, ("top",), image_size=(120, 160))
+    g = torch.Generator().manual_seed(0)
+    items = data.sample_items(reads, g)
+    start = time.time()
+    for item in items:
+        data[item]
+    rate = reads / (time.time() - start)
+    size_mb = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(directory) for f in fs) / 1e6
+    peak, ms = peak_training(directory, os.path.join("runs", "benchmark_lerobot_train"), ("top",), steps, 0)
+    print(f"lerobot: {len(data.episodes)} episodes, {sum(data.lengths)} frames at 480x640, {size_mb:.0f} MB: "
+          f"{rate:.0f} frames/s decoded at random places (one a training item); training ACT at 120x160: peak "
+          f"resident memory {peak:.0f} MiB, {ms:.0f} ms/step ({8 * 1000 / ms:.0f} frames/s used)")
+    return {"episodes": len(data.episodes), "frames": int(sum(data.lengths)), "dataset_mb": round(size_mb),
+            "frames_per_s_decoded": round(rate, 1), "peak_rss_mb": round(peak), "ms_per_step": round(ms),
+            "frames_per_s_trained": round(8 * 1000 / ms, 1)}
 
 
 def benchmark(parts=("sim", "model", "eval"), json_path=os.path.join("runs", "benchmark.json")):
@@ -1269,6 +1624,8 @@ def benchmark(parts=("sim", "model", "eval"), json_path=os.path.join("runs", "be
         report["eval"] = benchmark_eval()
     if "data" in parts:
         report["data"] = benchmark_data()
+    if "lerobot" in parts:
+        report["lerobot"] = benchmark_lerobot()
     os.makedirs(os.path.dirname(json_path) or ".", exist_ok=True)
     write_json(json_path, report)
     print(f"benchmark: {json_path}")
@@ -1346,40 +1703,38 @@ def parse_args(argv):
     c.add_argument("--image-size", nargs=2, type=positive_int, default=list(InterACTConfig.preset("cpu").image_size),
                    metavar=("H", "W"), help="recorded image size (default: the cpu preset's)")
     c.add_argument("--episode-len", type=positive_int, default=400, help="control steps per episode (ACT's 400)")
+    c.add_argument("--format", choices=["episodes", "lerobot"], default="episodes",
+                   help="episodes: a directory of .npy arrays per episode (default); lerobot: a LeRobot v3.0 dataset")
     c.add_argument("--noise", type=float, default=0.0,
                    help="std (m) of the scripted waypoint jitter; default 0: only object poses vary, as in ACT")
 
     t = sub.add_parser("train", help="train a policy on a directory of episodes")
     add_precision_and_device(t)
-    t.add_argument("--data", required=True, help="directory of episodes: collect's episode directories, or ACT/ALOHA .hdf5 files")
+    t.add_argument("--data", required=True, help="directory of episodes: collect's episode directories, ACT/ALOHA .hdf5 "
+                                                 "files, or a LeRobot dataset (v2.1, v3.0)")
     t.add_argument("--policy", choices=sorted(MODELS), default="interact", help="InterACT or the ACT baseline")
     t.add_argument("--no-cls", action="store_true", help="Table 2 ablation: no CLS tokens to the decoder")
     t.add_argument("--no-cross-segment", action="store_true", help="Table 2 ablation: no cross-segment encoder")
     t.add_argument("--no-sync", action="store_true", help="Table 2 ablation: no synchronization block")
-    t.add_argument("--own-joint-dropout", type=non_negative_float, metavar="P",
-                   help="ours, not the paper's: hide each arm decoder's own joint tokens from it in a fraction P of "
-                        "the training samples (default: the preset's, 0.5 at cpu, 0 at paper and tiny; ACT ignores it)")
-    t.add_argument("--image-shift", type=non_negative_int, metavar="PIXELS",
-                   help="ours, not the paper's: while training, move each image by a random offset of up to PIXELS "
-                        "along each axis, edges repeated (DrQ's random shift; default 0)")
-    t.add_argument("--backbone-layers", type=int, choices=[1, 2, 3, 4], metavar="N",
-                   help="ours, not the paper's: ResNet18's stages kept, 4 (default: stride 32) or 3 (stride 16, "
-                        "a 4x finer feature map)")
-    t.add_argument("--lr-schedule", choices=LR_SCHEDULES,
-                   help="ours, not the paper's: cosine decays every learning rate to 0 over --steps (default: the "
-                        "preset's, cosine at cpu, constant at paper and tiny)")
+    t.add_argument("--recipe", choices=["cpu", "paper"],
+                   help="training recipe: cpu (a cosine rate, own-joint dropout 0.5; the cpu preset's own) or paper "
+                        "(a constant rate, no own-joint dropout); default: the preset's own")
     t.add_argument("--preset", choices=["cpu", "paper", "tiny"], default="cpu", help="model size (interact.py presets)")
-    t.add_argument("--steps", type=positive_int, default=3000, help="total optimiser steps")
+    t.add_argument("--steps", type=positive_int, default=CPU_STEPS,
+                   help=f"total optimiser steps (default {CPU_STEPS}, the main job's; the cosine rate ends at the last)")
     t.add_argument("--seed", type=int, default=0, help="seed of initialisation, batches and noise")
-    t.add_argument("--batch-size", type=positive_int, help="per process (default: the preset's, 8)")
-    t.add_argument("--lr", type=positive_float, help="learning rate of every parameter (default: the preset's)")
+    t.add_argument("--batch-size", type=positive_int, help=f"per process (default {BATCH_SIZE})")
+    t.add_argument("--lr", type=positive_float, help="learning rate of every parameter (default: the preset's, "
+                                                    "1e-4 at cpu and tiny, 1e-5 at paper)")
     t.add_argument("--cameras", nargs="+", default=["top"], help="cameras the policy sees, by name (e.g. cam_high cam_left_wrist)")
     t.add_argument("--image-size", nargs=2, type=positive_int, metavar=("H", "W"),
                    help="resize frames to H W on load, e.g. 120 160 for 480x640 recordings (default: as recorded)")
     t.add_argument("--workers", type=non_negative_int, default=0, help="loader processes reading frames ahead (0: in the trainer)")
     t.add_argument("--backbone-weights", help="a torchvision ResNet18 state-dict file (e.g. ImageNet) to start the backbone from")
     t.add_argument("--out", default="runs/train", help="directory for checkpoint.pt and log.jsonl")
-    t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
+    resume = t.add_mutually_exclusive_group()
+    resume.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
+    resume.add_argument("--overwrite", action="store_true", help="replace a checkpoint already in --out (else an error)")
     t.add_argument("--save-every", type=positive_int, default=500, help="checkpoint every N steps (and at the end)")
     t.add_argument("--log-every", type=positive_int, default=100, help="progress line every N steps")
 
@@ -1407,31 +1762,39 @@ def parse_args(argv):
                    help="run the policy through torch.compile (needs a C++ compiler), for a robot's batch-1 latency: "
                         "the first query compiles, 10-35 s; a batched eval pads ended episodes and is slower")
 
+    pr = sub.add_parser("probe", help="what a model reads: joint identity, attention shares, own-state readback and "
+                                      "(a checkpoint) how its arms follow a moved object")
+    pr.add_argument("--ckpt", help="a checkpoint.pt (default: both policies untrained at the cpu preset)")
+    pr.add_argument("--task", choices=sim_aloha.TASKS, default="transfer_cube", help="sim task, and its demonstrations")
+    pr.add_argument("--data", help="demonstrations whose frames are probed (default: runs/data/<task>, collected if missing)")
+    pr.add_argument("--rollouts", type=non_negative_int, default=8, help="seeds of the follow probe, 4 rollouts each")
+    pr.add_argument("--json", help="write the figures here")
+
     x = sub.add_parser("experiment", help="Table 1 and Table 2 at reduced scale, cell by cell, resumable")
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
-    x.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
-                   help="the paper's recipe (a constant rate, no own-joint dropout): act, interact, Table 2's "
-                        "ablations no_cls / no_cross_segment / no_sync, and no_cvae; the cpu preset's recipe (ours: "
-                        "a cosine rate, own-joint dropout 0.5): act_cosine and joint_dropout_cosine, and no_cls_cpu "
-                        "(the no-CLS ablation on it); each of ours "
-                        "alone on the paper's recipe: interact_cosine, joint_dropout, act_shift and interact_shift "
-                        "(4-pixel random-shift augmentation), act_s16 and interact_s16 (ResNet18 to layer3, a "
-                        "stride-16 feature map); default: all")
+    x.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=["act", "interact"],
+                   help="act, interact (Table 1); Table 2's ablations no_cls, no_cross_segment, no_sync; no_cvae; "
+                        "no_joint_dropout (the cpu recipe without its own-joint dropout); default: act interact")
+    x.add_argument("--recipe", choices=sorted(RECIPES), default="cpu",
+                   help="how the cells are trained: cpu (the cpu preset's, default) or paper (a constant rate, no "
+                        "own-joint dropout)")
     x.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (the paper: 3)")
     x.add_argument("--steps", type=positive_int, help=f"training steps per cell (default {CPU_STEPS}, the committed "
                                                       "results' own, so that a plain run continues them; smoke 4)")
     x.add_argument("--demos", type=positive_int, help="scripted demonstrations per task (default 50; smoke 2)")
     x.add_argument("--eval-episodes", type=positive_int, help="rollouts per cell and mode (default 50; smoke 2)")
-    x.add_argument("--results", help="result files and tables (default: results/ beside train.py; smoke: "
-                                     "<out>/results_smoke)")
+    x.add_argument("--results", help="result files and tables (default: <out>/results; smoke: <out>/results_smoke); "
+                                     "the committed ones are in results/")
+    x.add_argument("--redo", action="store_true", help="replace a result made with other settings (else an error)")
     x.add_argument("--out", default="runs", help="demonstrations and checkpoints (default: runs/)")
     x.add_argument("--smoke", action="store_true", help="every cell at toy size (tiny preset), in a few minutes")
     x.add_argument("--tables-only", action="store_true", help="only rebuild the tables from the result files")
     add_precision_and_device(x)
 
     bm = sub.add_parser("benchmark", help="sim, model and evaluation speed on this machine (printed and JSON)")
-    bm.add_argument("--parts", nargs="+", choices=["sim", "model", "eval", "data"], default=["sim", "model", "eval"],
-                    help="what to measure (default: sim model eval; data writes and deletes a 6 GB synthetic recording)")
+    bm.add_argument("--parts", nargs="+", choices=["sim", "model", "eval", "data", "lerobot"], default=["sim", "model", "eval"],
+                    help="what to measure (default: sim model eval; data writes and deletes a 6 GB synthetic recording; "
+                         "lerobot collects a 480x640 LeRobot dataset of 50 episodes once, into runs/benchmark_lerobot)")
     bm.add_argument("--json", default=os.path.join("runs", "benchmark.json"), help="where the figures go")
     args = p.parse_args(argv)
     if getattr(args, "task", None) not in (None, *sim_aloha.TASKS):
@@ -1449,17 +1812,14 @@ def main(argv=None):
     try:
         if args.command == "collect":
             collect(args.task, args.episodes, args.out, tuple(args.cameras), tuple(args.image_size), args.noise,
-                    episode_len=args.episode_len)
+                    episode_len=args.episode_len, format=args.format)
         elif args.command == "train":
             train(args.data, policy_name=args.policy, out=args.out, steps=args.steps, preset=args.preset,
                   seed=args.seed, cameras=args.cameras, batch_size=args.batch_size, lr=args.lr, no_cls=args.no_cls,
                   no_cross_segment=args.no_cross_segment, no_sync=args.no_sync, resume=args.resume,
                   save_every=args.save_every, log_every=args.log_every, device=args.device, precision=args.precision,
                   image_size=args.image_size, workers=args.workers, backbone_weights=args.backbone_weights,
-                  overrides={name: value for name, value in (("own_joint_dropout", args.own_joint_dropout),
-                                                             ("image_shift", args.image_shift),
-                                                             ("lr_schedule", args.lr_schedule),
-                                                             ("backbone_layers", args.backbone_layers)) if value is not None})
+                  recipe=args.recipe, overwrite=args.overwrite)
         elif args.command == "eval":
             evaluate(args.ckpt, args.episodes, args.task, "chunk" if args.chunk_exec else "ensemble", args.chunk_steps,
                      args.episode_len, args.m, out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"),
@@ -1467,21 +1827,23 @@ def main(argv=None):
                      batch=args.batch, device=args.device, precision=args.precision, compile=args.compile)
         elif args.command == "experiment":
             small = args.smoke
-            results = args.results or (os.path.join(args.out, "results_smoke") if small else
-                                       os.path.join(HERE, "results"))
+            results = args.results or os.path.join(args.out, "results_smoke" if small else "results")
             if args.tables_only:
                 paths = write_tables(results)
             else:
-                paths = experiment(args.tasks, args.variants, args.seeds, args.steps or (4 if small else CPU_STEPS), results,
-                                   args.out, args.demos or (2 if small else 50),
-                                   args.eval_episodes or (2 if small else 50), small, args.precision, args.device)
+                paths = experiment(args.tasks, args.variants, args.seeds, args.steps or (4 if small else CPU_STEPS),
+                                   args.recipe, results, args.out, args.demos or (2 if small else 50),
+                                   args.eval_episodes or (2 if small else 50), small, args.precision, args.device,
+                                   args.redo)
             print("tables: " + ", ".join(paths.values()))
+        elif args.command == "probe":
+            probe(args.ckpt, args.task, args.data, args.rollouts, args.json)
         elif args.command == "benchmark":
             benchmark(args.parts, args.json)
         else:
             main_job(args.main_out or "runs", bool(args.main_smoke), args.main_seed or 0, args.main_steps,
                      precision=args.main_precision or "auto", device=args.main_device or "auto")
-    except CommandError as e:
+    except (CommandError, lerobot_dataset.DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
 

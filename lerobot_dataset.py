@@ -1,0 +1,384 @@
+"""LeRobot datasets, read and written without the LeRobot library: the format of the hub's ALOHA data (the
+paper's sim human demonstrations, and most shared real ALOHA recordings).
+
+Two versions are in use, both read here:
+    v2.1  one parquet file and one mp4 per camera per episode; episode metadata in meta/episodes.jsonl
+    v3.0  many episodes per parquet and per mp4; episode metadata in meta/episodes/*/*.parquet
+The version is meta/info.json's "codebase_version". An episode is an object with names(), shape(name) and
+read(name, start, stop) under train.py's names: "observations/qpos" (observation.state), "action" and
+"observations/images/<cam>" (observation.images.<cam>, a "video" or an "image" feature). Only the
+low-dimensional columns are read up front; a frame is decoded when asked for, from the video at its
+timestamp (the nearest frame, within half a frame) or from its PNG bytes.
+
+LeRobotWriter writes train.py collect's episodes as a v3.0 dataset (v2.1 too, for readers of lerobot 0.3):
+parquet data, an AV1 mp4 per camera (a keyframe every 2 frames, as LeRobot encodes), info.json, the episodes
+and tasks parquet files, stats.json.
+
+Needs pyarrow (parquet) and PyAV (video and PNG decoding, AV1 encoding), both optional for the rest of the
+project: each is imported where it is used, with a one-line error naming it when missing.
+"""
+import fractions
+import io
+import json
+import os
+import shutil
+
+import numpy as np
+
+VERSIONS = ("v2.1", "v3.0")
+CHUNKS_SIZE = 1000  # files per chunk directory (LeRobot's)
+STATE, ACTION, IMAGES = "observation.state", "action", "observation.images."
+MOTORS = [f"{side}_{j}" for side in ("left", "right") for j in
+          ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")]
+
+
+class DatasetError(ValueError):
+    """A one-line message naming the dataset, the file or the value at fault."""
+
+
+def pyarrow_parquet():
+    try:
+        import pyarrow
+        import pyarrow.parquet
+    except ImportError:
+        raise DatasetError("reading or writing a LeRobot dataset needs pyarrow (pip install pyarrow)")
+    return pyarrow, pyarrow.parquet
+
+
+def pyav():
+    try:
+        import av
+    except ImportError:
+        raise DatasetError("LeRobot datasets' frames are decoded (and written) with PyAV (pip install av)")
+    return av
+
+
+def is_lerobot(directory):
+    """Whether `directory` looks like a LeRobot dataset (it has a meta/ folder)."""
+    return os.path.isdir(os.path.join(directory, "meta"))
+
+
+def read_info(root):
+    path = os.path.join(root, "meta", "info.json")
+    if not os.path.isfile(path):
+        raise DatasetError(f"{root} has a meta/ folder but no meta/info.json: not a LeRobot dataset")
+    with open(path) as f:
+        info = json.load(f)
+    version = info.get("codebase_version")
+    if version not in VERSIONS:
+        raise DatasetError(f"{path}: codebase_version {version!r} is not supported, expected one of {list(VERSIONS)} "
+                           f"(LeRobot's converters bring older datasets to v2.1 and v3.0)")
+    return info
+
+
+def open_episodes(root):
+    """[LeRobotEpisode, ...] of the dataset at `root`, in episode order, from its episode metadata."""
+    info = read_info(root)
+    _, pq = pyarrow_parquet()
+    if info["codebase_version"] == "v2.1":
+        with open(os.path.join(root, "meta", "episodes.jsonl")) as f:
+            rows = [json.loads(line) for line in f if line.strip()]
+    else:
+        files = sorted(os.path.join(d, f) for d, _, fs in os.walk(os.path.join(root, "meta", "episodes"))
+                       for f in fs if f.endswith(".parquet"))
+        if not files:
+            raise DatasetError(f"{root}: no meta/episodes/*/*.parquet, the episode metadata of a v3.0 dataset")
+        rows = [r for path in files for r in pq.read_table(path).to_pylist()]
+    cache = {}  # a data file's low-dimensional columns, read once for all its episodes
+    return [LeRobotEpisode(root, info, row, cache) for row in sorted(rows, key=lambda r: r["episode_index"])]
+
+
+def read_stats(root):
+    """meta/stats.json's mean and std of observation.state and action, or None."""
+    path = os.path.join(root, "meta", "stats.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        stats = json.load(f)
+    if not all(k in stats and {"mean", "std"} <= set(stats[k]) for k in (STATE, ACTION)):
+        return None
+    return {f"{name}_{m}": np.asarray(stats[key][m], np.float32) for name, key in (("qpos", STATE), ("action", ACTION))
+            for m in ("mean", "std")}
+
+
+class LeRobotEpisode:
+    """One episode of a LeRobot dataset, with the interface of train.py's episode files."""
+
+    def __init__(self, root, info, row, cache):
+        self.root, self.info, self.index, self.cache = root, info, int(row["episode_index"]), cache
+        self.path = f"{root} (episode {self.index})"
+        self.length, self.fps = int(row["length"]), float(info["fps"])
+        self.v3 = info["codebase_version"] == "v3.0"
+        self.row = row
+        self.cameras = {key[len(IMAGES):]: key for key, f in info["features"].items()
+                        if key.startswith(IMAGES) and f["dtype"] in ("video", "image")}
+        self.videos, self.pid = {}, None  # open containers, per process (a loader worker opens its own)
+        self.frames = None  # this episode's rows of the data file: low-dimensional columns
+
+    def __getstate__(self):  # to a loader process: without open files
+        return {**self.__dict__, "videos": {}, "pid": None}
+
+    # -- train.py's episode interface
+
+    def names(self):
+        return ["observations/qpos", "action", *(f"observations/images/{c}" for c in self.cameras)]
+
+    def shape(self, name):
+        if name in ("observations/qpos", "action"):
+            return (self.length, self.info["features"][STATE if name != "action" else ACTION]["shape"][0])
+        feature = self.info["features"][self.key(name)]
+        shape, names = feature["shape"], feature.get("names") or []
+        h, w = (shape[1], shape[2]) if names[:1] == ["channels"] or (shape[0] == 3 and shape[2] != 3) else shape[:2]
+        return (self.length, h, w, 3)
+
+    def read(self, name, start=None, stop=None):
+        start, stop = start or 0, self.length if stop is None else stop
+        if name in ("observations/qpos", "action"):
+            return self.data()[STATE if name != "action" else ACTION][start:stop]
+        key = self.key(name)
+        return np.stack([self.frame(key, t) for t in range(start, stop)])
+
+    # -- reading
+
+    def key(self, name):
+        cam = name.rsplit("/", 1)[-1]
+        if cam not in self.cameras:
+            raise DatasetError(f"{self.path} has no camera {cam!r}; it has {sorted(self.cameras)}")
+        return self.cameras[cam]
+
+    def data_file(self):
+        if self.v3:
+            chunk, file = self.row["data/chunk_index"], self.row["data/file_index"]
+            return self.info["data_path"].format(chunk_index=chunk, file_index=file)
+        return self.info["data_path"].format(episode_chunk=self.index // CHUNKS_SIZE, episode_index=self.index)
+
+    def data(self):
+        """{column: array} of this episode's rows: state and action (T, 14) float32, timestamp (T,)."""
+        if self.frames is None:
+            path = os.path.join(self.root, self.data_file())
+            if path not in self.cache:
+                if not os.path.isfile(path):
+                    raise DatasetError(f"{self.path}: its data file {path} does not exist")
+                _, pq = pyarrow_parquet()
+                table = pq.read_table(path, columns=[STATE, ACTION, "timestamp", "episode_index", "index"])
+                self.cache[path] = {c: np.asarray(table.column(c).to_pylist()) for c in table.column_names}
+            columns = self.cache[path]
+            if self.v3:
+                lo, hi = int(self.row["dataset_from_index"]), int(self.row["dataset_to_index"])
+                rows = np.flatnonzero((columns["index"] >= lo) & (columns["index"] < hi))
+                if len(rows) != hi - lo or len(rows) != self.length:
+                    raise DatasetError(f"{self.path}: rows {lo}..{hi} (index) of {self.length} frames expected in {path}, "
+                                       f"which holds index {columns['index'].min()}..{columns['index'].max() + 1}")
+            else:
+                rows = np.flatnonzero(columns["episode_index"] == self.index)
+                if len(rows) != self.length:
+                    raise DatasetError(f"{self.path}: {self.length} frames expected in {path}, it has {len(rows)}")
+            self.frames = {STATE: columns[STATE][rows].astype(np.float32), ACTION: columns[ACTION][rows].astype(np.float32),
+                           "timestamp": columns["timestamp"][rows].astype(np.float64)}
+        return self.frames
+
+    def frame(self, key, t):
+        """Frame t of camera `key`, (H, W, 3) uint8."""
+        if self.info["features"][key]["dtype"] == "image":
+            return self.image_frame(key, t)
+        if self.pid != os.getpid():
+            self.videos, self.pid = {}, os.getpid()
+        if key not in self.videos:
+            if self.v3:
+                chunk, file = self.row[f"videos/{key}/chunk_index"], self.row[f"videos/{key}/file_index"]
+                rel = self.info["video_path"].format(video_key=key, chunk_index=chunk, file_index=file)
+                offset = float(self.row[f"videos/{key}/from_timestamp"])
+            else:
+                rel = self.info["video_path"].format(episode_chunk=self.index // CHUNKS_SIZE, video_key=key,
+                                                     episode_index=self.index)
+                offset = 0.0
+            path = os.path.join(self.root, rel)
+            if not os.path.isfile(path):
+                raise DatasetError(f"{self.path}: its video {path} does not exist")
+            container = pyav().open(path)
+            self.videos[key] = (container, container.streams.video[0], offset, path)
+        container, stream, offset, path = self.videos[key]
+        return nearest_frame(container, stream, offset + float(self.data()["timestamp"][t]), 0.5 / self.fps, path)
+
+    def image_frame(self, key, t):
+        _, pq = pyarrow_parquet()
+        path = os.path.join(self.root, self.data_file())
+        column = pq.read_table(path, columns=[key, "episode_index", "frame_index"])
+        pa, _ = pyarrow_parquet()
+        rows = column.filter(pa.array((np.asarray(column.column("episode_index")) == self.index)
+                                      & (np.asarray(column.column("frame_index")) == t)))
+        if rows.num_rows != 1:
+            raise DatasetError(f"{self.path}: frame {t} of {key} not found in {path}")
+        return decode_png(rows.column(key)[0].as_py()["bytes"], path)
+
+
+def nearest_frame(container, stream, time, tolerance, path):
+    """The frame of `stream` nearest to `time` (s): seek back to the keyframe at or before it, decode forward.
+    An error if none is within `tolerance` (half a frame: v3.0's summed offsets drift a little in long files)."""
+    container.seek(max(0, int(round(time / stream.time_base))), stream=stream, backward=True, any_frame=False)
+    best = None
+    for frame in container.decode(stream):
+        gap = frame.time - time
+        if best is None or abs(gap) < abs(best[0]):
+            best = (gap, frame)
+        if gap > tolerance:
+            break
+    if best is None or abs(best[0]) > tolerance:
+        found = "no frame" if best is None else f"the nearest at {time + best[0]:.4f} s"
+        raise DatasetError(f"{path}: no frame within {tolerance:.4f} s of {time:.4f} s ({found})")
+    return best[1].to_ndarray(format="rgb24")
+
+
+def decode_png(data, path):
+    av = pyav()
+    with av.open(io.BytesIO(data), format="png_pipe") as container:
+        for frame in container.decode(video=0):
+            return frame.to_ndarray(format="rgb24")
+    raise DatasetError(f"{path}: an image feature's bytes hold no PNG frame")
+
+
+# ----------------------------------------------------------------------------------------------------
+# Writing
+
+
+class LeRobotWriter:
+    """Episodes ({"observations/qpos", "action": (T, 14), "observations/images/<cam>": (T, H, W, 3) uint8}) ->
+    a LeRobot dataset at `root`, written into root.tmp and renamed when closed, so a killed run leaves none."""
+
+    def __init__(self, root, task, cameras, image_size, fps=50, version="v3.0", robot_type="aloha"):
+        if version not in VERSIONS:
+            raise DatasetError(f"version must be one of {list(VERSIONS)}, got {version!r}")
+        pyarrow_parquet(), pyav()
+        self.root, self.tmp, self.task, self.cameras, self.fps, self.version = root, root + ".tmp", task, cameras, fps, version
+        self.h, self.w = image_size
+        self.robot_type = robot_type
+        shutil.rmtree(self.tmp, ignore_errors=True)
+        os.makedirs(os.path.join(self.tmp, "meta"))
+        self.episodes, self.rows, self.total = [], [], 0
+        self.sums = {k: [] for k in (STATE, ACTION)}
+        self.pixels = {c: [] for c in cameras}  # a frame in ten, for the camera stats
+        self.video = {}  # v3.0: one open mp4 per camera, every episode appended
+        self.data_path = ("data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet" if version == "v3.0" else
+                          "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet")
+        self.video_path = ("videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4" if version == "v3.0" else
+                           "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4")
+
+    def open_video(self, path):
+        os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1's banner and warnings off; errors still print
+        av = pyav()
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        container = av.open(path, "w")
+        stream = container.add_stream("libsvtav1", rate=self.fps, options={"g": "2", "crf": "30", "preset": "12"})
+        stream.width, stream.height, stream.pix_fmt = self.w, self.h, "yuv420p"
+        stream.time_base = fractions.Fraction(1, self.fps)
+        return container, stream
+
+    def add(self, episode):
+        e, qpos, action = len(self.episodes), episode["observations/qpos"], episode["action"]
+        t = len(action)
+        from_timestamp = self.total / self.fps if self.version == "v3.0" else 0.0  # where it starts in its mp4
+        for cam in self.cameras:
+            key = IMAGES + cam
+            frames = episode[f"observations/images/{cam}"]
+            if self.version == "v3.0":
+                if key not in self.video:
+                    self.video[key] = self.open_video(os.path.join(self.tmp, self.video_path.format(
+                        video_key=key, chunk_index=0, file_index=0)))
+                container, stream = self.video[key]
+            else:
+                container, stream = self.open_video(os.path.join(self.tmp, self.video_path.format(
+                    episode_chunk=e // CHUNKS_SIZE, video_key=key, episode_index=e)))
+            av, first = pyav(), round(from_timestamp * self.fps)  # the frames' numbers in their file
+            for n, image in enumerate(frames):
+                frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
+                frame.pts = first + n  # in the stream's time base, 1 / fps
+                container.mux(stream.encode(frame))
+            if self.version != "v3.0":
+                container.mux(stream.encode())
+                container.close()
+            self.pixels[cam].append(frames[::10].reshape(-1, 3) / 255.0)
+        rows = {STATE: qpos.astype(np.float32), ACTION: action.astype(np.float32),
+                "timestamp": (np.arange(t) / self.fps).astype(np.float32), "frame_index": np.arange(t),
+                "episode_index": np.full(t, e), "index": self.total + np.arange(t), "task_index": np.zeros(t, np.int64),
+                "next.done": np.arange(t) == t - 1}
+        self.rows.append(rows)
+        for k in self.sums:
+            self.sums[k].append(rows[k])
+        meta = {"episode_index": e, "tasks": [self.task], "length": t}
+        if self.version == "v3.0":
+            meta.update({"data/chunk_index": 0, "data/file_index": 0, "dataset_from_index": self.total,
+                         "dataset_to_index": self.total + t, "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
+            for cam in self.cameras:
+                meta.update({f"videos/{IMAGES + cam}/chunk_index": 0, f"videos/{IMAGES + cam}/file_index": 0,
+                             f"videos/{IMAGES + cam}/from_timestamp": from_timestamp,
+                             f"videos/{IMAGES + cam}/to_timestamp": from_timestamp + t / self.fps})
+        else:
+            self.write_rows([rows], self.data_path.format(episode_chunk=e // CHUNKS_SIZE, episode_index=e))
+        self.episodes.append(meta)
+        self.total += t
+
+    def write_rows(self, rows, rel):
+        pa, pq = pyarrow_parquet()
+        path = os.path.join(self.tmp, rel)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        columns = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+        arrays = {k: (pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), v.shape[1]) if v.ndim == 2 else pa.array(v))
+                  for k, v in columns.items()}
+        pq.write_table(pa.table(arrays), path)
+
+    def features(self):
+        low = {"dtype": "float32", "shape": [14], "names": {"motors": MOTORS}}
+        video_info = {"video.height": self.h, "video.width": self.w, "video.codec": "av1", "video.pix_fmt": "yuv420p",
+                      "video.is_depth_map": False, "video.fps": self.fps, "video.channels": 3, "has_audio": False}
+        scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}
+        return {STATE: low, ACTION: low,
+                **{IMAGES + c: {"dtype": "video", "shape": [self.h, self.w, 3], "names": ["height", "width", "channels"],
+                                "info": video_info} for c in self.cameras},
+                "timestamp": scalar("float32"), "frame_index": scalar("int64"), "episode_index": scalar("int64"),
+                "index": scalar("int64"), "task_index": scalar("int64"), "next.done": scalar("bool")}
+
+    def close(self):
+        pa, pq = pyarrow_parquet()
+        for container, stream in self.video.values():
+            container.mux(stream.encode())
+            container.close()
+        meta = os.path.join(self.tmp, "meta")
+        n = len(self.episodes)
+        info = {"codebase_version": self.version, "robot_type": self.robot_type, "total_episodes": n,
+                "total_frames": self.total, "total_tasks": 1, "chunks_size": CHUNKS_SIZE, "fps": self.fps,
+                "splits": {"train": f"0:{n}"}, "data_path": self.data_path, "video_path": self.video_path,
+                "features": self.features()}
+        if self.version == "v3.0":
+            info.update({"data_files_size_in_mb": 100, "video_files_size_in_mb": 200})
+            self.write_rows(self.rows, self.data_path.format(chunk_index=0, file_index=0))
+            columns = {k: [e[k] for e in self.episodes] for k in self.episodes[0]}
+            os.makedirs(os.path.join(meta, "episodes", "chunk-000"))
+            pq.write_table(pa.table(columns), os.path.join(meta, "episodes", "chunk-000", "file-000.parquet"))
+            # the task string is the table's index, as pandas writes it (LeRobot reads it with pandas)
+            pandas = {"index_columns": ["task"], "column_indexes": [], "pandas_version": "2.2.0", "creator": {},
+                      "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+                                   "numpy_type": "int64", "metadata": None},
+                                  {"name": "task", "field_name": "task", "pandas_type": "unicode",
+                                   "numpy_type": "object", "metadata": None}]}
+            table = pa.table({"task_index": pa.array([0], pa.int64()), "task": pa.array([self.task])})
+            pq.write_table(table.replace_schema_metadata({"pandas": json.dumps(pandas)}), os.path.join(meta, "tasks.parquet"))
+        else:
+            with open(os.path.join(meta, "episodes.jsonl"), "w") as f:
+                f.writelines(json.dumps(e) + "\n" for e in self.episodes)
+            with open(os.path.join(meta, "tasks.jsonl"), "w") as f:
+                f.write(json.dumps({"task_index": 0, "task": self.task}) + "\n")
+        stats = {}
+        for k, parts in self.sums.items():
+            v = np.concatenate(parts).astype(np.float64)
+            stats[k] = {"min": v.min(0).tolist(), "max": v.max(0).tolist(), "mean": v.mean(0).tolist(),
+                        "std": v.std(0).tolist(), "count": [len(v)]}
+        for cam, parts in self.pixels.items():
+            v = np.concatenate(parts)
+            stats[IMAGES + cam] = {m: getattr(v, m)(0).reshape(3, 1, 1).tolist() for m in ("min", "max", "mean", "std")}
+            stats[IMAGES + cam]["count"] = [len(v)]
+        with open(os.path.join(meta, "info.json"), "w") as f:
+            json.dump(info, f, indent=4)
+        with open(os.path.join(meta, "stats.json"), "w") as f:
+            json.dump(stats, f, indent=4)
+        shutil.rmtree(self.root, ignore_errors=True)
+        os.rename(self.tmp, self.root)

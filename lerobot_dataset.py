@@ -256,7 +256,7 @@ class LeRobotWriter:
         os.makedirs(os.path.join(self.tmp, "meta"))
         self.episodes, self.rows, self.total = [], [], 0
         self.sums = {k: [] for k in (STATE, ACTION)}
-        self.pixels = {c: [] for c in cameras}  # a frame in ten, for the camera stats
+        self.pixels = {c: [] for c in cameras}  # per episode: min, max, sum, sum of squares, count (camera stats)
         self.video = {}  # v3.0: one open mp4 per camera, every episode appended
         self.data_path = ("data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet" if version == "v3.0" else
                           "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet")
@@ -296,7 +296,8 @@ class LeRobotWriter:
             if self.version != "v3.0":
                 container.mux(stream.encode())
                 container.close()
-            self.pixels[cam].append(frames[::10].reshape(-1, 3) / 255.0)
+            sample = frames[::10, ::4, ::4].reshape(-1, 3) / 255.0  # a frame in ten, a pixel in 16: (n, 3)
+            self.pixels[cam].append([sample.min(0), sample.max(0), sample.sum(0), (sample ** 2).sum(0), len(sample)])
         rows = {STATE: qpos.astype(np.float32), ACTION: action.astype(np.float32),
                 "timestamp": (np.arange(t) / self.fps).astype(np.float32), "frame_index": np.arange(t),
                 "episode_index": np.full(t, e), "index": self.total + np.arange(t), "task_index": np.zeros(t, np.int64),
@@ -372,10 +373,13 @@ class LeRobotWriter:
             v = np.concatenate(parts).astype(np.float64)
             stats[k] = {"min": v.min(0).tolist(), "max": v.max(0).tolist(), "mean": v.mean(0).tolist(),
                         "std": v.std(0).tolist(), "count": [len(v)]}
-        for cam, parts in self.pixels.items():
-            v = np.concatenate(parts)
-            stats[IMAGES + cam] = {m: getattr(v, m)(0).reshape(3, 1, 1).tolist() for m in ("min", "max", "mean", "std")}
-            stats[IMAGES + cam]["count"] = [len(v)]
+        for cam, parts in self.pixels.items():  # per channel, (3, 1, 1), in [0, 1], as LeRobot's
+            lo, hi, total, squares, n = (np.min([p[0] for p in parts], 0), np.max([p[1] for p in parts], 0),
+                                         sum(p[2] for p in parts), sum(p[3] for p in parts), sum(p[4] for p in parts))
+            mean = total / n
+            stats[IMAGES + cam] = {name: v.reshape(3, 1, 1).tolist() for name, v in
+                                   (("min", lo), ("max", hi), ("mean", mean), ("std", np.sqrt(np.maximum(squares / n - mean ** 2, 0))))}
+            stats[IMAGES + cam]["count"] = [int(n)]
         with open(os.path.join(meta, "info.json"), "w") as f:
             json.dump(info, f, indent=4)
         with open(os.path.join(meta, "stats.json"), "w") as f:

@@ -1897,6 +1897,10 @@ def test_lerobot_round_trip_reads_back_and_trains(tmp_path, version):
             assert error < 3, (e, t, error)
     every = np.concatenate([ep["observations/qpos"] for ep in episodes])
     np.testing.assert_allclose(data.stats["qpos_mean"], every.mean(0), atol=1e-5)  # the dataset's stats.json
+    camera = json.load(open(os.path.join(root, "meta", "stats.json")))["observation.images.top"]
+    pixels = np.concatenate([ep["observations/images/top"][::10].reshape(-1, 3) for ep in episodes]) / 255
+    assert np.array(camera["mean"]).shape == (3, 1, 1)  # per channel, in [0, 1], from a frame in ten
+    np.testing.assert_allclose(np.array(camera["mean"]).ravel(), pixels.mean(0), atol=0.03)
     ckpt = train_py.train(root, policy_name="act", out=str(tmp_path / "run"), steps=2, preset="tiny")
     assert train_py.load_checkpoint(ckpt)["step"] == 2
 

@@ -84,8 +84,35 @@ def open_episodes(root):
         if not files:
             raise DatasetError(f"{root}: no meta/episodes/*/*.parquet, the episode metadata of a v3.0 dataset")
         rows = [r for path in files for r in pq.read_table(path).to_pylist()]
-    cache = {}  # a data file's low-dimensional columns, read once for all its episodes
-    return [LeRobotEpisode(root, info, row, cache) for row in sorted(rows, key=lambda r: r["episode_index"])]
+    cache, videos = {}, VideoFiles()  # shared by the episodes: a data file's columns, read once; open videos
+    return [LeRobotEpisode(root, info, row, cache, videos) for row in sorted(rows, key=lambda r: r["episode_index"])]
+
+
+class VideoFiles:
+    """The open video files of a dataset, at most `limit` at a time (the least recently used is closed): a
+    decoder holds several frames' buffers, so one per episode would make memory grow with the dataset. Per
+    process: a loader worker opens its own."""
+
+    def __init__(self, limit=4):
+        self.limit, self.open, self.pid = limit, {}, os.getpid()
+
+    def __getstate__(self):
+        return {"limit": self.limit, "open": {}, "pid": None}
+
+    def get(self, path):
+        """(container, its video stream) of the mp4 at `path`."""
+        if self.pid != os.getpid():
+            self.open, self.pid = {}, os.getpid()
+        if path in self.open:
+            self.open[path] = self.open.pop(path)  # now the most recently used
+        else:
+            if not os.path.isfile(path):
+                raise DatasetError(f"video {path} does not exist")
+            container = pyav().open(path)
+            self.open[path] = (container, container.streams.video[0])
+        while len(self.open) > self.limit:  # close the least recently used
+            self.open.pop(next(iter(self.open)))[0].close()
+        return self.open[path]
 
 
 def read_stats(root):
@@ -104,19 +131,15 @@ def read_stats(root):
 class LeRobotEpisode:
     """One episode of a LeRobot dataset, with the interface of train.py's episode files."""
 
-    def __init__(self, root, info, row, cache):
-        self.root, self.info, self.index, self.cache = root, info, int(row["episode_index"]), cache
+    def __init__(self, root, info, row, cache, videos):
+        self.root, self.info, self.index, self.cache, self.videos = root, info, int(row["episode_index"]), cache, videos
         self.path = f"{root} (episode {self.index})"
         self.length, self.fps = int(row["length"]), float(info["fps"])
         self.v3 = info["codebase_version"] == "v3.0"
         self.row = row
         self.cameras = {key[len(IMAGES):]: key for key, f in info["features"].items()
                         if key.startswith(IMAGES) and f["dtype"] in ("video", "image")}
-        self.videos, self.pid = {}, None  # open containers, per process (a loader worker opens its own)
         self.frames = None  # this episode's rows of the data file: low-dimensional columns
-
-    def __getstate__(self):  # to a loader process: without open files
-        return {**self.__dict__, "videos": {}, "pid": None}
 
     # -- train.py's episode interface
 
@@ -181,23 +204,16 @@ class LeRobotEpisode:
         """Frame t of camera `key`, (H, W, 3) uint8."""
         if self.info["features"][key]["dtype"] == "image":
             return self.image_frame(key, t)
-        if self.pid != os.getpid():
-            self.videos, self.pid = {}, os.getpid()
-        if key not in self.videos:
-            if self.v3:
-                chunk, file = self.row[f"videos/{key}/chunk_index"], self.row[f"videos/{key}/file_index"]
-                rel = self.info["video_path"].format(video_key=key, chunk_index=chunk, file_index=file)
-                offset = float(self.row[f"videos/{key}/from_timestamp"])
-            else:
-                rel = self.info["video_path"].format(episode_chunk=self.index // CHUNKS_SIZE, video_key=key,
-                                                     episode_index=self.index)
-                offset = 0.0
-            path = os.path.join(self.root, rel)
-            if not os.path.isfile(path):
-                raise DatasetError(f"{self.path}: its video {path} does not exist")
-            container = pyav().open(path)
-            self.videos[key] = (container, container.streams.video[0], offset, path)
-        container, stream, offset, path = self.videos[key]
+        if self.v3:
+            chunk, file = self.row[f"videos/{key}/chunk_index"], self.row[f"videos/{key}/file_index"]
+            rel = self.info["video_path"].format(video_key=key, chunk_index=chunk, file_index=file)
+            offset = float(self.row[f"videos/{key}/from_timestamp"])  # where the episode starts in the file
+        else:
+            rel = self.info["video_path"].format(episode_chunk=self.index // CHUNKS_SIZE, video_key=key,
+                                                 episode_index=self.index)
+            offset = 0.0
+        path = os.path.join(self.root, rel)
+        container, stream = self.videos.get(path)
         return nearest_frame(container, stream, offset + float(self.data()["timestamp"][t]), 0.5 / self.fps, path)
 
     def image_frame(self, key, t):

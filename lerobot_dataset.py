@@ -76,6 +76,8 @@ def open_episodes(root):
     info = read_info(root)
     _, pq = pyarrow_parquet()
     if info["codebase_version"] == "v2.1":
+        if not os.path.isfile(os.path.join(root, "meta", "episodes.jsonl")):
+            raise DatasetError(f"{root}: no meta/episodes.jsonl, the episode metadata of a v2.1 dataset")
         with open(os.path.join(root, "meta", "episodes.jsonl")) as f:
             rows = [json.loads(line) for line in f if line.strip()]
     else:

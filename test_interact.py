@@ -1788,20 +1788,32 @@ def test_recipes_and_variants():
         InterACTConfig.from_dict({**old, "colour": 1})
 
 
-def test_smoke_experiment_end_to_end(tmp_path):
+def test_smoke_experiment_end_to_end(tmp_path, monkeypatch):
     proc = subprocess.run([sys.executable, "train.py", "experiment", "--smoke", "--tasks", "slot_insertion",
-                           "--variants", *train_py.VARIANTS, "--out", str(tmp_path)], capture_output=True, text=True,
-                          timeout=600, cwd=os.path.dirname(os.path.abspath(__file__)))
+                           "--variants", "interact", "no_joint_dropout", "--out", str(tmp_path)], capture_output=True,
+                          text=True, timeout=600, cwd=os.path.dirname(os.path.abspath(__file__)))
     assert proc.returncode == 0, proc.stderr[-2000:]
-    for variant, (policy, switches) in train_py.VARIANTS.items():
+    for variant in ("interact", "no_joint_dropout"):
         r = json.load(open(train_py.result_path(str(tmp_path / "results_smoke"), "cpu", "slot_insertion", variant, 0)))
         assert set(r["success"]["ensemble"]) == {"lift", "insert"} and r["variant"] == variant
-        expected = {"own_joint_dropout": 0.5, "cls_to_decoder": not switches.get("no_cls", False),
-                    "cross_segment": not switches.get("no_cross_segment", False),
-                    "sync_block": not switches.get("no_sync", False), **switches.get("overrides", {})}
-        assert {k: r["config"][k] for k in expected} == expected and r["training"]["lr_schedule"] == "cosine", variant
+        assert r["config"]["own_joint_dropout"] == (0.5 if variant == "interact" else 0.0)
+        assert r["training"]["lr_schedule"] == "cosine" and set(r["attention_phases"]) <= {"to lift", "to insert"}
     table2 = open(tmp_path / "results_smoke" / "table2.md").read()
-    assert "no CVAE" in table2 and "no own-joint dropout" in table2
+    assert "no own-joint dropout" in table2 and os.path.exists(tmp_path / "results_smoke" / "figure2.md")
+    # every variant trains the model its name says, over the recipe's switches
+    built = {}
+    monkeypatch.setattr(train_py, "train", lambda data, **kw: built.setdefault(kw["out"], kw) and "ckpt")
+    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: {"seeds": [0], "success": {"lift": 0, "insert": 0},
+                                                                 "per_episode": []})
+    monkeypatch.setattr(train_py, "load_checkpoint", lambda path: {"step": 0, "config": {}, "training": {}})
+    train_py.experiment(tasks=("slot_insertion",), variants=tuple(train_py.VARIANTS), steps=1, results=str(tmp_path / "r"),
+                        out=str(tmp_path), demos=2, eval_episodes=1, smoke=True)
+    for variant, (policy, switches) in train_py.VARIANTS.items():
+        kw = next(v for k, v in built.items() if os.sep + variant + os.sep in k)
+        assert kw["policy_name"] == policy and kw["recipe"] == "cpu", variant
+        assert {k: kw.get(k, False) for k in ("no_cls", "no_cross_segment", "no_sync")} == \
+            {k: switches.get(k, False) for k in ("no_cls", "no_cross_segment", "no_sync")}
+        assert kw.get("overrides", {}) == switches.get("overrides", {})
 
 
 def test_empty_data_directory_is_an_error(tmp_path, capsys):

@@ -1,18 +1,20 @@
-"""Collect scripted demonstrations, train InterACT or ACT, evaluate them, run the main job (the paper's
-Table 1 on Transfer Cube, reduced to about an hour on a 2-core CPU) and the full experiment (Table 1 on
-three tasks, Table 2's ablations), and benchmark.
+"""Collect scripted demonstrations, train InterACT or ACT, evaluate them, probe what they read, run the main job
+(the paper's Table 1 on Transfer Cube, reduced to about an hour on a 2-core CPU) and the full experiment
+(Table 1 on three tasks, Table 2's ablations), and benchmark.
 
     python train.py                  # main job: Transfer Cube, 50 demos, InterACT vs ACT, both execution modes
     python train.py --smoke          # the same pipeline, tiny, in about a minute
-    python train.py collect --task transfer_cube --episodes 50 --out runs/data/transfer_cube_v1
-    python train.py train --data runs/data/transfer_cube_v1 --policy interact --steps 3000 --out runs/interact
+    python train.py collect --task transfer_cube --episodes 50 --out runs/data/tc [--format lerobot]
+    python train.py train --data runs/data/tc --policy interact --out runs/interact [--recipe paper]
     python train.py eval --ckpt runs/interact/checkpoint.pt --episodes 50 [--temporal-ensemble | --chunk-exec]
-    python train.py experiment [--tasks ...] [--variants ...] [--seeds ...]   # results/<task>/<variant>/seed<S>.json
+    python train.py probe [--ckpt runs/interact/checkpoint.pt]   # joint identity, attention, readback, following
+    python train.py experiment [--tasks ...] [--variants ...] [--seeds ...] [--recipe ...] [--results results]
     python train.py benchmark        # sim, model and evaluation speed on this machine
     torchrun --nproc_per_node=2 train.py train ...   # DistributedDataParallel (gloo on CPU, nccl on GPU)
 
-Read top to bottom: episode files, collect, data, train, eval, the main job, the experiment, benchmark,
-arguments. Functions raise CommandError on bad input; only main() turns it into an exit status.
+Read top to bottom: episode files, collect, data, recipes and train, eval, probe, the main job, the
+experiment, benchmark, arguments. Functions raise CommandError on bad input (lerobot_dataset.py its
+DatasetError); only main() turns them into an exit status.
 """
 import argparse
 import contextlib

@@ -521,7 +521,7 @@ def load_checkpoint(path):
     return ckpt
 
 
-def train(data, *, policy_name="interact", out="runs/train", steps=3000, preset="cpu", seed=0, cameras=("top",),
+def train(data, *, policy_name="interact", out="runs/train", steps=CPU_STEPS, preset="cpu", seed=0, cameras=("top",),
           batch_size=None, lr=None, recipe=None, no_cls=False, no_cross_segment=False, no_sync=False, resume=False,
           save_every=500, log_every=100, device="auto", precision="auto", overrides=None, image_size=None, workers=0,
           backbone_weights=None, overwrite=False):

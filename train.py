@@ -176,11 +176,6 @@ def decode_frame(frame, path):
     return image  # channels in the order they were encoded in, as ALOHA's own loader
 
 
-def episode_length(path):
-    """Control steps of an episode, from its actions' shape."""
-    return open_episode(path).shape("action")[0]
-
-
 def first_line(exception):
     return str(exception).splitlines()[0] if str(exception) else ""
 
@@ -572,8 +567,9 @@ def train(data, *, policy_name="interact", out="runs/train", steps=CPU_STEPS, pr
     dataset.chunk_size = cfg.chunk_size  # the targets' length, known once the config is
     ckpt_path = os.path.join(out, "checkpoint.pt")
     if os.path.exists(ckpt_path) and not (resume or overwrite):
-        raise CommandError(f"{ckpt_path} already holds a checkpoint ({load_checkpoint(ckpt_path)['step']} steps of "
-                           f"{load_checkpoint(ckpt_path)['policy']}); --resume continues it, --overwrite replaces it")
+        held = load_checkpoint(ckpt_path)
+        raise CommandError(f"{ckpt_path} already holds a checkpoint ({held['step']} steps of {held['policy']}); "
+                           f"--resume continues it, --overwrite replaces it")
     if overwrite and os.path.exists(os.path.join(out, "log.jsonl")):
         os.remove(os.path.join(out, "log.jsonl"))  # the log is of the run that replaces it
     os.makedirs(out, exist_ok=True)
@@ -1218,7 +1214,7 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
         print(f"cell {n + 1}/{len(todo)}: {recipe} {task} {variant} seed {seed}, steps {begun}..{steps}", flush=True)
         ckpt = train(data, policy_name=policy_name, out=run_dir, steps=steps, preset=preset, seed=seed, resume=True,
                      log_every=max(1, steps // 10), device=device, precision=precision, recipe=recipe, **switches)
-        trained = time.time()
+        trained, made = time.time(), load_checkpoint(ckpt)
         evals = {mode: evaluate(ckpt, eval_episodes, task, mode=mode, episode_len=episode_len, device=device,
                                 precision=precision, quiet=True, phases=mode == "ensemble") for mode in MODES}
         result = {"task": task, "sim_version": sim_aloha.TASK_VERSIONS[task], "recipe": recipe, "variant": variant,
@@ -1231,7 +1227,7 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
                      if "attention_phases" in evals["ensemble"] else {}),
                   "train_minutes": round((trained - start) / 60, 1),  # of steps trained_from_step..steps
                   "eval_minutes": round((time.time() - trained) / 60, 1),
-                  **{k: load_checkpoint(ckpt)[k] for k in ("config", "training")}}  # the model, how it was trained
+                  "config": made["config"], "training": made["training"]}  # the model, how it was trained
         path = result_path(results, recipe, task, variant, seed)
         os.makedirs(os.path.dirname(path), exist_ok=True)
         write_json(path, result)

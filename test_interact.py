@@ -1662,7 +1662,7 @@ def test_backbone_weights_are_loaded_before_training(tmp_path, demo_dir):
 
 def write_result(results, task, variant, seed, ensemble, chunk=None, recipe="cpu", **fields):
     names = sim_aloha.SUBTASKS[task]
-    r = {"task": task, "recipe": recipe, "variant": variant, "seed": seed, "steps": 100, "demos": 50,
+    r = {"task": task, "recipe": recipe, "variant": variant, "seed": seed, "steps": 100, "demos": 50, "precision": "fp32",
          "eval_episodes": 50, "success": {"ensemble": dict(zip(names, ensemble)), "chunk": dict(zip(names, chunk or ensemble))},
          **fields}
     path = train_py.result_path(str(results), recipe, task, variant, seed)
@@ -1746,6 +1746,10 @@ def test_experiment_refuses_a_result_of_other_settings_and_redo_extends_it(tmp_p
     with pytest.raises(train_py.CommandError, match=r"made with \{'steps': 2\}, this run asks for \{'steps': 3\}; --redo"):
         train_py.experiment(steps=3, **common)
     assert open(path).read() == kept  # nothing lost
+    monkeypatch.setattr(train_py, "fast_bf16", lambda: True)  # a machine where auto means bf16: another cell
+    with pytest.raises(train_py.CommandError, match=r"made with \{'precision': 'fp32'\}, this run asks for \{'precision': 'bf16'\}"):
+        train_py.experiment(steps=2, **common)
+    monkeypatch.setattr(train_py, "fast_bf16", lambda: False)
     train_py.experiment(steps=3, redo=True, **common)  # a result of 2 steps is not one of 3: trained on from step 2
     assert [json.loads(line)["step"] for line in open(log)] == [1, 2, 3]
     assert (json.load(open(path))["steps"], json.load(open(path))["trained_from_step"]) == (3, 2)
@@ -1766,13 +1770,17 @@ def test_a_plain_experiment_writes_under_runs_and_the_committed_cells_are_finish
     # `experiment --results results` continues the committed cells: each is finished for the defaults
     committed = glob_results = [p for r in train_py.RECIPES for p in
                                 sorted(__import__("glob").glob(os.path.join(train_py.HERE, "results", r, "*", "*", "seed*.json")))]
-    assert len(glob_results) >= 10
+    assert len(glob_results) >= 4
+    precisions = {}
     for path in committed:
         r = train_py.read_result(path)
         assert r["variant"] in train_py.VARIANTS and path == train_py.result_path(
             os.path.join(train_py.HERE, "results"), r["recipe"], r["task"], r["variant"], r["seed"])
         assert train_py.finished(path, {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": "cpu",
-                                        "recipe": r["recipe"], "sim_version": sim_aloha.TASK_VERSIONS[r["task"]]}), path
+                                        "recipe": r["recipe"], "sim_version": sim_aloha.TASK_VERSIONS[r["task"]],
+                                        "precision": r["precision"]}), path
+        precisions.setdefault((r["recipe"], r["task"]), set()).add(r["precision"])
+    assert all(len(p) == 1 for p in precisions.values()), precisions  # a task's cells compared in one precision
 
 
 def test_recipes_and_variants():

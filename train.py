@@ -1171,7 +1171,7 @@ def read_result(path):
 
 def finished(path, wanted, redo=False):
     """Whether the result file at `path` exists and was made with the `wanted` settings (steps, demos,
-    rollouts, preset, recipe, sim version). One made with others is an error naming the field, unless
+    rollouts, preset, recipe, precision, sim version). One made with others is an error naming the field, unless
     `redo`: then it is redone and replaced, its checkpoint, if still there and not past `steps`, trained on
     from where it stopped (2000 steps extended to 5000); of another sim version there is none (task_dir)."""
     if not os.path.exists(path):
@@ -1198,7 +1198,8 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
         raise CommandError(f"unknown recipe {recipe!r}, expected one of {sorted(RECIPES)}")
     preset, episode_len = ("tiny", 60) if smoke else ("cpu", 400)
     cells = [(t, v, s) for t in tasks for v in variants for s in seeds]
-    wanted = {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": preset, "recipe": recipe}
+    wanted = {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": preset, "recipe": recipe,
+              "precision": "bf16" if use_bf16(precision) else "fp32"}  # a task's cells in one precision
     todo = [c for c in cells if not finished(result_path(results, recipe, *c),
                                              {**wanted, "sim_version": sim_aloha.TASK_VERSIONS[c[0]]}, redo)]
     print(f"experiment: {len(cells)} cells, {len(cells) - len(todo)} already have a result in {results}/{recipe}/")
@@ -1219,7 +1220,7 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
                                 precision=precision, quiet=True, phases=mode == "ensemble") for mode in MODES}
         result = {"task": task, "sim_version": sim_aloha.TASK_VERSIONS[task], "recipe": recipe, "variant": variant,
                   "seed": seed, "steps": steps, "trained_from_step": begun,
-                  "demos": demos, "preset": preset, "precision": "bf16" if use_bf16(precision) else "fp32",
+                  "demos": demos, "preset": preset, "precision": wanted["precision"],
                   "eval_episodes": eval_episodes, "eval_seeds": evals["ensemble"]["seeds"],
                   "success": {mode: evals[mode]["success"] for mode in MODES},
                   "per_episode": {mode: evals[mode]["per_episode"] for mode in MODES},

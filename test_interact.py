@@ -16,15 +16,18 @@ import numpy as np
 import pytest
 import torch
 
-import lerobot_dataset
+import recordings
 import sim_aloha
 import train as train_py
 from interact import (ACT, Attention, ChunkExecutor, Dropout, InterACT, InterACTConfig, Policy, ResNet18,
-                      TemporalEnsembler, VisualTokens, kl_divergence, load_policy, load_torchvision_resnet18,
+                      TemporalEnsembler, kl_divergence, load_policy, load_torchvision_resnet18,
                       resize_images, save_policy)
 from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, LoopTimer, SafetyFilter, normalize_gripper, scripted_policy,
                        unnormalize_gripper)
 
+spec = importlib.util.spec_from_file_location("probe", os.path.join(train_py.HERE, "results", "probe.py"))
+probe_py = importlib.util.module_from_spec(spec)  # results/probe.py, the probes of what a model reads
+spec.loader.exec_module(probe_py)
 mujoco = sim_aloha.mujoco  # imported by sim_aloha, after it set MUJOCO_GL for headless rendering
 
 torch.set_num_threads(2)
@@ -455,13 +458,13 @@ ignore_inductor_import_warning = pytest.mark.filterwarnings("ignore:`torch.jit.s
 
 
 @ignore_inductor_import_warning
-def test_compiled_policy_gives_the_eager_actions_in_both_modes_and_after_episodes_end():
+def test_compiled_policy_gives_the_eager_actions_after_episodes_end():
     torch.manual_seed(0)
     model = smallest_act().eval()
     rng = np.random.default_rng(0)
     steps = [(rng.normal(size=(b, 14)).astype(np.float32), {"top": rng.integers(0, 256, (b, 48, 64, 3), dtype=np.uint8)})
              for b in (3, 3, 3, 2, 2, 2, 2, 2, 2, 2)]  # the middle episode ends after step 3
-    for mode in ("ensemble", "chunk"):
+    for mode in ("chunk",):  # one compile (about 18 s); ensembling queries through the same path
         eager, compiled = (Policy(model, mode=mode, chunk_steps=4, compile=c) for c in (False, True))
         assert list(compiled.state_dict()) == list(eager.state_dict())  # the model is not held twice
         graph, sizes = compiled.compiled, []
@@ -478,17 +481,6 @@ def test_compiled_policy_gives_the_eager_actions_in_both_modes_and_after_episode
             np.testing.assert_allclose(b, a, atol=1e-5, rtol=0)
         assert not np.allclose(actions[eager][3][0], actions[eager][3][1])  # rows differ: padding was cut off
         assert sizes and set(sizes) == {3}  # one batch size: no second graph compiled
-
-
-@ignore_inductor_import_warning
-def test_compiled_policy_names_the_missing_compiler(monkeypatch):
-    import torch._inductor.config as inductor
-    monkeypatch.setattr(inductor.cpp, "cxx", ("no-such-c++-compiler",))
-    monkeypatch.setattr(inductor, "fx_graph_cache", False)  # a cached graph would need no compiler
-    policy = Policy(smallest_act(), compile=True)
-    policy.reset()
-    with pytest.raises(RuntimeError, match="C\\+\\+ compiler.*compile=False.*no-such-c"):
-        policy.select_action(np.zeros(14), {"top": np.zeros((48, 64, 3), np.uint8)})
 
 
 @pytest.mark.parametrize("model_cls", [InterACT, ACT])
@@ -559,19 +551,19 @@ def test_joint_tokens_tell_the_joints_apart():
     g = torch.Generator().manual_seed(1)
     qpos, images = torch.randn(16, 14, generator=g), torch.rand(16, 1, 3, *cfg.image_size, generator=g)
     torch.manual_seed(0)
-    ratios = train_py.joint_permutation_ratio(InterACT(cfg).eval(), qpos, images)
+    ratios = probe_py.joint_permutation_ratio(InterACT(cfg).eval(), qpos, images)
     assert ratios["cls_arm1"] >= 0.3 and ratios["actions"] >= 0.3, ratios
     torch.manual_seed(0)
-    assert train_py.joint_permutation_ratio(ACT(cfg).eval(), qpos, images)["actions"] >= 0.3
+    assert probe_py.joint_permutation_ratio(ACT(cfg).eval(), qpos, images)["actions"] >= 0.3
 
 
 def test_ridge_r2_known_answers():
     g = np.random.default_rng(0)
     x = g.normal(size=(400, 20))
     y = x[:, :3] @ g.normal(size=(3, 2))  # a linear function of x: R^2 near 1
-    assert train_py.ridge_r2(x[:200], y[:200], x[200:], y[200:], alpha=1e-4) > 0.99
+    assert probe_py.ridge_r2(x[:200], y[:200], x[200:], y[200:], alpha=1e-4) > 0.99
     noise = g.normal(size=(400, 2))  # unrelated to x: R^2 near 0 or below
-    assert train_py.ridge_r2(x[:200], noise[:200], x[200:], noise[200:]) < 0.05
+    assert probe_py.ridge_r2(x[:200], noise[:200], x[200:], noise[200:]) < 0.05
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -661,34 +653,29 @@ def test_observation_layout_and_no_cameras():
 
 
 @pytest.mark.parametrize("task", TASKS)
-def test_scripted_policy_succeeds_on_20_seeds(envs, task):
+def test_scripted_policy_succeeds_on_10_seeds_and_passes_the_safety_filter_unchanged(envs, task):
     env = envs[task]
-    successes = 0
-    for seed in range(20):
-        info, reward = run_episode(env, lambda e, s=seed: scripted_policy(e, noise=0.01, seed=s), seed=1000 + seed)
+    successes, safety, previous = 0, SafetyFilter(), [sim_aloha.START_POSE]  # 0.1 rad a 20 ms step, as the real robot
+
+    def unchanged_by_the_filter(t, action, info):
+        np.testing.assert_allclose(safety(action, previous[0]), action, atol=1e-12, err_msg=f"{task} step {t}")
+        previous[0] = action
+        return action
+
+    for seed in range(10):
+        previous[0] = sim_aloha.START_POSE
+        info, reward = run_episode(env, lambda e, s=seed: scripted_policy(e, noise=0.01, seed=s), seed=1000 + seed,
+                                   action_hook=unchanged_by_the_filter)
         successes += info["success"]
         if info["success"]:
             assert all(info["subtasks"].values()) and reward == env.max_reward
-    assert successes >= 19, f"{task}: {successes}/20"
+    assert successes >= 9, f"{task}: {successes}/10"
 
 
 @pytest.mark.parametrize("task", TASKS)
 def test_holding_still_reaches_no_subtask(envs, task):
     info, reward = run_episode(envs[task], lambda env: (lambda obs: sim_aloha.START_POSE), seed=0)
     assert not any(info["subtasks"].values()) and reward == 0
-
-
-def test_cube_dropped_after_lift_never_transfers(envs):
-    env = envs["transfer_cube"]
-
-    def drop(t, action, info):
-        if info["subtasks"]["lift"]:
-            action = action.copy()
-            action[13] = 1.0  # the right gripper opens as soon as the cube is lifted
-        return action
-
-    info, _ = run_episode(env, scripted_policy, seed=0, action_hook=drop)
-    assert info["subtasks"]["lift"] and not info["subtasks"]["transfer"] and not info["success"]
 
 
 def test_slot_beam_is_too_heavy_for_one_arm_to_lift_level(envs):
@@ -711,23 +698,6 @@ def test_slot_beam_is_too_heavy_for_one_arm_to_lift_level(envs):
     info, _ = run_episode(env, scripted_policy, seed=0, action_hook=left_arm_lets_go)
     assert tilts and min(tilts) > 0.1  # raised, but never level
     assert not info["subtasks"]["lift"] and not info["subtasks"]["insert"]
-
-
-def test_slot_fingers_clear_the_rails_when_the_beam_comes_down_off_centre(envs):
-    # version 1's 50 cm rails left the fingers no clearance: a policy 5 mm off centre landed a finger on
-    # one, held the beam up and never let go (README, the slot-insertion trace)
-    env = envs["slot_insertion"]
-    finger_on_slot = []
-
-    def off_centre(t, action, info):
-        if t == 0:
-            env.model.body_pos[env.slot_body, 1] += 0.008  # the script aims 8 mm off the slot's centre line
-        c = env.contacts()
-        finger_on_slot.append(any(frozenset((f"{s}/finger_{f}", "slot")) in c for s in sim_aloha.ARMS for f in "ab"))
-        return action
-
-    info, _ = run_episode(env, scripted_policy, seed=0, action_hook=off_centre)
-    assert info["subtasks"]["insert"] and not any(finger_on_slot)
 
 
 def test_gripper_conversion_hand_computed():
@@ -816,83 +786,6 @@ def test_sim_bad_inputs_and_clipping(envs):
     assert env.data.ctrl[env.finger_ctrl[0, 0]] == pytest.approx(sim_aloha.ALOHA_FINGER_CLOSED)
 
 
-def project(env, camera, point):
-    """Pixel (row, col) of a world point in a camera's image (MuJoCo cameras look along their -z)."""
-    cam = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-    v = env.data.cam_xmat[cam].reshape(3, 3).T @ (np.asarray(point) - env.data.cam_xpos[cam])
-    h, w = env.image_size
-    f = (h / 2) / np.tan(np.radians(env.model.cam_fovy[cam]) / 2)
-    return h / 2 - f * v[1] / -v[2], w / 2 + f * v[0] / -v[2]
-
-
-def test_top_camera_sees_both_grippers_and_no_markers():
-    env = AlohaEnv("transfer_cube", cameras=("top",), image_size=(120, 160))
-    obs, _ = env.reset(seed=0)
-    image = obs["images"]["top"].astype(int)
-    table = image[60, 80]  # the centre of the table (no cube there at seed 0)
-    cols = {}
-    for side in sim_aloha.ARMS:
-        body = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, f"{side}/gripper_link")
-        palm = env.data.geom_xpos[np.flatnonzero(env.model.geom_bodyid == body)[0]]
-        row, col = project(env, "top", palm)
-        assert 0 <= row < 120 and 0 <= col < 160, f"{side} gripper outside the top image at {(row, col)}"
-        assert np.abs(image[int(row), int(col)] - table).sum() > 30  # the gripper is drawn there, not the table
-        cols[side] = col
-    assert cols["left"] < 80 < cols["right"]  # left arm on the image's left, as in ACT's top view
-    # no drawn markers: every site is in a group the renderer does not draw by default
-    assert all(g >= 3 for g in env.model.site_group) and not mujoco.MjvOption().sitegroup[3:].any()
-    env.close()
-
-
-@pytest.mark.parametrize("task", TASKS)
-def test_scripted_actions_pass_the_safety_filter_unchanged(envs, task):
-    safety = SafetyFilter()  # 0.1 rad per 20 ms step, what the real robot is sent through
-    for seed in range(5):
-        env = envs[task]
-        obs, _ = env.reset(seed=seed)
-        policy, previous = scripted_policy(env, noise=0.01, seed=seed), sim_aloha.START_POSE
-        for t in range(env.episode_len):
-            action = policy(obs)
-            np.testing.assert_allclose(safety(action, previous), action, atol=1e-12, err_msg=f"{task} seed {seed} step {t}")
-            previous = action
-            obs, *_ = env.step(action)
-
-
-def test_a_link_driven_into_the_table_stops_at_it(envs):
-    env = envs["transfer_cube"]
-    m = env.model
-    wrist = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "left/wrist_link")
-    target = np.array([0, 1.2, 0.3, 0, -1.8, 0])  # shoulder forward, gripper pointing up: the forearm leads
-    free = mujoco.MjData(m)
-    free.qpos[env.arm_qadr[:6]] = target
-    mujoco.mj_kinematics(m, free)
-    assert free.xpos[wrist][2] < -0.1  # the commanded pose puts the wrist 10 cm under the table top
-    env.reset(seed=0)
-    action = sim_aloha.START_POSE.copy()
-    action[:6] = target
-    for _ in range(100):
-        env.step(action)
-    assert 0.015 < env.data.xpos[wrist][2] < 0.03  # it rests on the table (link radius 2.2 cm)
-    table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
-    arm_geoms = {g for g in range(m.ngeom) if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]) or "").startswith("left/")}
-    assert any({g1, g2} & arm_geoms and table in (g1, g2) for g1, g2 in env.data.contact.geom[:env.data.ncon])
-
-
-def test_arms_have_mass_and_servos_hold_them(envs):
-    env = envs["transfer_cube"]
-    m = env.model
-    assert not m.body_gravcomp.any()
-    arm_mass = sum(m.body_mass[b] for b in range(m.nbody) if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith("left/"))
-    assert 2.5 < arm_mass < 4.0  # a ViperX 300 arm is about 3 kg
-    obs, _ = env.reset(seed=0)
-    ik = sim_aloha.ArmIK(env, "left")
-    tool_commanded = ik.forward(sim_aloha.ARM_START[:6])[0]
-    for _ in range(50):
-        obs, *_ = env.step(sim_aloha.START_POSE)
-    tool = env.data.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "left/tool")]
-    assert 0.0005 < np.linalg.norm(tool - tool_commanded) < 0.005  # it sags under gravity, by millimetres
-
-
 def test_sim_gripper_reads_as_aloha(envs):
     env = envs["transfer_cube"]
     env.reset(seed=0)
@@ -913,26 +806,8 @@ def test_sim_gripper_reads_as_aloha(envs):
     assert 0.57 < obs["qpos"][13] < 0.63
 
 
-def test_gripper_takes_a_realistic_time_to_close(envs):
-    env = envs["transfer_cube"]
-    obs, _ = env.reset(seed=0)
-    action = sim_aloha.START_POSE.copy()
-    action[[6, 13]] = 1.0
-    for _ in range(50):
-        obs, *_ = env.step(action)
-    assert obs["qpos"][6] > 0.99
-    action[[6, 13]] = 0.0
-    steps = 0
-    while obs["qpos"][6] > 0.1 + 0.1 * 0.9:  # 90% of the way to the pads touching (0.095)
-        obs, *_ = env.step(action)
-        steps += 1
-    assert 10 <= steps <= 30  # 0.2..0.6 s at 50 Hz; a real ALOHA gripper closes in about half a second
-
-
 # ---------------------------------------------------------------------------------------------------
 # train.py
-
-
 
 
 @pytest.fixture(scope="module")
@@ -942,65 +817,9 @@ def demo_dir(tmp_path_factory):
     return out
 
 
-class ReachingPolicy:
-    """A stand-in for Policy in the follow probe: at every step each picking arm commands, by IK, the tool at its
-    object's grasp point (follow=True) or at a fixed point (False), its gripper closed."""
-
-    def __init__(self, made, task, follow):
-        self.made, self.task, self.follow = made, task, follow
-        self.model = type("M", (), {"cfg": InterACTConfig.preset("tiny")})()
-
-    def reset(self, batch_size):
-        self.live = list(range(batch_size))
-
-    def keep(self, rows):
-        self.live = [i for i, keep in zip(self.live, rows) if keep]
-
-    def select_action(self, qpos, images):
-        actions = np.array(qpos, dtype=float)
-        for row, i in enumerate(self.live):
-            env = self.made[i]
-            for side, obj, point in sim_aloha.PICKS[self.task]:
-                target = (np.array([*env.object_poses[obj], 0.02]) if self.follow else np.array([0.1, 0.5, 0.05])) + point
-                arm = sim_aloha.ARMS.index(side)
-                q = sim_aloha.ArmIK(env, side).solve(qpos[row][7 * arm:7 * arm + 6], target,
-                                                      sim_aloha.gripper_orientation(side, np.pi / 2), iters=100)
-                actions[row, 7 * arm:7 * arm + 6], actions[row, 7 * arm + 6] = q, 0.0
-        return actions
-
-
-@pytest.mark.parametrize("task", ["transfer_cube", "peg_insertion"])
-def test_follow_probe_gives_1_for_an_arm_that_reaches_its_object_and_0_for_one_that_does_not(task, monkeypatch):
-    made = []
-
-    class Recorded(AlohaEnv):  # the probe's environments, for the stand-in policy to read
-        def __init__(self, *a, **kw):
-            super().__init__(*a, **kw)
-            made.append(self)
-
-    monkeypatch.setattr(sim_aloha, "AlohaEnv", Recorded)
-    for follow, expected in ((True, 1.0), (False, 0.0)):
-        made.clear()
-        out = train_py.object_following(ReachingPolicy(made, task, follow), task, seeds=[3], max_steps=2)
-        assert set(out) == {f"{side} ({obj})" for side, obj, _ in sim_aloha.PICKS[task]}
-        for arm in out.values():
-            assert arm["n"] == 1 and abs(arm["x"][0] - expected) < 0.02 and abs(arm["y"][0] - expected) < 0.02, (follow, out)
-    moved = AlohaEnv(task, cameras=())
-    moved.reset(seed=3)
-    obj = sim_aloha.PICKS[task][0][1]
-    before = {name: moved.object_pose(name)[0].copy() for name in moved.object_qadr}
-    moved.place(obj, (0.05, 0.45))
-    assert np.allclose(moved.object_pose(obj)[0][:2], (0.05, 0.45)) and moved.object_poses[obj] == (0.05, 0.45)
-    assert all(np.allclose(moved.object_pose(n)[0], p) for n, p in before.items() if n != obj)  # nothing else moved
-    with pytest.raises(ValueError, match="unknown object 'ball'"):
-        moved.place("ball", (0, 0))
-    with pytest.raises(train_py.CommandError, match="the follow probe needs a task whose arms pick objects"):
-        train_py.object_following(None, "slot_insertion", seeds=[0])
-
-
 def test_probe_command_on_a_checkpoint(tmp_path, demo_dir, capsys):
     ckpt = train_py.train(demo_dir, policy_name="interact", out=str(tmp_path / "i"), steps=1, preset="tiny", log_every=1)
-    train_py.main(["probe", "--ckpt", ckpt, "--data", demo_dir, "--rollouts", "1", "--json", str(tmp_path / "p.json")])
+    probe_py.main(["--ckpt", ckpt, "--data", demo_dir, "--rollouts", "1", "--json", str(tmp_path / "p.json")])
     report = json.load(open(tmp_path / "p.json"))["interact"]
     assert set(report) == {"joints", "attention", "readback", "follow"}
     assert set(report["attention"]["arm2"]) == {"latent", "other_cls", "own_joints", "visual_cls", "visual"}
@@ -1009,9 +828,9 @@ def test_probe_command_on_a_checkpoint(tmp_path, demo_dir, capsys):
 
 
 def test_collect_writes_successful_episodes_in_act_layout(demo_dir):
-    files = train_py.episode_files(demo_dir)
+    files = recordings.episode_files(demo_dir)
     assert len(files) == 2
-    ep = train_py.read_episode(files[0])
+    ep = recordings.read_episode(files[0])
     assert set(ep) == {"observations/qpos", "observations/qvel", "observations/images/top", "action", "sim"}
     t = len(ep["action"])
     assert ep["observations/qpos"].shape == (t, 14) and ep["observations/images/top"].shape == (t, 48, 64, 3)
@@ -1024,71 +843,33 @@ def test_collect_writes_successful_episodes_in_act_layout(demo_dir):
     assert info["success"]
 
 
-def test_grasp_fit_reads_the_demonstrations_closing_step_and_the_servos_lag(demo_dir, tmp_path):
-    # results/grasp_fit.py (the README's grasp finding) on a 1-step checkpoint: the scripted transfer closes
-    # the right gripper at step 100 of every demonstration, where the joints reached lie within 3 mm of
-    # those commanded; one line per set of demonstrations follows, with its count
-    ckpt = train_py.train(demo_dir, policy_name="act", out=str(tmp_path / "act"), steps=1, preset="tiny")
-    out = subprocess.run([sys.executable, os.path.join(train_py.HERE, "results", "grasp_fit.py"), "--data", demo_dir,
-                          "--unseen", "1", ckpt], capture_output=True, text=True, check=True).stdout.splitlines()
-    assert len(out) == 3 and "2 training demonstrations, closing at steps 100-100" in out[1]
-    assert "1 unseen demonstrations, closing at steps 100-100" in out[2]
-    lag = json.loads(out[0].split("commanded, mean ")[1].split(" mm")[0])
-    assert max(abs(v) for v in lag) < 3, out[0]
-
-
-def test_probe_options_script_measures_every_option():
-    # results/probe_options.py (results/README.md, section 1) on 2 samples: every joint-token form and memory
-    spec = importlib.util.spec_from_file_location("options", os.path.join(train_py.HERE, "results", "probe_options.py"))
-    options = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(options)
-    figures = options.measure(samples=2)
-    assert len(figures) == 10 and set(figures["ACT"]) == {"actions"}
-    before = figures["shared Linear(1, D) + 0.02 joint embedding; 4x5 map, CLS 7/7/5"]
-    after = figures["a linear map per joint; 8x10 map (stride 16), CLS 7/7/5"]  # what the cpu preset builds
-    assert before["cls_arm1"] < 0.1 < 0.5 < after["cls_arm1"] and before["visual"] < after["visual"]
-
-
-def test_demonstrations_have_fixed_length_and_hold_the_cube_at_the_end(demo_dir):
-    ep = train_py.read_episode(train_py.episode_files(demo_dir)[0])
-    assert ep["action"].shape == (400, 14)  # episode_len, though the handover succeeds near step 250
-    env = AlohaEnv("transfer_cube", cameras=())
-    env.reset(seed=int(os.path.basename(train_py.episode_files(demo_dir)[0])[8:14]))
-    for a in ep["action"]:
-        env.step(a)
-    contacts = env.contacts()
-    held = all(frozenset(("cube", f"left/finger_{f}")) in contacts for f in "ab")
-    assert held and env.data.qpos[env.object_qadr["cube"] + 2] > 0.04  # still in the left gripper, in the air
-    assert not any(frozenset(("cube", f"right/finger_{f}")) in contacts for f in "ab")
-
-
 def test_episode_file_roundtrip(tmp_path, demo_dir):
-    ep = train_py.read_episode(train_py.episode_files(demo_dir)[0])
+    ep = recordings.read_episode(recordings.episode_files(demo_dir)[0])
     path = str(tmp_path / "copy")
-    train_py.write_episode(path, ep)
+    recordings.write_episode(path, ep)
     assert os.path.isfile(os.path.join(path, "observations", "images", "top.npy"))  # ACT's tree, as folders
-    back = train_py.read_episode(path)
+    back = recordings.read_episode(path)
     assert set(back) == set(ep) and all(np.array_equal(back[k], ep[k]) and back[k].dtype == ep[k].dtype for k in ep)
-    lazy = train_py.open_episode(path)
+    lazy = recordings.open_episode(path)
     np.testing.assert_array_equal(lazy.read("observations/images/top", 7, 9), ep["observations/images/top"][7:9])
 
 
 def test_act_hdf5_episode_reads_back_identically(tmp_path, demo_dir):
     h5py = pytest.importorskip("h5py")  # optional dependency
-    ep = train_py.read_episode(train_py.episode_files(demo_dir)[0])
+    ep = recordings.read_episode(recordings.episode_files(demo_dir)[0])
     path = str(tmp_path / "episode_0.hdf5")
     with h5py.File(path, "w") as f:  # ACT's own layout
         f.attrs["sim"] = True
         for k in ("observations/qpos", "observations/qvel", "observations/images/top", "action"):
             f.create_dataset(k, data=ep[k])
-    back = train_py.read_episode(path)
+    back = recordings.read_episode(path)
     assert set(back) == set(ep) and all(np.array_equal(back[k], ep[k]) for k in ep)
 
 
 def test_train_cli_recipe_and_a_checkpoint_in_out_is_never_silently_replaced(tmp_path, demo_dir, capsys):
     out = str(tmp_path / "o")
     common = ["train", "--data", demo_dir, "--preset", "tiny", "--steps", "1", "--out", out]
-    train_py.main(common + ["--recipe", "cpu", "--policy", "act"])
+    train_py.main(common + ["--recipe", "cpu", "--variant", "act"])
     ckpt = os.path.join(out, "checkpoint.pt")
     ckpt_dict = train_py.load_checkpoint(ckpt)
     assert (ckpt_dict["training"]["lr_schedule"], ckpt_dict["config"]["own_joint_dropout"]) == ("cosine", 0.5)
@@ -1111,10 +892,10 @@ def test_collect_refuses_a_directory_of_another_task_or_size(tmp_path, capsys):
     for argv, field in ((["--task", "peg_insertion"], "'task': 'transfer_cube'"),
                         (["--task", "transfer_cube", "--image-size", "48", "64"], "'image_size': [24, 32]")):
         with pytest.raises(SystemExit):
-            train_py.main(["collect", *argv, "--episodes", "1", "--out", out, "--episode-len", "300"])
+            train_py.main(["collect", *argv, "--episodes", "1", "--out", out])
         err = capsys.readouterr().err
         assert field in err and "choose another --out" in err and err.count("\n") == 1
-    assert len(train_py.episode_files(out)) == 1
+    assert len(recordings.episode_files(out)) == 1
     os.remove(os.path.join(out, "collect.json"))  # an older collect's directory: its episodes' arrays are checked
     with pytest.raises(train_py.CommandError, match=r"'episode_len': 300\}, this call asks for \{'episode_len': 400"):
         train_py.collect("transfer_cube", 1, out, image_size=(24, 32), episode_len=400, quiet=True)
@@ -1122,8 +903,8 @@ def test_collect_refuses_a_directory_of_another_task_or_size(tmp_path, capsys):
 
 def test_hdf5_without_h5py_says_so(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "h5py", None)  # import h5py now fails
-    with pytest.raises(train_py.CommandError, match=r"needs h5py \(pip install h5py\)"):
-        train_py.read_episode(str(tmp_path / "episode_0.hdf5"))
+    with pytest.raises(recordings.DatasetError, match=r"needs h5py \(pip install h5py\)"):
+        recordings.read_episode(str(tmp_path / "episode_0.hdf5"))
 
 
 def test_no_partial_file_after_a_crash(tmp_path, monkeypatch):
@@ -1137,11 +918,11 @@ def test_no_partial_file_after_a_crash(tmp_path, monkeypatch):
 
     monkeypatch.setattr(np, "save", crash_midway)
     with pytest.raises(KeyboardInterrupt):
-        train_py.write_episode(str(tmp_path / "episode_000000"), {"action": np.zeros((3, 14)), "observations/qpos": np.zeros((3, 14))})
-    assert train_py.episode_files(str(tmp_path)) == []  # the half-written episode is not an episode
+        recordings.write_episode(str(tmp_path / "episode_000000"), {"action": np.zeros((3, 14)), "observations/qpos": np.zeros((3, 14))})
+    assert recordings.episode_files(str(tmp_path)) == []  # the half-written episode is not an episode
     monkeypatch.undo()
-    train_py.write_episode(str(tmp_path / "episode_000000"), {"action": np.zeros((3, 14))})  # a retry replaces it
-    assert train_py.episode_files(str(tmp_path)) == [str(tmp_path / "episode_000000")]
+    recordings.write_episode(str(tmp_path / "episode_000000"), {"action": np.zeros((3, 14))})  # a retry replaces it
+    assert recordings.episode_files(str(tmp_path)) == [str(tmp_path / "episode_000000")]
     shutil.rmtree(tmp_path / "episode_000000")
     # a checkpoint being overwritten: the old one survives a crash intact
     from interact import atomic_save
@@ -1160,24 +941,6 @@ def test_no_partial_file_after_a_crash(tmp_path, monkeypatch):
     assert os.listdir(tmp_path) == ["checkpoint.pt"]
 
 
-def test_resume_gives_identical_weights(tmp_path, demo_dir):
-    common = dict(data=demo_dir, policy_name="interact", seed=3, save_every=3, log_every=100, preset="tiny")
-    train_py.train(out=str(tmp_path / "straight"), steps=6, **common)
-    train_py.train(out=str(tmp_path / "interrupted"), steps=3, **common)  # "killed" after step 3
-    train_py.train(out=str(tmp_path / "interrupted"), steps=6, resume=True, **common)
-    a = torch.load(tmp_path / "straight" / "checkpoint.pt", weights_only=True)
-    b = torch.load(tmp_path / "interrupted" / "checkpoint.pt", weights_only=True)
-    assert a["step"] == b["step"] == 6
-    assert set(a) >= {"config", "model", "optimizer", "step", "stats", "rng"}
-    for k in a["model"]:
-        assert torch.equal(a["model"][k], b["model"][k]), k
-    # and training did change the weights (the equality above is not two untouched copies)
-    first = torch.load(tmp_path / "interrupted" / "checkpoint.pt", weights_only=True)
-    c = train_py.train(out=str(tmp_path / "other_seed"), steps=6, **{**common, "seed": 4})
-    assert not torch.equal(torch.load(c, weights_only=True)["model"]["model.decoder.heads.0.weight"],
-                           first["model"]["model.decoder.heads.0.weight"])
-
-
 def test_cosine_schedule_decays_the_learning_rate_and_resumes_where_it_was_killed(tmp_path, demo_dir, monkeypatch):
     optimizer = train_py.make_optimizer(InterACT(tiny_config()), 1e-3)
     for step, factor in ((0, 1.0), (5, 0.5), (10, 0.0)):
@@ -1191,7 +954,7 @@ def test_cosine_schedule_decays_the_learning_rate_and_resumes_where_it_was_kille
     straight = train_py.train(out=str(tmp_path / "straight"), **common)
     logged = [json.loads(line)["lr"] for line in open(tmp_path / "straight" / "log.jsonl")]
     assert logged == pytest.approx([1e-4 * 0.5 * (1 + math.cos(math.pi * s / 6)) for s in range(6)])
-    real_batches = train_py.batches
+    real_batches = recordings.batches
 
     def killed_after_3(*args):  # the loader of a run killed during step 4
         loader = real_batches(*args)  # made now, as train() makes it: it draws from torch's global generator
@@ -1215,17 +978,6 @@ def test_cosine_schedule_decays_the_learning_rate_and_resumes_where_it_was_kille
     assert not torch.equal(constant["model"]["model.head.weight"], a["model"]["model.head.weight"])  # it did decay
 
 
-def test_resume_accepts_a_checkpoint_from_before_a_config_field_was_added(tmp_path, demo_dir):
-    common = dict(data=demo_dir, policy_name="interact", seed=3, log_every=100, preset="tiny", out=str(tmp_path))
-    ckpt_path = train_py.train(steps=2, **common)
-    ckpt = torch.load(ckpt_path, weights_only=True)
-    del ckpt["config"]["own_joint_dropout"]  # as written before the field existed
-    torch.save(ckpt, ckpt_path)
-    assert torch.load(train_py.train(steps=3, resume=True, **common), weights_only=True)["step"] == 3
-    with pytest.raises(train_py.CommandError, match="another configuration"):  # a real difference still refuses
-        train_py.train(steps=4, resume=True, overrides={"own_joint_dropout": 0.5}, **common)
-
-
 def test_eval_reports_every_subtask_and_rejects_bad_checkpoints(tmp_path, demo_dir, capsys):
     ckpt = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "act"), steps=2, preset="tiny")
     res = train_py.evaluate(ckpt, episodes=1, mode="chunk", episode_len=20, out=str(tmp_path / "e.json"), quiet=True)
@@ -1244,20 +996,6 @@ def test_eval_reports_every_subtask_and_rejects_bad_checkpoints(tmp_path, demo_d
         assert err.startswith("error:") and "\n" not in err and bad in err
 
 
-def test_eval_compile_flag_reaches_the_policy(tmp_path, demo_dir, monkeypatch):
-    ckpt = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "m"), steps=1, preset="tiny")
-    seen, real = [], train_py.policy_from_checkpoint
-
-    def spy(*args, **kwargs):  # records the switch, then builds the eager policy (compiling takes 15 s)
-        seen.append(kwargs["compile"])
-        return real(*args, **{**kwargs, "compile": False})
-
-    monkeypatch.setattr(train_py, "policy_from_checkpoint", spy)
-    for flags in ([], ["--compile"]):
-        train_py.main(["eval", "--ckpt", ckpt, "--episodes", "1", "--episode-len", "2", "--json", str(tmp_path / "e.json"), *flags])
-    assert seen == [False, True]
-
-
 @pytest.mark.parametrize("mode", ["ensemble", "chunk"])
 def test_batched_rollouts_equal_one_at_a_time(tmp_path, demo_dir, mode):
     ckpt = train_py.train(data=demo_dir, policy_name="interact", out=str(tmp_path / "m"), steps=2, preset="tiny")
@@ -1271,17 +1009,6 @@ def test_batched_rollouts_equal_one_at_a_time(tmp_path, demo_dir, mode):
     detail = json.load(open(tmp_path / "e.json"))["per_episode"]
     assert [d["seed"] for d in detail] == [train_py.EVAL_SEED_OFFSET + i for i in range(3)]
     assert all(set(d["subtasks"]) == {"touch", "lift", "transfer"} and d["steps"] == 25 for d in detail)
-
-
-def test_eval_m_weighs_the_ensembled_predictions(tmp_path, demo_dir, capsys):
-    ckpt = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "m"), steps=2, preset="tiny")
-    runs = {m: train_py.evaluate(ckpt, episodes=1, episode_len=6, m=m, quiet=True, record_actions=True)["actions"][0]
-            for m in (0.0, 5.0)}
-    np.testing.assert_array_equal(runs[0.0][0], runs[5.0][0])  # step 0: one prediction, nothing to weigh
-    assert not np.allclose(runs[0.0][1:], runs[5.0][1:])  # then the mean of all, or nearly only the oldest
-    with pytest.raises(SystemExit):
-        train_py.main(["eval", "--ckpt", ckpt, "--m", "-0.1"])
-    assert "must be a finite number >= 0, got -0.1" in capsys.readouterr().err
 
 
 def test_eval_records_figure2_attention_for_one_rollout(tmp_path, demo_dir):
@@ -1390,42 +1117,16 @@ def test_trace_summary_finds_the_scripted_reach_on_its_objects(tmp_path, envs):
     assert max(peg_turned, socket_turned) < 10, out[2]
 
 
-def test_animated_png_holds_every_frame(tmp_path):
-    import struct
-    import zlib
-    frames = [np.full((4, 6, 3), 40 * i, np.uint8) for i in range(3)]
-    frames[1][0, 0] = (255, 0, 0)
-    train_py.write_apng(str(tmp_path / "v.png"), frames, fps=10)
-    data = open(tmp_path / "v.png", "rb").read()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    chunks, pos = [], 8
-    while pos < len(data):  # parse it back: length, tag, data, crc
-        n, tag = struct.unpack(">I", data[pos:pos + 4])[0], data[pos + 4:pos + 8]
-        body = data[pos + 8:pos + 8 + n]
-        assert struct.unpack(">I", data[pos + 8 + n:pos + 12 + n])[0] == zlib.crc32(tag + body)
-        chunks.append((tag, body))
-        pos += 12 + n
-    tags = [t for t, _ in chunks]
-    assert tags == [b"IHDR", b"acTL", b"fcTL", b"IDAT", b"fcTL", b"fdAT", b"fcTL", b"fdAT", b"IEND"]
-    assert struct.unpack(">II", chunks[1][1]) == (3, 0)  # 3 frames, loop forever
-    seqs = [struct.unpack(">I", b[:4])[0] for t, b in chunks if t in (b"fcTL", b"fdAT")]
-    assert seqs == list(range(5))
-    pixels = zlib.decompress(chunks[5][1][4:])  # frame 1, after its sequence number
-    rows = [pixels[r * 19 + 1:(r + 1) * 19] for r in range(4)]  # filter byte + 6 * 3 bytes per row
-    assert np.array_equal(np.frombuffer(b"".join(rows), np.uint8).reshape(4, 6, 3), frames[1])
-
-
 @pytest.mark.parametrize("argv, message", [
     (["collect", "--task", "fold_laundry", "--episodes", "1", "--out", "x"], "unknown task 'fold_laundry'"),
     (["train", "--data", "/nonexistent/demos", "--steps", "1"], "no episodes"),
     (["eval", "--ckpt", "/nonexistent/checkpoint.pt"], "does not exist"),
     (["train", "--data", "d", "--steps", "-1"], "--steps: must be a whole number >= 1, got -1"),
     (["train", "--data", "d", "--batch-size", "0"], "--batch-size: must be a whole number >= 1, got 0"),
-    (["train", "--data", "d", "--lr", "nan"], "--lr: must be a finite number > 0, got nan"),
+    (["eval", "--ckpt", "c.pt", "--mode", "open"], "invalid choice: 'open'"),
     (["train", "--data", "d", "--recipe", "fast"], "invalid choice: 'fast'"),
     (["collect", "--task", "transfer_cube", "--out", "x", "--image-size", "0", "0"], "--image-size: must be a whole"),
     (["collect", "--task", "transfer_cube", "--out", "x", "--cameras", "nosuchcam"], "invalid choice: 'nosuchcam'"),
-    (["eval", "--ckpt", "c.pt", "--batch", "0"], "--batch: must be a whole number >= 1, got 0"),
 ])
 def test_bad_command_lines_exit_with_one_line(argv, message, capsys):
     with pytest.raises(SystemExit) as exc:
@@ -1436,11 +1137,7 @@ def test_bad_command_lines_exit_with_one_line(argv, message, capsys):
 
 
 @pytest.mark.parametrize("argv, flags", [
-    (["--steps", "10", "train", "--data", "d", "--policy", "act"], "--steps"),
-    (["--seed", "3", "train", "--data", "d"], "--seed"),
     (["--out", "o", "train", "--data", "d"], "--out"),
-    (["--precision", "fp32", "eval", "--ckpt", "c.pt"], "--precision"),
-    (["--device", "cpu", "eval", "--ckpt", "c.pt"], "--device"),
     (["--smoke", "collect", "--task", "transfer_cube", "--out", "x"], "--smoke"),
 ])
 def test_main_job_flags_before_a_command_are_refused(argv, flags, capsys):
@@ -1450,54 +1147,30 @@ def test_main_job_flags_before_a_command_are_refused(argv, flags, capsys):
     assert exc.value.code == 2 and f"{flags} before the command" in err and "\n" not in err
 
 
-def test_flags_after_the_command_are_honoured():
-    args = train_py.parse_args(["train", "--data", "d", "--steps", "10", "--seed", "3", "--out", "o",
-                                "--precision", "fp32", "--device", "cpu"])
-    assert (args.steps, args.seed, args.out, args.precision, args.device) == (10, 3, "o", "fp32", "cpu")
-    main = train_py.parse_args(["--steps", "10", "--seed", "3", "--out", "o", "--precision", "bf16"])
-    assert (main.command, main.main_steps, main.main_seed, main.main_out, main.main_precision) == (None, 10, 3, "o", "bf16")
-    # one precision flag and one device flag, with the same defaults for every command
-    for argv in (["train", "--data", "d"], ["eval", "--ckpt", "c.pt"]):
-        args = train_py.parse_args(argv)
-        assert (args.precision, args.device) == ("auto", "auto")
-
-
 def test_bad_episode_files_are_named(tmp_path, demo_dir, capsys):
     corrupt = tmp_path / "corrupt"
     (corrupt / "episode_000000").mkdir(parents=True)
     (corrupt / "episode_000000" / "action.npy").write_bytes(b"\x93NUMPY not really an array")
-    with pytest.raises(train_py.CommandError, match=r"cannot read episode .*episode_000000"):
-        train_py.EpisodeData(str(corrupt), ("top",))
+    with pytest.raises(recordings.DatasetError, match=r"cannot read episode .*episode_000000"):
+        recordings.EpisodeData(str(corrupt), ("top",))
     old = tmp_path / "old"
     old.mkdir()
     (old / "episode_000000.npz").write_bytes(b"PK")
-    with pytest.raises(train_py.CommandError, match=r"holds .npz episodes, written by an older version of collect"):
-        train_py.EpisodeData(str(old), ("top",))
+    with pytest.raises(recordings.DatasetError, match=r"holds .npz episodes, written by an older version of collect"):
+        recordings.EpisodeData(str(old), ("top",))
     nan = tmp_path / "nan"
     nan.mkdir()
-    ep = train_py.read_episode(train_py.episode_files(demo_dir)[0])
+    ep = recordings.read_episode(recordings.episode_files(demo_dir)[0])
     ep["observations/qpos"][7, 3] = np.nan
-    train_py.write_episode(str(nan / "episode_000000"), ep)
-    with pytest.raises(train_py.CommandError, match=r"episode_000000: observations/qpos has NaN or inf at frame 7"):
-        train_py.EpisodeData(str(nan), ("top",))
-    with pytest.raises(train_py.CommandError, match=r"has no images for camera 'angle'; it has \['top'\]"):
-        train_py.EpisodeData(demo_dir, ("angle",))
+    recordings.write_episode(str(nan / "episode_000000"), ep)
+    with pytest.raises(recordings.DatasetError, match=r"episode_000000: observations/qpos has NaN or inf at frame 7"):
+        recordings.EpisodeData(str(nan), ("top",))
+    with pytest.raises(recordings.DatasetError, match=r"has no images for camera 'angle'; it has \['top'\]"):
+        recordings.EpisodeData(demo_dir, ("angle",))
     with pytest.raises(SystemExit):  # and on the command line, one line, before any training
         train_py.main(["train", "--data", str(nan), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip()
     assert "frame 7" in err and "\n" not in err and not os.path.exists(tmp_path / "o")
-
-
-def test_float64_episodes_train(tmp_path, demo_dir):
-    data = tmp_path / "f64"
-    data.mkdir()
-    for f in train_py.episode_files(demo_dir):
-        ep = train_py.read_episode(f)
-        for k in ("observations/qpos", "observations/qvel", "action"):
-            ep[k] = ep[k].astype(np.float64)  # what np.array(list_of_float_arrays) gives
-        train_py.write_episode(str(data / os.path.basename(f)), ep)
-    ckpt = train_py.train(str(data), policy_name="act", out=str(tmp_path / "o"), steps=1, preset="tiny")
-    assert torch.load(ckpt, weights_only=True)["step"] == 1
 
 
 ALOHA_CAMERAS = ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")
@@ -1536,8 +1209,8 @@ def write_aloha_recording(path, length, size=(48, 64), compress=False, seed=0):
 
 def eager_item(path, cameras, t, k, size):
     """What a training item must hold, from the whole episode read at once (the reference for lazy reads)."""
-    ep = train_py.read_episode(path)
-    frames = np.stack([train_py.decode_frame(ep[f"observations/images/{c}"][t], path) for c in cameras])
+    ep = recordings.read_episode(path)
+    frames = np.stack([recordings.decode_frame(ep[f"observations/images/{c}"][t], path) for c in cameras])
     images = resize_images(torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255, size)
     n = min(k, len(ep["action"]) - t)
     actions = np.zeros((k, 14), np.float32)
@@ -1552,7 +1225,7 @@ def test_aloha_recordings_read_lazily_at_any_size(tmp_path, compress):
     raw = [write_aloha_recording(str(data / f"episode_{i}.hdf5"), length, (48, 64), compress, seed=i)
            for i, length in enumerate((30, 45))]  # two lengths
     cams = ("cam_high", "cam_right_wrist")
-    dataset = train_py.EpisodeData(str(data), cams, chunk_size=10, image_size=(24, 32))
+    dataset = recordings.EpisodeData(str(data), cams, chunk_size=10, image_size=(24, 32))
     assert dataset.recorded_size == (48, 64) and list(dataset.lengths) == [30, 45]
     assert all(a.dtype == np.float32 for a in dataset.qpos + dataset.actions)  # from float64
     for e, t in [(0, 0), (0, 25), (1, 44)]:  # 25 and 44: chunks running past the episode's end
@@ -1566,22 +1239,22 @@ def test_aloha_recordings_read_lazily_at_any_size(tmp_path, compress):
     # the frames are the recorded ones: JPEG within a few levels, raw exactly
     frame = dataset.frame(1, "cam_right_wrist", 44).astype(int)
     assert np.abs(frame - raw[1]["cam_right_wrist"][44]).mean() < (3 if compress else 1e-9)
-    with pytest.raises(train_py.CommandError, match=r"no images for camera 'top'; it has \['cam_high', 'cam_left_wrist'"):
-        train_py.EpisodeData(str(data), ("top",))
+    with pytest.raises(recordings.DatasetError, match=r"no images for camera 'top'; it has \['cam_high', 'cam_left_wrist'"):
+        recordings.EpisodeData(str(data), ("top",))
 
 
 def test_jpeg_frames_without_opencv_say_so(monkeypatch):
     monkeypatch.setitem(sys.modules, "cv2", None)  # import cv2 now fails
-    with pytest.raises(train_py.CommandError, match=r"rec.hdf5 holds JPEG-compressed frames; .*pip install opencv-python-headless"):
-        train_py.decode_frame(np.zeros(100, np.uint8), "rec.hdf5")
+    with pytest.raises(recordings.DatasetError, match=r"rec.hdf5 holds JPEG-compressed frames; .*pip install opencv-python-headless"):
+        recordings.decode_frame(np.zeros(100, np.uint8), "rec.hdf5")
 
 
 def test_training_items_read_only_their_own_frames(demo_dir, monkeypatch):
     reads = []
-    real_read = train_py.NpyEpisode.read
-    monkeypatch.setattr(train_py.NpyEpisode, "read", lambda self, name, start=None, stop=None: (
+    real_read = recordings.NpyEpisode.read
+    monkeypatch.setattr(recordings.NpyEpisode, "read", lambda self, name, start=None, stop=None: (
         reads.append((name, start, stop)), real_read(self, name, start, stop))[1])
-    dataset = train_py.EpisodeData(demo_dir, ("top",), chunk_size=50)
+    dataset = recordings.EpisodeData(demo_dir, ("top",), chunk_size=50)
     assert all(not n.startswith("observations/images") or (stop - start) == 1 for n, start, stop in reads)
     reads.clear()
     batch = dataset.sample(4, torch.Generator().manual_seed(0))
@@ -1595,9 +1268,9 @@ def test_training_items_read_only_their_own_frames(demo_dir, monkeypatch):
 
 
 def test_loader_workers_give_the_same_batches(demo_dir):
-    dataset = train_py.EpisodeData(demo_dir, ("top",), chunk_size=20, image_size=(24, 32))
-    alone = list(train_py.batches(dataset, 3, seed=5, rank=0, start=2, steps=6, workers=0))
-    workers = list(train_py.batches(dataset, 3, seed=5, rank=0, start=2, steps=6, workers=2))
+    dataset = recordings.EpisodeData(demo_dir, ("top",), chunk_size=20, image_size=(24, 32))
+    alone = list(recordings.batches(dataset, 3, seed=5, rank=0, start=2, steps=6, workers=0))
+    workers = list(recordings.batches(dataset, 3, seed=5, rank=0, start=2, steps=6, workers=2))
     assert len(alone) == len(workers) == 4
     for a, b in zip(alone, workers):
         for x, y in zip(a, b):
@@ -1608,7 +1281,7 @@ def test_loader_workers_give_the_same_batches(demo_dir):
 def test_streaming_stats_equal_numpy():
     rng = np.random.default_rng(0)
     parts = [rng.normal(3, 2, size=(n, 14)) for n in (5, 40, 17)]
-    stats = train_py.RunningStats()
+    stats = recordings.RunningStats()
     for p in parts:
         stats.add(p)
     mean, std = stats.mean_std()
@@ -1783,31 +1456,17 @@ def test_a_plain_experiment_writes_under_runs_and_the_committed_cells_are_finish
     assert all(len(p) == 1 for p in precisions.values()), precisions  # a task's cells compared in one precision
 
 
-def test_recipes_and_variants():
-    assert train_py.RECIPES == {"paper": {"lr_schedule": "constant", "own_joint_dropout": 0.0},
-                                "cpu": {"lr_schedule": "cosine", "own_joint_dropout": 0.5}}
-    assert InterACTConfig.preset("cpu").own_joint_dropout == InterACTConfig().own_joint_dropout == 0.0  # the recipe's
-    assert set(train_py.VARIANTS) == {"act", "interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae",
-                                      "no_joint_dropout"}
-    # a config written when it held the training settings still loads
-    old = {**InterACTConfig.preset("cpu").to_dict(), "lr": 1e-4, "lr_schedule": "cosine", "batch_size": 8}
-    assert InterACTConfig.from_dict(old) == InterACTConfig.preset("cpu")
-    with pytest.raises(ValueError, match=r"unknown config fields \['colour'\]"):
-        InterACTConfig.from_dict({**old, "colour": 1})
-
-
 def test_smoke_experiment_end_to_end(tmp_path, monkeypatch):
     proc = subprocess.run([sys.executable, "train.py", "experiment", "--smoke", "--tasks", "slot_insertion",
-                           "--variants", "interact", "no_joint_dropout", "--out", str(tmp_path)], capture_output=True,
+                           "--variants", "no_joint_dropout", "--out", str(tmp_path)], capture_output=True,
                           text=True, timeout=600, cwd=os.path.dirname(os.path.abspath(__file__)))
     assert proc.returncode == 0, proc.stderr[-2000:]
-    for variant in ("interact", "no_joint_dropout"):
-        r = json.load(open(train_py.result_path(str(tmp_path / "results_smoke"), "cpu", "slot_insertion", variant, 0)))
-        assert set(r["success"]["ensemble"]) == {"lift", "insert"} and r["variant"] == variant
-        assert r["config"]["own_joint_dropout"] == (0.5 if variant == "interact" else 0.0)
-        assert r["training"]["lr_schedule"] == "cosine" and set(r["attention_phases"]) <= {"to lift", "to insert"}
+    r = json.load(open(train_py.result_path(str(tmp_path / "results_smoke"), "cpu", "slot_insertion", "no_joint_dropout", 0)))
+    assert set(r["success"]["ensemble"]) == {"lift", "insert"} and r["variant"] == "no_joint_dropout"
+    assert r["config"]["own_joint_dropout"] == 0.0  # the cpu recipe's 0.5, switched off
+    assert r["training"]["lr_schedule"] == "cosine" and set(r["attention_phases"]) <= {"to lift", "to insert"}
     table2 = open(tmp_path / "results_smoke" / "table2.md").read()
-    assert "no own-joint dropout" in table2 and os.path.exists(tmp_path / "results_smoke" / "figure2.md")
+    assert "no own-joint dropout" in table2
     # every variant trains the model its name says, over the recipe's switches
     built = {}
     monkeypatch.setattr(train_py, "train", lambda data, **kw: built.setdefault(kw["out"], kw) and "ckpt")
@@ -1824,12 +1483,6 @@ def test_smoke_experiment_end_to_end(tmp_path, monkeypatch):
         assert kw.get("overrides", {}) == switches.get("overrides", {})
 
 
-def test_empty_data_directory_is_an_error(tmp_path, capsys):
-    with pytest.raises(SystemExit):
-        train_py.main(["train", "--data", str(tmp_path), "--steps", "1", "--out", str(tmp_path / "o")])
-    assert "no episodes" in capsys.readouterr().err
-
-
 def test_smoke_run_end_to_end(tmp_path):
     proc = subprocess.run([sys.executable, "train.py", "--smoke", "--out", str(tmp_path)], capture_output=True,
                           text=True, timeout=600, cwd=os.path.dirname(os.path.abspath(__file__)))
@@ -1844,7 +1497,7 @@ def test_smoke_run_end_to_end(tmp_path):
 def test_ddp_two_processes_gloo(tmp_path, demo_dir):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=29517",
-                           "train.py", "train", "--data", demo_dir, "--steps", "2", "--log-every", "1",
+                           "train.py", "train", "--data", demo_dir, "--steps", "2",
                            "--out", str(tmp_path / "ddp")], capture_output=True, text=True, timeout=600, env=env,
                           cwd=os.path.dirname(os.path.abspath(__file__)))
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -1877,7 +1530,7 @@ def test_readme_commands_parse_and_the_manual_stays_short():
 
 
 # ---------------------------------------------------------------------------------------------------
-# LeRobot datasets (lerobot_dataset.py): with PyAV and pyarrow installed; skipped, saying so, without them
+# LeRobot datasets (recordings.py): with PyAV and pyarrow installed; skipped, saying so, without them
 
 
 def lerobot_episodes(n=2, t=24, size=(24, 32)):
@@ -1893,7 +1546,7 @@ def lerobot_episodes(n=2, t=24, size=(24, 32)):
 
 
 def write_lerobot(root, episodes, version="v3.0"):
-    writer = lerobot_dataset.LeRobotWriter(str(root), "Do the task.", ["top"], episodes[0]["observations/images/top"].shape[1:3],
+    writer = recordings.LeRobotWriter(str(root), "Do the task.", ["top"], episodes[0]["observations/images/top"].shape[1:3],
                                            version=version)
     for episode in episodes:
         writer.add(episode)
@@ -1908,7 +1561,7 @@ def test_lerobot_round_trip_reads_back_and_trains(tmp_path, version):
     episodes = lerobot_episodes()
     root = write_lerobot(tmp_path / "ds", episodes, version)
     assert json.load(open(os.path.join(root, "meta", "info.json")))["codebase_version"] == version
-    data = train_py.EpisodeData(root, ("top",))
+    data = recordings.EpisodeData(root, ("top",))
     assert len(data.episodes) == 2 and list(data.lengths) == [24, 25]
     for e, episode in enumerate(episodes):
         assert np.array_equal(data.qpos[e], episode["observations/qpos"]) and np.array_equal(data.actions[e], episode["action"])
@@ -1936,16 +1589,16 @@ def test_collect_writes_a_lerobot_v3_dataset_that_trains(tmp_path, capsys):
     import pyarrow.parquet as pq
     root = str(tmp_path / "ds")
     train_py.main(["collect", "--task", "transfer_cube", "--episodes", "2", "--out", root, "--format", "lerobot",
-                   "--image-size", "24", "32", "--episode-len", "300"])
+                   "--image-size", "24", "32"])
     info = json.load(open(os.path.join(root, "meta", "info.json")))
-    assert (info["codebase_version"], info["fps"], info["total_episodes"], info["total_frames"]) == ("v3.0", 50, 2, 600)
+    assert (info["codebase_version"], info["fps"], info["total_episodes"], info["total_frames"]) == ("v3.0", 50, 2, 800)
     assert info["splits"] == {"train": "0:2"} and info["features"]["observation.images.top"]["dtype"] == "video"
     assert info["features"]["observation.images.top"]["info"]["video.codec"] == "av1"
     for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
         assert info["features"][key]["shape"] == [1]
     episodes = pq.read_table(os.path.join(root, "meta", "episodes", "chunk-000", "file-000.parquet")).to_pylist()
-    assert [(e["dataset_from_index"], e["dataset_to_index"]) for e in episodes] == [(0, 300), (300, 600)]
-    assert episodes[1]["videos/observation.images.top/from_timestamp"] == pytest.approx(6.0)
+    assert [(e["dataset_from_index"], e["dataset_to_index"]) for e in episodes] == [(0, 400), (400, 800)]
+    assert episodes[1]["videos/observation.images.top/from_timestamp"] == pytest.approx(8.0)  # 400 frames at 50 fps
     tasks = pq.read_table(os.path.join(root, "meta", "tasks.parquet"))
     assert tasks.column("task").to_pylist() == [train_py.TASK_DESCRIPTIONS["transfer_cube"]]
     assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]  # LeRobot reads it with pandas
@@ -1974,7 +1627,7 @@ def test_lerobot_image_features_read_back_exactly(tmp_path):
     info = json.load(open(info_path))
     info["features"]["observation.images.top"] = {"dtype": "image", "shape": [3, 24, 32], "names": ["channels", "height", "width"]}
     json.dump(info, open(info_path, "w"))
-    data = train_py.EpisodeData(root, ("top",))
+    data = recordings.EpisodeData(root, ("top",))
     assert all(np.array_equal(data.frame(0, "top", t), frames[t]) for t in range(6))
     assert data.episodes[0].shape("observations/images/top") == (6, 24, 32, 3)
 

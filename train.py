@@ -1,20 +1,19 @@
-"""Collect scripted demonstrations, train InterACT or ACT, evaluate them, probe what they read, run the main job
-(the paper's Table 1 on Transfer Cube, reduced to about an hour on a 2-core CPU) and the full experiment
-(Table 1 on three tasks, Table 2's ablations), and benchmark.
+"""Collect scripted demonstrations, train InterACT or ACT, evaluate them, run the main job (the paper's Table 1 on
+Transfer Cube, reduced to about an hour on a 2-core CPU) and the full experiment (Table 1 on three tasks,
+Table 2's ablations, Figure 2).
 
     python train.py                  # main job: Transfer Cube, 50 demos, InterACT vs ACT, both execution modes
     python train.py --smoke          # the same pipeline, tiny, in about a minute
     python train.py collect --task transfer_cube --episodes 50 --out runs/data/tc [--format lerobot]
-    python train.py train --data runs/data/tc --policy interact --out runs/interact [--recipe paper]
-    python train.py eval --ckpt runs/interact/checkpoint.pt --episodes 50 [--temporal-ensemble | --chunk-exec]
-    python train.py probe [--ckpt runs/interact/checkpoint.pt]   # joint identity, attention, readback, following
+    python train.py train --data runs/data/tc --variant interact --out runs/interact [--recipe paper]
+    python train.py eval --ckpt runs/interact/checkpoint.pt --episodes 50 [--mode chunk]
     python train.py experiment [--tasks ...] [--variants ...] [--seeds ...] [--recipe ...] [--results results]
-    python train.py benchmark        # sim, model and evaluation speed on this machine
     torchrun --nproc_per_node=2 train.py train ...   # DistributedDataParallel (gloo on CPU, nccl on GPU)
 
-Read top to bottom: episode files, collect, data, recipes and train, eval, probe, the main job, the
-experiment, benchmark, arguments. Functions raise CommandError on bad input (lerobot_dataset.py its
-DatasetError); only main() turns them into an exit status.
+Read top to bottom: collect, recipes and train, eval, the main job, the experiment and its tables, arguments.
+Episode files and the training dataset are recordings.py's; the probes and the benchmark are in results/.
+Functions raise CommandError on bad input (recordings.py its DatasetError); only main() turns them into an
+exit status.
 """
 import argparse
 import contextlib
@@ -22,18 +21,18 @@ import glob
 import json
 import math
 import os
-import shutil
-import subprocess
 import sys
 import time
 
 import numpy as np
 import torch
 
-import lerobot_dataset
+import recordings
 import sim_aloha
+from recordings import (DatasetError, EpisodeData, batches, episode_files, first_line, open_episode, step_seed,
+                      write_episode)
 from interact import (MODELS, InterACT, InterACTConfig, Policy, atomic_save,
-                      load_torchvision_resnet18, policy_from_checkpoint, record_attention, resize_images)
+                      load_torchvision_resnet18, policy_from_checkpoint, record_attention)
 
 HERE = os.path.dirname(os.path.abspath(__file__))  # the repository's top: results/ is beside train.py
 EVAL_SEED_OFFSET = 1_000_000  # evaluation seeds start here; demonstrations use seeds 0, 1, 2, ...
@@ -47,147 +46,6 @@ class CommandError(Exception):
     and what was expected; `main` prints it as `error: ...` and exits with status 2, and code that
     imports these functions gets the exception."""
 
-
-# ----------------------------------------------------------------------------------------------------
-# Episode files, in ACT's HDF5 layout (real ALOHA recordings use it too):
-#   observations/qpos (T, 14), observations/qvel (T, 14), action (T, 14) of any real dtype,
-#   observations/images/<cam> (T, H, W, 3) uint8, or, in a recording made with compression, (T, L) uint8:
-#   one JPEG byte string per frame, zero-padded to one length L, sim () bool.
-# Two containers: `.hdf5` files (ACT, ALOHA; read with the optional h5py), and what `collect` writes, the
-# same tree as a directory of .npy files (episode_000000/observations/images/top.npy, ...). Both are read
-# lazily: opening an episode reads no frame; a training item reads its own frames only.
-
-
-def write_episode(path, episode):
-    """episode {name: array} -> the directory `path`, one name.npy per array ("/" in a name: a folder).
-    Written into path.tmp and renamed, so a killed run leaves no partial episode."""
-    tmp = path + ".tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
-    for name, value in episode.items():
-        file = os.path.join(tmp, *name.split("/")) + ".npy"
-        os.makedirs(os.path.dirname(file), exist_ok=True)
-        np.save(file, np.asarray(value))
-    os.rename(tmp, path)
-
-
-class NpyEpisode:
-    """A directory episode. Each array's header is read once; rows are read with one seek and one read,
-    not memory-mapped, so memory holds what was asked for and nothing more."""
-
-    def __init__(self, path):
-        self.path, self.arrays = path, {}  # name -> (file, dtype, shape, byte offset of row 0)
-        for file in sorted(glob.glob(os.path.join(path, "**", "*.npy"), recursive=True)):
-            header = np.load(file, mmap_mode="r")  # reads the header; dropped at once
-            name = os.path.relpath(file, path)[:-len(".npy")].replace(os.sep, "/")
-            if header.ndim > 1 and not header.flags.c_contiguous:
-                raise CommandError(f"{file} is stored in Fortran order; rows cannot be read one at a time "
-                                   f"(np.save(np.ascontiguousarray(a)) writes it in C order)")
-            self.arrays[name] = (file, header.dtype, header.shape, header.offset)
-            del header
-
-    def names(self):
-        return list(self.arrays)
-
-    def shape(self, name):
-        return self.arrays[name][2]
-
-    def read(self, name, start=None, stop=None):
-        file, dtype, shape, offset = self.arrays[name]
-        if not shape:
-            return np.fromfile(file, dtype, count=1, offset=offset).reshape(())
-        start, stop = start or 0, shape[0] if stop is None else stop
-        row = int(np.prod(shape[1:], dtype=np.int64))
-        data = np.fromfile(file, dtype, count=(stop - start) * row, offset=offset + start * row * dtype.itemsize)
-        return data.reshape(stop - start, *shape[1:])
-
-
-class HDF5Episode:
-    """An ACT/ALOHA .hdf5 episode, read with h5py by slicing its datasets. The file is opened in the
-    process that reads it (loader workers are separate processes, and an h5py handle cannot cross a fork
-    or be pickled)."""
-
-    def __init__(self, path):
-        h5py = self.h5py(path)
-        self.path, self.handle, self.pid, self.shapes, self.sim = path, None, None, {}, None
-        with h5py.File(path, "r") as f:
-            f.visititems(lambda name, item: self.shapes.__setitem__(name, item.shape)
-                         if isinstance(item, h5py.Dataset) else None)
-            if "sim" not in self.shapes:  # ACT keeps it as an attribute
-                self.shapes["sim"], self.sim = (), np.array(bool(f.attrs.get("sim", False)))
-
-    @staticmethod
-    def h5py(path):
-        try:
-            import h5py
-        except ImportError:
-            raise CommandError(f"{path} is an HDF5 episode; reading it needs h5py (pip install h5py)")
-        return h5py
-
-    def __getstate__(self):  # to a loader process: without the open file
-        return {**self.__dict__, "handle": None, "pid": None}
-
-    def file(self):
-        if self.pid != os.getpid():
-            self.handle, self.pid = self.h5py(self.path).File(self.path, "r"), os.getpid()
-        return self.handle
-
-    def names(self):
-        return list(self.shapes)
-
-    def shape(self, name):
-        return self.shapes[name]
-
-    def read(self, name, start=None, stop=None):
-        if name == "sim" and self.sim is not None:
-            return self.sim
-        dataset = self.file()[name]
-        return dataset[()] if not dataset.shape else dataset[start:stop]
-
-
-def open_episode(path):
-    """An episode file or directory -> an object with names(), shape(name) and read(name, start, stop)."""
-    try:
-        return HDF5Episode(path) if path.endswith(".hdf5") else NpyEpisode(path)
-    except CommandError:
-        raise
-    except Exception as e:  # truncated or foreign files
-        raise CommandError(f"cannot read episode {path}: {type(e).__name__}: {first_line(e)}") from e
-
-
-def read_episode(path):
-    """The whole episode as {name: array} (for tests and small tools; training reads lazily)."""
-    episode = open_episode(path)
-    return {name: episode.read(name) for name in episode.names()}
-
-
-def decode_frame(frame, path):
-    """One stored frame -> (H, W, 3) uint8: as is, or decoded from zero-padded JPEG bytes (ALOHA's
-    compressed recordings) with OpenCV, the library ALOHA's own tools use, if it is installed."""
-    if frame.ndim == 3:
-        return frame
-    try:
-        import cv2
-    except ImportError:
-        raise CommandError(f"{path} holds JPEG-compressed frames; decoding them needs OpenCV "
-                           f"(pip install opencv-python-headless)")
-    image = cv2.imdecode(frame, cv2.IMREAD_COLOR)  # trailing zero padding is ignored by the decoder
-    if image is None:
-        raise CommandError(f"{path}: a compressed frame is not a JPEG image")
-    return image  # channels in the order they were encoded in, as ALOHA's own loader
-
-
-def first_line(exception):
-    return str(exception).splitlines()[0] if str(exception) else ""
-
-
-def episode_files(directory):
-    """The episodes in `directory`: sub-directories holding action.npy, and .hdf5 files."""
-    if glob.glob(os.path.join(directory, "*.npz")):
-        raise CommandError(f"{directory} holds .npz episodes, written by an older version of collect; they cannot "
-                           f"be read lazily: delete them and collect again")
-    dirs = [d for d in glob.glob(os.path.join(directory, "*"))  # (a .tmp one is an episode a crash cut short)
-            if not d.endswith(".tmp") and os.path.isfile(os.path.join(d, "action.npy"))]
-    return sorted(dirs + glob.glob(os.path.join(directory, "*.hdf5")))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -226,7 +84,7 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
     """Record `episodes` successful scripted episodes of `task` into `out`, failed ones dropped. "episodes": a
     directory an episode (write_episode); those already there are kept and counted, if they are what this call
     would record: `out`/collect.json names the task, and every other setting is checked against it (or, without
-    it, against the first episode's arrays). "lerobot": a LeRobot v3.0 dataset (lerobot_dataset.py), written whole."""
+    it, against the first episode's arrays). "lerobot": a LeRobot v3.0 dataset (recordings.py), written whole."""
     if format not in ("episodes", "lerobot"):
         raise CommandError(f"format must be episodes or lerobot, got {format!r}")
     start, failures = time.time(), 0
@@ -234,7 +92,7 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
     if format == "lerobot":
         if os.path.exists(out) and os.listdir(out):
             raise CommandError(f"{out} is not empty; a LeRobot dataset is written whole into a new directory")
-        writer, seed = lerobot_dataset.LeRobotWriter(out, TASK_DESCRIPTIONS[task], list(cameras), image_size), 0
+        writer, seed = recordings.LeRobotWriter(out, TASK_DESCRIPTIONS[task], list(cameras), image_size), 0
         while len(writer.episodes) < episodes:
             episode = scripted_episode(env, seed, noise)
             seed += 1
@@ -280,152 +138,6 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
               f"{time.time() - start:.0f} s)")
 
 
-# ----------------------------------------------------------------------------------------------------
-# Data: every item is an episode and a uniformly random start step, with the next k actions padded past
-# the episode's end (ACT's sampling). Only the low-dimensional arrays (qpos, actions: 112 bytes a step)
-# are held in memory; each item reads its own frames from disk, and resizes them to the training size.
-
-
-def check_episode(path, episode, cameras):
-    """Reads an episode's qpos and action (T, 14) of any real dtype, finite, as float32, and checks that
-    each camera has T frames, (T, H, W, 3) uint8 or (T, L) uint8 JPEG bytes, without reading them. A
-    one-line error names the file (and the frame)."""
-    names, arrays = episode.names(), {}
-    for key in ("observations/qpos", "action"):
-        if key not in names:
-            raise CommandError(f"{path} has no {key!r}; expected ACT's layout ({', '.join(sorted(names))} found)")
-        value = episode.read(key)
-        if value.ndim != 2 or value.shape[1] != 14 or not np.issubdtype(value.dtype, np.number):
-            raise CommandError(f"{path}: {key} must be (T, 14) numbers, got {value.shape} {value.dtype}")
-        bad = np.flatnonzero(~np.isfinite(value).all(1))
-        if bad.size:
-            raise CommandError(f"{path}: {key} has NaN or inf at frame {bad[0]} ({bad.size} frames in all)")
-        if arrays and len(value) != len(arrays["observations/qpos"]):
-            raise CommandError(f"{path}: action has {len(value)} frames but observations/qpos has {len(arrays['observations/qpos'])}")
-        arrays[key] = value.astype(np.float32)
-    t = len(arrays["action"])
-    for cam in cameras:
-        key = f"observations/images/{cam}"
-        if key not in names:
-            present = sorted(n.rsplit("/", 1)[1] for n in names if n.startswith("observations/images/"))
-            raise CommandError(f"{path} has no images for camera {cam!r}; it has {present}")
-        shape = episode.shape(key)
-        if shape[:1] != (t,) or len(shape) not in (2, 4) or (len(shape) == 4 and shape[3] != 3):
-            raise CommandError(f"{path}: {key} must be ({t}, H, W, 3) uint8 frames or ({t}, L) JPEG bytes, got {shape}")
-    return arrays
-
-
-class RunningStats:
-    """Per-dimension mean and std over all frames, accumulated an episode at a time (float64 sums)."""
-
-    def __init__(self):
-        self.n, self.sum, self.sum_sq = 0, 0.0, 0.0
-
-    def add(self, x):  # (T, A)
-        x = x.astype(np.float64)
-        self.n, self.sum, self.sum_sq = self.n + len(x), self.sum + x.sum(0), self.sum_sq + (x * x).sum(0)
-
-    def mean_std(self):
-        mean = self.sum / self.n
-        return mean.astype(np.float32), np.sqrt(np.maximum(self.sum_sq / self.n - mean ** 2, 0)).astype(np.float32)
-
-
-class EpisodeData(torch.utils.data.Dataset):
-    """The episodes of a directory. An item (episode, t) -> qpos (14,), images (n_cam, 3, H, W) in [0, 1]
-    at `image_size` (default: as recorded), actions (k, 14) and is_pad (k,); qpos and actions not yet
-    normalised. Frames are read when an item asks for them, and resized by area averaging."""
-
-    def __init__(self, directory, cameras, chunk_size=50, image_size=None):
-        given_stats = None
-        if os.path.isdir(directory) and lerobot_dataset.is_lerobot(directory):  # a LeRobot dataset (v2.1, v3.0)
-            self.episodes = lerobot_dataset.open_episodes(directory)
-            files, given_stats = [e.path for e in self.episodes], lerobot_dataset.read_stats(directory)
-        else:
-            files = episode_files(directory) if os.path.isdir(directory) else []
-            self.episodes = [open_episode(f) for f in files]
-        if not files:
-            raise CommandError(f"no episodes (episode directories, *.hdf5 or a LeRobot dataset) in {directory!r}; "
-                               f"run `python train.py collect` first")
-        self.files, self.cameras, self.chunk_size = files, tuple(cameras), chunk_size
-        qpos_stats, action_stats = RunningStats(), RunningStats()
-        self.qpos, self.actions = [], []
-        for path, episode in zip(files, self.episodes):
-            arrays = check_episode(path, episode, self.cameras)
-            self.qpos.append(arrays["observations/qpos"])
-            self.actions.append(arrays["action"])
-            qpos_stats.add(arrays["observations/qpos"])
-            action_stats.add(arrays["action"])
-        (qpos_mean, qpos_std), (action_mean, action_std) = qpos_stats.mean_std(), action_stats.mean_std()
-        if given_stats is not None:  # the dataset's own meta/stats.json, as LeRobot uses it
-            qpos_mean, qpos_std, action_mean, action_std = (given_stats[k] for k in
-                                                            ("qpos_mean", "qpos_std", "action_mean", "action_std"))
-        self.stats = {"qpos_mean": qpos_mean, "qpos_std": np.clip(qpos_std, 1e-2, None),
-                      "action_mean": action_mean, "action_std": np.clip(action_std, 1e-2, None)}
-        self.lengths = np.array([len(a) for a in self.actions])
-        first = self.frame(0, self.cameras[0], 0)
-        self.recorded_size = first.shape[:2]
-        self.image_size = tuple(image_size or self.recorded_size)
-
-    def frame(self, e, cam, t):  # (H, W, 3) uint8 as recorded
-        return decode_frame(self.episodes[e].read(f"observations/images/{cam}", t, t + 1)[0], self.files[e])
-
-    def __len__(self):
-        return len(self.files)
-
-    def __getitem__(self, item):
-        e, t = item
-        k, length = self.chunk_size, self.lengths[e]
-        chunk = np.zeros((k, 14), np.float32)
-        n = min(k, length - t)
-        chunk[:n] = self.actions[e][t:t + n]
-        frames = np.stack([self.frame(e, cam, t) for cam in self.cameras])  # (n_cam, H, W, 3)
-        images = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255)  # (n_cam, 3, H, W)
-        return (torch.from_numpy(self.qpos[e][t]), resize_images(images, self.image_size), torch.from_numpy(chunk),
-                torch.from_numpy(np.arange(k) >= n))
-
-    def sample_items(self, batch_size, generator):
-        """batch_size uniformly random (episode, start step) pairs."""
-        eps = torch.randint(len(self.episodes), (batch_size,), generator=generator).tolist()
-        return [(e, int(torch.randint(int(self.lengths[e]), (1,), generator=generator))) for e in eps]
-
-    def sample(self, batch_size, generator):
-        """A batch, read in this process: qpos (B, 14), images (B, n_cam, 3, H, W), actions (B, k, 14), is_pad (B, k)."""
-        return collate_items([self[item] for item in self.sample_items(batch_size, generator)])
-
-
-def collate_items(items):
-    return tuple(torch.stack(column) for column in zip(*items))
-
-
-class StepBatches(torch.utils.data.Sampler):
-    """The items of each training step from `start` to `steps`, drawn from that step's own generator
-    (step_seed), so the batches do not depend on --workers and a resumed run draws what it would have."""
-
-    def __init__(self, dataset, batch_size, seed, rank, start, steps):
-        self.dataset, self.batch_size, self.seed, self.rank, self.start, self.steps = dataset, batch_size, seed, rank, start, steps
-
-    def __len__(self):
-        return self.steps - self.start
-
-    def __iter__(self):
-        for step in range(self.start, self.steps):
-            yield self.dataset.sample_items(self.batch_size, torch.Generator().manual_seed(step_seed(self.seed, self.rank, step)))
-
-
-def loader_worker_init(_):
-    """A loader process reads and resizes frames with ONE thread: torch's thread pool in each worker
-    would fight the trainer's for the same cores (measured: a second 2-thread torch process beside a
-    2-core training made it 10x slower)."""
-    torch.set_num_threads(1)
-
-
-def batches(dataset, batch_size, seed, rank, start, steps, workers=0):
-    """Each step's batch, in step order: read in this process (workers=0) or by `workers` loader
-    processes ahead of the trainer."""
-    return iter(torch.utils.data.DataLoader(
-        dataset, batch_sampler=StepBatches(dataset, batch_size, seed, rank, start, steps), num_workers=workers,
-        collate_fn=collate_items, worker_init_fn=loader_worker_init, prefetch_factor=2 if workers else None))
-
 
 # ----------------------------------------------------------------------------------------------------
 # train
@@ -459,12 +171,6 @@ def use_bf16(precision):
     if precision not in ("auto", "fp32", "bf16"):
         raise CommandError(f"precision must be auto, fp32 or bf16, got {precision!r}")
     return precision == "bf16" or (precision == "auto" and fast_bf16())
-
-
-def step_seed(seed, rank, step):
-    """Every step's randomness (batch, dropout, CVAE noise) is derived from (seed, rank, step), so an
-    interrupted run resumes exactly and DDP ranks draw different batches."""
-    return (seed * 1_000_003 + rank * 10_007 + step) % (2 ** 63)
 
 
 def build_config(preset, cameras, image_size, no_cls=False, no_cross_segment=False, no_sync=False, **overrides):
@@ -716,12 +422,11 @@ def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episod
 
 
 def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chunk_steps=None, episode_len=400, m=0.01,
-             out=None, save_frames=None, video=None, attention=None, trace=None, batch=50, device="auto",
+             out=None, save_frames=None, attention=None, trace=None, batch=50, device="auto",
              precision="auto", quiet=False, record_actions=False, compile=False, phases=False):
     """`episodes` rollouts on seeds EVAL_SEED_OFFSET + 0, 1, ..., `batch` at a time. Returns (and writes to
     `out`) the success rate of each subtask and every episode's seed and subtasks. `save_frames`: a PNG of
-    the first rollout every 25 steps; `video`: an animated PNG of the first 4 rollouts, in real time;
-    `attention`: a JSON file (and a PNG beside it, with matplotlib) of the first rollout's decoder
+    the first rollout every 25 steps; `attention`: a JSON file (and a PNG beside it, with matplotlib) of the first rollout's decoder
     attention on each memory group at every query, with the steps each subtask was reached (Figure 2's
     illustration), and every rollout's mean attention in each phase of the task (attention_phases);
     `phases`: return that across-episode summary as results["attention_phases"] (InterACT only);
@@ -755,7 +460,7 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
                 print(f"eval {len(ended)}/{episodes} done, {final} {100 * sum(r['subtasks'][final] for r in ended) / len(ended):.0f}%, "
                       f"{elapsed:.0f} s, ETA {elapsed / fraction - elapsed:.0f} s", flush=True)
 
-        n_video = (4 if video else 1 if save_frames else 0) if first == 0 else 0
+        n_video = 1 if save_frames and first == 0 else 0
         phases = phases and isinstance(policy.model, InterACT)
         attention_steps = {} if attention or phases else None
         traced = [] if trace else None
@@ -776,8 +481,6 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
         env.close()
     if save_frames:
         write_png(save_frames, frame_grid(videos[0][::25]))
-    if video:  # every 2nd control step at 25 frames/s: real time
-        write_apng(video, [np.concatenate(step, 1) for step in zip(*videos)][::2], fps=25)
     results = {"checkpoint": ckpt_path, "task": task, "episodes": episodes, "mode": mode,
                "seeds": [EVAL_SEED_OFFSET, EVAL_SEED_OFFSET + episodes - 1],
                "success": {n: 100.0 * sum(r["subtasks"][n] for r in records) / episodes for n in names},
@@ -896,24 +599,6 @@ def write_png(path, image):
     atomic_save(png_bytes(image), path, save=_write_bytes)
 
 
-def write_apng(path, frames, fps=25):
-    """Frames (H, W, 3) uint8 as an animated PNG (browsers play it, looping), standard library only."""
-    import struct
-    h, w = frames[0].shape[:2]
-    parts, seq = [_png_header(h, w), _png_chunk(b"acTL", struct.pack(">II", len(frames), 0))], 0
-    for i, frame in enumerate(frames):
-        # fcTL: sequence, size, offset, delay 1/fps s, dispose none, blend source
-        parts.append(_png_chunk(b"fcTL", struct.pack(">IIIIIHHBB", seq, w, h, 0, 0, 1, fps, 0, 0)))
-        seq += 1
-        if i == 0:
-            parts.append(_png_chunk(b"IDAT", _png_pixels(frame)))  # the first frame is also the still image
-        else:
-            parts.append(_png_chunk(b"fdAT", struct.pack(">I", seq) + _png_pixels(frame)))
-            seq += 1
-    parts.append(_png_chunk(b"IEND", b""))
-    atomic_save(b"".join(parts), path, save=_write_bytes)
-
-
 def _write_bytes(data, path):
     with open(path, "wb") as f:
         f.write(data)
@@ -922,162 +607,6 @@ def _write_bytes(data, path):
 def write_json(path, obj):
     """obj as indented JSON, written atomically (a crash leaves the old file or none, never half of one)."""
     atomic_save(json.dumps(obj, indent=1).encode(), path, save=_write_bytes)
-
-
-# ----------------------------------------------------------------------------------------------------
-# probe: what a model reads, untrained (the cpu preset, both policies) or trained (a checkpoint). Printed and
-# written as JSON; results/README.md, section 1, gives the figures before and after each change.
-#   joints     permuting one arm's six joint values moves that arm's CLS outputs and actions by this fraction of
-#              what another frame's six values move them by (1: the joints are told apart; 0: only their set counts)
-#   attention  each arm decoder's attention share per memory group (record_attention), on demonstration frames
-#   readback   R^2 of a ridge regression from the other arm's CLS tokens to an arm's own joint values, on held-out
-#              episodes: how much of an arm's own state reaches its decoder past own-joint dropout
-#   follow     (a checkpoint) the task's objects moved 2 cm along x, then along y, at t = 0, nothing else changed:
-#              d(tool) / d(object) of each picking arm's commanded tool position where its gripper command first
-#              closes (1: the arm goes where the object is; 0: to the same place wherever it lies)
-
-
-def joint_permutation_ratio(model, qpos, images):
-    """qpos (B, A) normalised, images (B, n_cam, 3, H, W) -> {"actions": r, "cls_arm1": r (InterACT)}: arm1's
-    outputs moved by permuting its six joint values (each takes the next one's), over those moved by the six
-    values of the frame half the batch away."""
-    j = model.cfg.arm_dim - 1  # six joints, the gripper left alone
-    permuted, other = qpos.clone(), qpos.clone()
-    permuted[:, :j] = qpos[:, :j].roll(1, 1)
-    other[:, :j] = qpos[:, :j].roll(len(qpos) // 2, 0)
-    outputs = {"actions": lambda q: model(q, images)[0][..., :model.cfg.arm_dim]}
-    if isinstance(model, InterACT):
-        visual = model.visual(images)
-        outputs["cls_arm1"] = lambda q: model.encoder(q, *visual)["cls_arm1"][0]
-    ratios = {}
-    with torch.no_grad():
-        for name, f in outputs.items():
-            base = f(qpos)
-            ratios[name] = round(((f(permuted) - base).norm() / (f(other) - base).norm()).item(), 3)
-    return ratios
-
-
-def attention_shares(model, qpos, images):
-    """{arm: {group: share}}: each arm decoder's cross-attention mass per memory group, over every layer, query
-    and frame."""
-    with torch.no_grad(), record_attention(model) as rec:
-        model(qpos, images)
-    return {arm: {g: round(m.float().mean().item(), 3) for g, m in groups.items()} for arm, groups in rec.items()}
-
-
-def ridge_r2(x_train, y_train, x_test, y_test, alpha=1.0):
-    """R^2 (mean over y's columns) on the test rows of a ridge regression fitted on standardised train rows."""
-    mean, std = x_train.mean(0), x_train.std(0) + 1e-6
-    a, b = (x_train - mean) / std, (x_test - mean) / std
-    w = np.linalg.solve(a.T @ a + alpha * len(a) * np.eye(a.shape[1]), a.T @ (y_train - y_train.mean(0)))
-    pred = b @ w + y_train.mean(0)
-    return float(np.mean(1 - ((y_test - pred) ** 2).sum(0) / ((y_test - y_test.mean(0)) ** 2).sum(0).clip(1e-9)))
-
-
-def own_state_readback(model, qpos, images, episode):
-    """{arm: R^2} of predicting each arm's own normalised joint values from the OTHER arm's encoded CLS tokens,
-    fitted on frames of even-numbered episodes, tested on the odd ones (`episode` (B,) each frame's)."""
-    with torch.no_grad():
-        enc = model.encoder(qpos, *model.visual(images))
-    train, test, j = episode % 2 == 0, episode % 2 == 1, model.cfg.arm_dim
-    out = {}
-    for arm, other, own in (("arm1", "cls_arm2", slice(0, j)), ("arm2", "cls_arm1", slice(j, 2 * j))):
-        x, y = enc[other][0].flatten(1).float().numpy(), qpos[:, own].numpy()
-        out[arm] = round(ridge_r2(x[train], y[train], x[test], y[test]), 3)
-    return out
-
-
-def object_following(policy, task, seeds, shift=0.02, max_steps=250):
-    """{arm: {"x": (mean, std), "y": (mean, std), "n": seeds}}: per seed, (tool at +shift - tool at -shift) /
-    (2 shift) along each axis, for each arm that picks an object in `task` (sim_aloha.PICKS), all its objects
-    moved together; ensembled rollouts, each stopped once every picking arm's gripper command closed."""
-    if task not in sim_aloha.PICKS:
-        raise CommandError(f"the follow probe needs a task whose arms pick objects ({sorted(sim_aloha.PICKS)}), got {task!r}")
-    picks, cfg = sim_aloha.PICKS[task], policy.model.cfg
-    moves = [(axis, sign) for axis in (0, 1) for sign in (-1, 1)]
-    runs = [(seed, axis, sign) for seed in seeds for axis, sign in moves]
-    envs = [sim_aloha.AlohaEnv(task, cfg.cameras, cfg.image_size) for _ in runs]
-    iks = {side: sim_aloha.ArmIK(envs[0], side) for side, _, _ in picks}
-    obs, closed = [], [{} for _ in runs]  # closed[run][side]: the commanded tool position where it first closed
-    for env, (seed, axis, sign) in zip(envs, runs):
-        env.reset(seed=seed)
-        for _, obj, _ in picks:
-            xy = np.array(env.object_poses[obj], dtype=float)
-            xy[axis] += sign * shift
-            o = env.place(obj, xy)
-        obs.append(o)
-    policy.reset(batch_size=len(runs))
-    live = list(range(len(runs)))
-    for t in range(max_steps):
-        actions = policy.select_action(np.stack([obs[i]["qpos"] for i in live]),
-                                       {c: np.stack([obs[i]["images"][c] for i in live]) for c in cfg.cameras})
-        still = []
-        for row, i in enumerate(live):
-            for side, _, _ in picks:
-                grip = sim_aloha.GRIPPER_INDICES[sim_aloha.ARMS.index(side)]
-                if side not in closed[i] and actions[row][grip] < 0.5:
-                    closed[i][side] = iks[side].forward(actions[row][grip - 6:grip])[0]
-            obs[i] = envs[i].step(actions[row])[0]
-            still.append(len(closed[i]) < len(picks))
-        if not all(still):
-            policy.keep(still)
-            live = [i for i, s in zip(live, still) if s]
-        if not live:
-            break
-    for env in envs:
-        env.close()
-    out = {}
-    for side, obj, _ in picks:
-        slopes = {}
-        for axis, name in ((0, "x"), (1, "y")):
-            per_seed = []
-            for n in range(len(seeds)):
-                lo, hi = (closed[runs.index((seeds[n], axis, sign))].get(side) for sign in (-1, 1))
-                if lo is not None and hi is not None:
-                    per_seed.append((hi[axis] - lo[axis]) / (2 * shift))
-            slopes[name] = [round(float(v), 2) for v in mean_std(per_seed)] if per_seed else None
-            slopes["n"] = len(per_seed)
-        out[f"{side} ({obj})"] = slopes
-    return out
-
-
-def probe(ckpt=None, task="transfer_cube", data=None, rollouts=8, json_path=None, frames_every=20):
-    """Run the probes (see above) on a checkpoint, or on both policies untrained at the cpu preset; print
-    them and write them to `json_path`. `data`: the task's demonstrations (default: the main job's, collected
-    if missing), whose frames the joints, attention and readback probes use."""
-    data = data or os.path.join("runs", "data", task_dir(task))
-    if ckpt is None:
-        collect(task, 50, data, image_size=InterACTConfig.preset("cpu").image_size, quiet=True)  # cached
-    dataset = EpisodeData(data, ("top",))
-    if ckpt is not None:
-        c = load_checkpoint(ckpt)
-        policies = {c["policy"]: policy_from_checkpoint(c)}
-    else:
-        policies = {}
-        for name in ("act", "interact"):
-            torch.manual_seed(0)
-            policies[name] = Policy(MODELS[name](InterACTConfig.preset("cpu")), dataset.stats)
-    dataset.image_size = next(iter(policies.values())).model.cfg.image_size
-    items = [(e, t) for e in range(len(dataset)) for t in range(0, int(dataset.lengths[e]), frames_every)]
-    qpos_raw, images, _, _ = collate_items([dataset[item] for item in items])
-    episode = np.array([e for e, _ in items])
-    report = {"checkpoint": ckpt, "task": task, "data": data, "frames": len(items)}
-    for name, policy in policies.items():
-        model = policy.model.eval()
-        qpos = policy.normalize_qpos(qpos_raw)
-        some = np.linspace(0, len(items) - 1, 64).astype(int)  # frames from every episode: the batch's "other
-        # frame" (half the batch away) is of another episode
-        r = {"joints": joint_permutation_ratio(model, qpos[some], images[some])}
-        if isinstance(model, InterACT):
-            r["attention"] = attention_shares(model, qpos[some], images[some])
-            r["readback"] = own_state_readback(model, qpos, images, episode)
-        if ckpt is not None and task in sim_aloha.PICKS and rollouts:
-            r["follow"] = object_following(policy, task, [EVAL_SEED_OFFSET + i for i in range(rollouts)])
-        report[name] = r
-        print(f"{name}: " + json.dumps(r))
-    if json_path:
-        write_json(json_path, report)
-    return report
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -1105,8 +634,7 @@ def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_ep
         results[name] = {mode: evaluate(ckpt, n_eval, task, mode=mode, episode_len=episode_len, device=device,
                                         precision=precision,
                                         out=os.path.join(run_dir, f"eval_{mode}.json"),
-                                        save_frames=os.path.join(run_dir, f"rollout_{mode}.png"),
-                                        video=os.path.join(run_dir, f"rollout_{mode}.apng"))
+                                        save_frames=os.path.join(run_dir, f"rollout_{mode}.png"))
                          for mode in modes}
     names = sim_aloha.SUBTASKS[task]
     print(f"\nTransfer Cube, {n_demos} scripted demos, {steps} steps{' (bf16)' if bf16 else ''}, {n_eval} rollouts, "
@@ -1398,240 +926,6 @@ def plot_success(cells, tasks, path, recipe="cpu"):
 
 
 # ----------------------------------------------------------------------------------------------------
-# benchmark: sim and model speed on this machine
-
-
-def median_ms(fn, repeats, warmup=2):
-    """Median wall time of fn() in ms, after `warmup` untimed calls."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return round(float(np.median(times)) * 1000, 1)
-
-
-def benchmark_sim(steps=400):
-    report = {}
-    for cameras, size in [((), (120, 160)), (("top",), InterACTConfig.preset("cpu").image_size), (("top",), (480, 640))]:
-        env = sim_aloha.AlohaEnv("transfer_cube", cameras=cameras, image_size=size)
-        env.reset(seed=0)
-        t = time.perf_counter()
-        for _ in range(steps):
-            env.step(sim_aloha.START_POSE)
-        label = f"top camera {size[0]}x{size[1]}" if cameras else "physics only"
-        report[label] = round(steps / (time.perf_counter() - t))
-        if not cameras:  # how much the wrapper adds over MuJoCo's own mj_step
-            import mujoco
-            t = time.perf_counter()
-            for _ in range(steps):
-                mujoco.mj_step(env.model, env.data, nstep=sim_aloha.SUBSTEPS)
-            report["raw mj_step x10"] = round(steps / (time.perf_counter() - t))
-        env.close()
-    for label, rate in report.items():
-        print(f"sim {label:24s}: {rate:7d} control steps/s")
-    for task in sim_aloha.TASKS:  # scripted demonstrations: success rate and time, collect's seeds, 1 cm jitter
-        env = sim_aloha.AlohaEnv(task, cameras=(), episode_len=400)
-        t, successes = time.perf_counter(), 0
-        for seed in range(20):
-            obs, _ = env.reset(seed=seed)
-            policy = sim_aloha.scripted_policy(env, noise=0.01, seed=seed)
-            for _ in range(400):
-                obs, _, _, _, info = env.step(policy(obs))
-            successes += info["success"]
-        ms = (time.perf_counter() - t) / 20 * 1000
-        report[f"scripted {task}"] = {"successes_of_20": int(successes), "ms_per_episode": round(ms)}
-        print(f"scripted {task:15s}: {successes}/20 seeds succeed, {ms:.0f} ms an episode of 400 steps (no camera)")
-    return report
-
-
-def benchmark_model(precisions, policies=("interact", "act"), overrides=None, latency=True):
-    """Per policy at the cpu preset (with `overrides`: InterACTConfig fields over it), batch 8, 120x160: the
-    training step as train() runs it, its parts, the backbone's forward + backward alone (the physical
-    reference), inference, and (latency) the Policy's batch-1 step in each mode, eager and compiled."""
-    report = {}
-    for name in policies:
-        cfg = InterACTConfig.preset("cpu", **(overrides or {}))
-        torch.manual_seed(0)
-        model = Policy(MODELS[name](cfg)).model
-        optimizer = make_optimizer(model, LEARNING_RATES["cpu"])
-        r = report[name] = {"parameters_paper_M": round(sum(p.numel() for p in MODELS[name](InterACTConfig()).parameters()) / 1e6, 1),
-                            "parameters_cpu_M": round(sum(p.numel() for p in model.parameters()) / 1e6, 2)}
-        b, (h, w), k = BATCH_SIZE, cfg.image_size, cfg.chunk_size
-        batch = (torch.randn(b, 14), torch.rand(b, 1, 3, h, w), torch.randn(b, k, 14), torch.zeros(b, k, dtype=torch.bool))
-        images = batch[1].flatten(0, 1).contiguous(memory_format=torch.channels_last)
-        for precision in precisions:
-            bf16 = precision == "bf16"
-
-            def forward_backward():
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                    _, losses = model(*batch)
-                optimizer.zero_grad(set_to_none=True)
-                losses["loss"].backward()
-
-            def step():
-                forward_backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-                optimizer.step()
-
-            def backbone():
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                    out = model.visual.backbone(images)
-                out.float().sum().backward()
-
-            model.train()
-            r[f"train_step_ms_{precision}"] = median_ms(step, 7)
-            r[f"forward_backward_ms_{precision}"] = median_ms(forward_backward, 5)
-            r[f"backbone_forward_backward_ms_{precision}"] = median_ms(backbone, 5)
-            model.eval()
-            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                r[f"inference_b1_ms_{precision}"] = median_ms(lambda: model(batch[0][:1], batch[1][:1]), 20)
-                r[f"inference_b50_ms_{precision}"] = median_ms(
-                    lambda: model(batch[0][:1].expand(50, -1), batch[1][:1].expand(50, -1, -1, -1, -1)), 3)
-        if "fp32" in precisions:
-            r["optimizer_step_ms"] = round(r["train_step_ms_fp32"] - r["forward_backward_ms_fp32"], 1)  # + clipping
-        if latency:  # what a 50 Hz robot waits for each control step, batch 1, fp32
-            image, qpos = {"top": np.zeros((h, w, 3), np.uint8)}, np.zeros(14, np.float32)
-            for mode, compiled in [(mode, False) for mode in MODES] + [("ensemble", True)]:
-                policy = Policy(model, mode=mode, compile=compiled).eval()
-                policy.reset()
-                start = time.time()
-                policy.select_action(qpos, image)  # compiles, if compiled
-                if compiled:
-                    r["compile_s"] = round(time.time() - start, 1)
-                r[f"policy_step_ms_{mode}{'_compiled' if compiled else ''}"] = round(
-                    median_ms(lambda: [policy.select_action(qpos, image) for _ in range(50)], 3, warmup=1) / 50, 2)
-        print(f"{name:8s} {r['parameters_paper_M']}M parameters (paper config), {r['parameters_cpu_M']}M (cpu preset); "
-              + "; ".join(f"{key} {value}" for key, value in r.items() if key.endswith(("ms", "_fp32", "_bf16", "chunk", "ensemble", "compiled", "_s"))))
-    return report
-
-
-def benchmark_eval(episodes=50):
-    """Rollouts of a fresh (untrained) cpu-preset InterACT: every episode runs its full 400 steps, the
-    slowest case; a trained policy ends its successful episodes early."""
-    report, tmp = {}, os.path.join("runs", "benchmark")
-    os.makedirs(tmp, exist_ok=True)
-    cfg = InterACTConfig.preset("cpu")
-    torch.manual_seed(0)
-    ckpt = {"config": cfg.to_dict(), "policy": "interact", "model": Policy(InterACT(cfg)).state_dict()}
-    torch.save(ckpt, os.path.join(tmp, "untrained.pt"))
-    for mode in MODES:
-        r = evaluate(os.path.join(tmp, "untrained.pt"), episodes, mode=mode, quiet=True, precision="fp32")
-        report[f"{episodes}_rollouts_400_steps_{mode}_s"] = r["seconds"]
-        print(f"eval {episodes} rollouts of 400 steps, {mode}, batch 50: {r['seconds']:.0f} s")
-    return report
-
-
-def tree_rss_mb(pid):
-    """Resident memory (MiB) of a process and all its descendants, from /proc (Linux). Pages shared
-    after fork (torch's libraries) count once per process, so this overstates the total."""
-    total, todo = 0, [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            with open(f"/proc/{p}/status") as f:
-                total += next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
-            with open(f"/proc/{p}/task/{p}/children") as f:
-                todo += [int(c) for c in f.read().split()]
-        except (OSError, StopIteration):
-            pass  # ended meanwhile
-    return total / 1024
-
-
-def benchmark_data(gigabytes=6.0, steps=40, directory=os.path.join("runs", "benchmark_data"), length=400):
-    """Training at 120x160 from a synthetic recording of four 480x640 cameras several times larger than
-    the trainer's memory: peak resident memory (trainer and loader processes together) and ms per step,
-    with --workers 0 and 2. The dataset is written to `directory` (about `gigabytes` GB) and deleted after."""
-    cams = ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")
-    n_episodes = max(1, round(gigabytes * 1e9 / (length * len(cams) * 480 * 640 * 3)))
-    shutil.rmtree(directory, ignore_errors=True)
-    os.makedirs(directory)
-    rng = np.random.default_rng(0)
-    base = rng.integers(0, 256, (480 + length, 640, 3), dtype=np.uint8)  # each step a shifted window of it
-    start = time.time()
-    for e in range(n_episodes):
-        frames = np.stack([base[t:t + 480] for t in range(length)])  # (T, 480, 640, 3)
-        write_episode(os.path.join(directory, f"episode_{e:06d}"), {
-            "observations/qpos": rng.normal(size=(length, 14)), "action": rng.normal(size=(length, 14)),
-            **{f"observations/images/{c}": frames for c in cams}})
-    size_gb = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(directory) for f in fs) / 1e9
-    print(f"data: {n_episodes} episodes x {length} steps x 4 cameras 480x640 = {size_gb:.1f} GB written in {time.time() - start:.0f} s")
-    results = {"dataset_gb": round(size_gb, 2), "episodes": n_episodes, "cameras": len(cams), "recorded": [480, 640],
-               "trained_at": [120, 160], "policy": "act", "steps": steps}
-    for workers in (0, 2):
-        peak, ms = peak_training(directory, os.path.join(directory, f"train_w{workers}"), cams, steps, workers)
-        results[f"workers_{workers}"] = {"peak_rss_mb": round(peak), "ms_per_step": round(ms)}
-        print(f"data: --workers {workers}: peak resident memory {peak:.0f} MiB (trainer + loaders), {ms:.0f} ms/step "
-              f"(ACT, 4 cameras at 120x160, batch 8)")
-    shutil.rmtree(directory)
-    return results
-
-
-def peak_training(data, out, cameras, steps, workers):
-    """`train` ACT on `data` at 120x160 in a subprocess: its peak resident memory (MiB, with its loader
-    processes) and ms per step past the first logged step."""
-    cmd = [sys.executable, os.path.abspath(__file__), "train", "--data", data, "--policy", "act", "--cameras", *cameras,
-           "--image-size", "120", "160", "--steps", str(steps), "--log-every", "10", "--save-every", str(steps),
-           "--workers", str(workers), "--out", out, "--overwrite"]
-    proc, peak = subprocess.Popen(cmd, stdout=subprocess.DEVNULL), 0.0
-    while proc.poll() is None:
-        peak = max(peak, tree_rss_mb(proc.pid))
-        time.sleep(0.2)
-    if proc.returncode:
-        raise CommandError(f"benchmark training failed (exit {proc.returncode}): {' '.join(cmd)}")
-    log = [json.loads(line) for line in open(os.path.join(out, "log.jsonl"))]
-    first, last = log[0], log[-1]  # per-step average from the first logged step on, past the warm-up
-    return peak, (last["ms_per_step"] * last["step"] - first["ms_per_step"] * first["step"]) / (last["step"] - first["step"])
-
-
-def benchmark_lerobot(directory=os.path.join("runs", "benchmark_lerobot"), steps=40, reads=200):
-    """A LeRobot v3.0 dataset of the hub's ALOHA sim size (50 Transfer Cube episodes of 400 frames, 480x640
-    top camera; collected there once, kept): frames decoded per second at random (episode, step) places,
-    resized to 120x160 as training reads them, and training's peak resident memory and ms per step."""
-    if not os.path.isdir(directory):
-        collect("transfer_cube", 50, directory, image_size=(480, 640), format="lerobot")
-    data = EpisodeData(directory, ("top",), image_size=(120, 160))
-    g = torch.Generator().manual_seed(0)
-    items = data.sample_items(reads, g)
-    start = time.time()
-    for item in items:
-        data[item]
-    rate = reads / (time.time() - start)
-    size_mb = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(directory) for f in fs) / 1e6
-    peak, ms = peak_training(directory, os.path.join("runs", "benchmark_lerobot_train"), ("top",), steps, 0)
-    print(f"lerobot: {len(data.episodes)} episodes, {sum(data.lengths)} frames at 480x640, {size_mb:.0f} MB: "
-          f"{rate:.0f} frames/s decoded at random places (one a training item); training ACT at 120x160: peak "
-          f"resident memory {peak:.0f} MiB, {ms:.0f} ms/step ({8 * 1000 / ms:.0f} frames/s used)")
-    return {"episodes": len(data.episodes), "frames": int(sum(data.lengths)), "dataset_mb": round(size_mb),
-            "frames_per_s_decoded": round(rate, 1), "peak_rss_mb": round(peak), "ms_per_step": round(ms),
-            "frames_per_s_trained": round(8 * 1000 / ms, 1)}
-
-
-def benchmark(parts=("sim", "model", "eval"), json_path=os.path.join("runs", "benchmark.json")):
-    """Sim, model, evaluation (and, asked for, data loading) speed on this machine; printed and written
-    to `json_path`."""
-    torch.set_num_threads(os.cpu_count() or 1)
-    precisions = ("fp32", "bf16") if fast_bf16() else ("fp32",)
-    report = {"machine": {"cores": os.cpu_count(), "torch": torch.__version__, "amx_bf16": fast_bf16()}}
-    if "sim" in parts:
-        report["sim"] = benchmark_sim()
-    if "model" in parts:
-        report["model"] = benchmark_model(precisions)
-    if "eval" in parts:
-        report["eval"] = benchmark_eval()
-    if "data" in parts:
-        report["data"] = benchmark_data()
-    if "lerobot" in parts:
-        report["lerobot"] = benchmark_lerobot()
-    os.makedirs(os.path.dirname(json_path) or ".", exist_ok=True)
-    write_json(json_path, report)
-    print(f"benchmark: {json_path}")
-    return report
-
-
-# ----------------------------------------------------------------------------------------------------
 # Arguments
 
 
@@ -1671,13 +965,9 @@ class ArgumentParser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-def add_precision_and_device(parser, dest_prefix=""):
-    """The same two flags, with the same defaults, for the main job, train and eval."""
-    parser.add_argument("--precision", dest=f"{dest_prefix}precision", choices=["auto", "fp32", "bf16"],
-                        default=None if dest_prefix else "auto",
+def add_precision(parser, dest="precision"):
+    parser.add_argument("--precision", dest=dest, choices=["auto", "fp32", "bf16"], default="auto",
                         help="auto (default): bfloat16 autocast where it is faster (CUDA, a CPU with AMX-BF16)")
-    parser.add_argument("--device", dest=f"{dest_prefix}device", default=None if dest_prefix else "auto", metavar="DEVICE",
-                        help="auto (default: cuda, then mps, then cpu), cpu, cuda, mps")
 
 
 def parse_args(argv):
@@ -1688,34 +978,24 @@ def parse_args(argv):
     main_flags.add_argument("--out", dest="main_out", metavar="DIR", help="where data, checkpoints and results go (default: runs/)")
     main_flags.add_argument("--smoke", dest="main_smoke", action="store_true", default=None,
                             help="run the main job tiny, in about a minute")
-    main_flags.add_argument("--seed", dest="main_seed", type=int, metavar="SEED", help="training seed (default 0)")
-    main_flags.add_argument("--steps", dest="main_steps", type=positive_int, metavar="N",
-                            help=f"training steps per policy (default {CPU_STEPS}; smoke 4)")
-    add_precision_and_device(main_flags, dest_prefix="main_")
     sub = p.add_subparsers(dest="command")
 
-    c = sub.add_parser("collect", help="scripted demonstrations, successful ones only, one directory of .npy arrays per episode")
+    c = sub.add_parser("collect", help="scripted demonstrations, successful ones only, 400 control steps each")
     c.add_argument("--task", required=True, help=f"one of {', '.join(sim_aloha.TASKS)}")
     c.add_argument("--episodes", type=positive_int, default=50, help="how many successful episodes to keep")
     c.add_argument("--out", required=True, help="directory for the episode files")
     c.add_argument("--cameras", nargs="+", default=["top"], choices=sim_aloha.CAMERAS, help="cameras to record")
     c.add_argument("--image-size", nargs=2, type=positive_int, default=list(InterACTConfig.preset("cpu").image_size),
                    metavar=("H", "W"), help="recorded image size (default: the cpu preset's)")
-    c.add_argument("--episode-len", type=positive_int, default=400, help="control steps per episode (ACT's 400)")
     c.add_argument("--format", choices=["episodes", "lerobot"], default="episodes",
                    help="episodes: a directory of .npy arrays per episode (default); lerobot: a LeRobot v3.0 dataset")
-    c.add_argument("--noise", type=float, default=0.0,
-                   help="std (m) of the scripted waypoint jitter; default 0: only object poses vary, as in ACT")
 
     t = sub.add_parser("train", help="train a policy on a directory of episodes")
-    add_precision_and_device(t)
     t.add_argument("--data", required=True, help="directory of episodes: collect's episode directories, ACT/ALOHA .hdf5 "
                                                  "files, or a LeRobot dataset (v2.1, v3.0)")
-    t.add_argument("--policy", choices=sorted(MODELS), default="interact", help="InterACT or the ACT baseline")
-    t.add_argument("--no-cls", action="store_true", help="Table 2 ablation: no CLS tokens to the decoder")
-    t.add_argument("--no-cross-segment", action="store_true", help="Table 2 ablation: no cross-segment encoder")
-    t.add_argument("--no-sync", action="store_true", help="Table 2 ablation: no synchronization block")
-    t.add_argument("--recipe", choices=["cpu", "paper"],
+    t.add_argument("--variant", choices=list(VARIANTS), default="interact",
+                   help="interact (default), act (the baseline), or an ablation: " + ", ".join(list(VARIANTS)[2:]))
+    t.add_argument("--recipe", choices=sorted(RECIPES),
                    help="training recipe: cpu (a cosine rate, own-joint dropout 0.5; the cpu preset's own) or paper "
                         "(a constant rate, no own-joint dropout); default: the preset's own")
     t.add_argument("--preset", choices=["cpu", "paper", "tiny"], default="cpu", help="model size (interact.py presets)")
@@ -1723,78 +1003,53 @@ def parse_args(argv):
                    help=f"total optimiser steps (default {CPU_STEPS}, the main job's; the cosine rate ends at the last)")
     t.add_argument("--seed", type=int, default=0, help="seed of initialisation, batches and noise")
     t.add_argument("--batch-size", type=positive_int, help=f"per process (default {BATCH_SIZE})")
-    t.add_argument("--lr", type=positive_float, help="learning rate of every parameter (default: the preset's, "
-                                                    "1e-4 at cpu and tiny, 1e-5 at paper)")
     t.add_argument("--cameras", nargs="+", default=["top"], help="cameras the policy sees, by name (e.g. cam_high cam_left_wrist)")
     t.add_argument("--image-size", nargs=2, type=positive_int, metavar=("H", "W"),
                    help="resize frames to H W on load, e.g. 120 160 for 480x640 recordings (default: as recorded)")
     t.add_argument("--workers", type=non_negative_int, default=0, help="loader processes reading frames ahead (0: in the trainer)")
     t.add_argument("--backbone-weights", help="a torchvision ResNet18 state-dict file (e.g. ImageNet) to start the backbone from")
-    t.add_argument("--out", default="runs/train", help="directory for checkpoint.pt and log.jsonl")
+    t.add_argument("--out", default="runs/train", help="directory for checkpoint.pt and log.jsonl (a checkpoint every 500 steps)")
     resume = t.add_mutually_exclusive_group()
     resume.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     resume.add_argument("--overwrite", action="store_true", help="replace a checkpoint already in --out (else an error)")
-    t.add_argument("--save-every", type=positive_int, default=500, help="checkpoint every N steps (and at the end)")
-    t.add_argument("--log-every", type=positive_int, default=100, help="progress line every N steps")
+    add_precision(t)
+    t.add_argument("--device", default="auto", help="auto (default: cuda, then mps, then cpu), cpu, cuda, mps")
 
     e = sub.add_parser("eval", help="roll a checkpoint out in the sim; success of each subtask")
-    add_precision_and_device(e)
     e.add_argument("--ckpt", required=True, help="a checkpoint.pt written by train")
     e.add_argument("--episodes", type=positive_int, default=50, help="rollouts, on seeds never used for demonstrations")
     e.add_argument("--task", choices=sim_aloha.TASKS, default="transfer_cube", help="sim task")
-    mode = e.add_mutually_exclusive_group()
-    mode.add_argument("--temporal-ensemble", action="store_true", help="query every step, ensemble (default)")
-    mode.add_argument("--chunk-exec", action="store_true", help="execute each chunk open loop, then query again")
-    e.add_argument("--chunk-steps", type=positive_int, help="with --chunk-exec: actions executed per chunk (default: all)")
-    e.add_argument("--episode-len", type=positive_int, default=400, help="control steps per rollout")
-    e.add_argument("--m", type=non_negative_float, default=0.01,
-                   help="with ensembling: prediction i (0 the oldest) weighs exp(-m i); default ACT's 0.01")
-    e.add_argument("--batch", type=positive_int, default=50, help="episodes rolled out together, one forward pass a step")
+    e.add_argument("--mode", choices=MODES, default="ensemble",
+                   help="ensemble: query every step, temporal ensembling (default, the paper's); chunk: execute each "
+                        "chunk open loop, then query again")
     e.add_argument("--json", help="write the results here (default: eval.json beside the checkpoint)")
     e.add_argument("--frames", help="write a PNG of the first rollout's frames here")
-    e.add_argument("--video", help="write the first 4 rollouts here as an animated PNG (a browser plays it)")
-    e.add_argument("--attention", help="write the first rollout's decoder attention on the CLS tokens here "
-                                       "(JSON, and a PNG beside it with matplotlib): the paper's Figure 2")
+    e.add_argument("--attention", help="write the decoders' attention per memory group here, the first rollout's at "
+                                       "every query and every rollout's mean per phase (JSON; a PNG beside it with "
+                                       "matplotlib): Figure 2")
     e.add_argument("--trace", help="write every step of every rollout here, one JSON object a line: the action, "
                                    "qpos, object poses, contacts and subtasks reached (why did a rollout fail?)")
     e.add_argument("--compile", action="store_true",
                    help="run the policy through torch.compile (needs a C++ compiler), for a robot's batch-1 latency: "
                         "the first query compiles, 10-35 s; a batched eval pads ended episodes and is slower")
-
-    pr = sub.add_parser("probe", help="what a model reads: joint identity, attention shares, own-state readback and "
-                                      "(a checkpoint) how its arms follow a moved object")
-    pr.add_argument("--ckpt", help="a checkpoint.pt (default: both policies untrained at the cpu preset)")
-    pr.add_argument("--task", choices=sim_aloha.TASKS, default="transfer_cube", help="sim task, and its demonstrations")
-    pr.add_argument("--data", help="demonstrations whose frames are probed (default: runs/data/<task>, collected if missing)")
-    pr.add_argument("--rollouts", type=non_negative_int, default=8, help="seeds of the follow probe, 4 rollouts each")
-    pr.add_argument("--json", help="write the figures here")
+    add_precision(e)
 
     x = sub.add_parser("experiment", help="Table 1 and Table 2 at reduced scale, cell by cell, resumable")
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
     x.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=["act", "interact"],
-                   help="act, interact (Table 1); Table 2's ablations no_cls, no_cross_segment, no_sync; no_cvae; "
-                        "no_joint_dropout (the cpu recipe without its own-joint dropout); default: act interact")
-    x.add_argument("--recipe", choices=sorted(RECIPES), default="cpu",
-                   help="how the cells are trained: cpu (the cpu preset's, default) or paper (a constant rate, no "
-                        "own-joint dropout)")
+                   help="act, interact (Table 1, the default); Table 2's ablations no_cls, no_cross_segment, no_sync, "
+                        "no_cvae; no_joint_dropout (the cpu recipe without its own-joint dropout)")
+    x.add_argument("--recipe", choices=sorted(RECIPES), default="cpu", help="how the cells are trained (default cpu)")
     x.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (the paper: 3)")
     x.add_argument("--steps", type=positive_int, help=f"training steps per cell (default {CPU_STEPS}, the committed "
                                                       "results' own, so that a plain run continues them; smoke 4)")
-    x.add_argument("--demos", type=positive_int, help="scripted demonstrations per task (default 50; smoke 2)")
-    x.add_argument("--eval-episodes", type=positive_int, help="rollouts per cell and mode (default 50; smoke 2)")
     x.add_argument("--results", help="result files and tables (default: <out>/results; smoke: <out>/results_smoke); "
                                      "the committed ones are in results/")
     x.add_argument("--redo", action="store_true", help="replace a result made with other settings (else an error)")
     x.add_argument("--out", default="runs", help="demonstrations and checkpoints (default: runs/)")
-    x.add_argument("--smoke", action="store_true", help="every cell at toy size (tiny preset), in a few minutes")
+    x.add_argument("--smoke", action="store_true", help="every cell at toy size (tiny preset, 2 demos, 2 rollouts)")
     x.add_argument("--tables-only", action="store_true", help="only rebuild the tables from the result files")
-    add_precision_and_device(x)
-
-    bm = sub.add_parser("benchmark", help="sim, model and evaluation speed on this machine (printed and JSON)")
-    bm.add_argument("--parts", nargs="+", choices=["sim", "model", "eval", "data", "lerobot"], default=["sim", "model", "eval"],
-                    help="what to measure (default: sim model eval; data writes and deletes a 6 GB synthetic recording; "
-                         "lerobot collects a 480x640 LeRobot dataset of 50 episodes once, into runs/benchmark_lerobot)")
-    bm.add_argument("--json", default=os.path.join("runs", "benchmark.json"), help="where the figures go")
+    add_precision(x)
     args = p.parse_args(argv)
     if getattr(args, "task", None) not in (None, *sim_aloha.TASKS):
         p.error(f"unknown task {args.task!r}, expected one of {', '.join(sim_aloha.TASKS)}")
@@ -1810,20 +1065,17 @@ def main(argv=None):
     args = parse_args(argv)
     try:
         if args.command == "collect":
-            collect(args.task, args.episodes, args.out, tuple(args.cameras), tuple(args.image_size), args.noise,
-                    episode_len=args.episode_len, format=args.format)
+            collect(args.task, args.episodes, args.out, tuple(args.cameras), tuple(args.image_size), format=args.format)
         elif args.command == "train":
-            train(args.data, policy_name=args.policy, out=args.out, steps=args.steps, preset=args.preset,
-                  seed=args.seed, cameras=args.cameras, batch_size=args.batch_size, lr=args.lr, no_cls=args.no_cls,
-                  no_cross_segment=args.no_cross_segment, no_sync=args.no_sync, resume=args.resume,
-                  save_every=args.save_every, log_every=args.log_every, device=args.device, precision=args.precision,
-                  image_size=args.image_size, workers=args.workers, backbone_weights=args.backbone_weights,
-                  recipe=args.recipe, overwrite=args.overwrite)
+            policy_name, switches = VARIANTS[args.variant]
+            train(args.data, policy_name=policy_name, out=args.out, steps=args.steps, preset=args.preset,
+                  seed=args.seed, cameras=args.cameras, batch_size=args.batch_size, resume=args.resume,
+                  device=args.device, precision=args.precision, image_size=args.image_size, workers=args.workers,
+                  backbone_weights=args.backbone_weights, recipe=args.recipe, overwrite=args.overwrite, **switches)
         elif args.command == "eval":
-            evaluate(args.ckpt, args.episodes, args.task, "chunk" if args.chunk_exec else "ensemble", args.chunk_steps,
-                     args.episode_len, args.m, out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"),
-                     save_frames=args.frames, video=args.video, attention=args.attention, trace=args.trace,
-                     batch=args.batch, device=args.device, precision=args.precision, compile=args.compile)
+            evaluate(args.ckpt, args.episodes, args.task, args.mode,
+                     out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"), save_frames=args.frames,
+                     attention=args.attention, trace=args.trace, precision=args.precision, compile=args.compile)
         elif args.command == "experiment":
             small = args.smoke
             results = args.results or os.path.join(args.out, "results_smoke" if small else "results")
@@ -1831,18 +1083,12 @@ def main(argv=None):
                 paths = write_tables(results)
             else:
                 paths = experiment(args.tasks, args.variants, args.seeds, args.steps or (4 if small else CPU_STEPS),
-                                   args.recipe, results, args.out, args.demos or (2 if small else 50),
-                                   args.eval_episodes or (2 if small else 50), small, args.precision, args.device,
-                                   args.redo)
+                                   args.recipe, results, args.out, 2 if small else 50, 2 if small else 50, small,
+                                   args.precision, "auto", args.redo)
             print("tables: " + ", ".join(paths.values()))
-        elif args.command == "probe":
-            probe(args.ckpt, args.task, args.data, args.rollouts, args.json)
-        elif args.command == "benchmark":
-            benchmark(args.parts, args.json)
         else:
-            main_job(args.main_out or "runs", bool(args.main_smoke), args.main_seed or 0, args.main_steps,
-                     precision=args.main_precision or "auto", device=args.main_device or "auto")
-    except (CommandError, lerobot_dataset.DatasetError) as e:
+            main_job(args.main_out or "runs", bool(args.main_smoke))
+    except (CommandError, DatasetError) as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
 

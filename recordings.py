@@ -1,29 +1,29 @@
-"""LeRobot datasets, read and written without the LeRobot library: the format of the hub's ALOHA data (the
-paper's sim human demonstrations, and most shared real ALOHA recordings).
+"""Demonstrations on disk, and the dataset training reads them through.
 
-Two versions are in use, both read here:
-    v2.1  one parquet file and one mp4 per camera per episode; episode metadata in meta/episodes.jsonl
-    v3.0  many episodes per parquet and per mp4; episode metadata in meta/episodes/*/*.parquet
-The version is meta/info.json's "codebase_version". An episode is an object with names(), shape(name) and
-read(name, start, stop) under train.py's names: "observations/qpos" (observation.state), "action" and
-"observations/images/<cam>" (observation.images.<cam>, a "video" or an "image" feature). Only the
-low-dimensional columns are read up front; a frame is decoded when asked for, from the video at its
-timestamp (the nearest frame, within half a frame) or from its PNG bytes.
+Three containers of episodes, each read lazily (opening an episode reads no frame; a training item reads its
+own frames only), each an object with names(), shape(name) and read(name, start, stop) under ACT's names:
+    episode directories   what `train.py collect` writes: one .npy file per array
+    ACT/ALOHA .hdf5       ACT's sim data and real ALOHA recordings (needs the optional h5py; OpenCV for
+                          JPEG-compressed frames)
+    LeRobot datasets      v2.1 and v3.0, the hub's ALOHA data, read and written without the LeRobot library
+                          (needs the optional pyarrow and PyAV)
+Then EpisodeData: (episode, start step) -> qpos, images, the next k actions, is_pad, as ACT samples them.
 
-LeRobotWriter writes train.py collect's episodes as a v3.0 dataset (v2.1 too, for readers of lerobot 0.3):
-parquet data, an AV1 mp4 per camera (a keyframe every 2 frames, as LeRobot encodes), info.json, the episodes
-and tasks parquet files, stats.json.
-
-Needs pyarrow (parquet) and PyAV (video and PNG decoding, AV1 encoding), both optional for the rest of the
-project: each is imported where it is used, with a one-line error naming it when missing.
+Read top to bottom: episode files, LeRobot datasets, the training dataset. Bad input raises DatasetError,
+one line naming the file or the value at fault. Imports numpy, torch and the standard library (and
+interact.resize_images); each optional package only where it is used.
 """
 import fractions
+import glob
 import io
 import json
 import os
 import shutil
 
 import numpy as np
+import torch
+
+from interact import resize_images
 
 VERSIONS = ("v2.1", "v3.0")
 CHUNKS_SIZE = 1000  # files per chunk directory (LeRobot's)
@@ -33,7 +33,162 @@ MOTORS = [f"{side}_{j}" for side in ("left", "right") for j in
 
 
 class DatasetError(ValueError):
-    """A one-line message naming the dataset, the file or the value at fault."""
+    """Bad data: a one-line message naming the dataset, the file or the value at fault."""
+
+
+def first_line(exception):
+    return str(exception).splitlines()[0] if str(exception) else ""
+
+
+# ----------------------------------------------------------------------------------------------------
+# Episode files, in ACT's HDF5 layout (real ALOHA recordings use it too):
+#   observations/qpos (T, 14), observations/qvel (T, 14), action (T, 14) of any real dtype,
+#   observations/images/<cam> (T, H, W, 3) uint8, or, in a recording made with compression, (T, L) uint8:
+#   one JPEG byte string per frame, zero-padded to one length L, sim () bool.
+# Two containers: `.hdf5` files (ACT, ALOHA; read with the optional h5py), and what `collect` writes, the
+# same tree as a directory of .npy files (episode_000000/observations/images/top.npy, ...).
+
+
+def write_episode(path, episode):
+    """episode {name: array} -> the directory `path`, one name.npy per array ("/" in a name: a folder).
+    Written into path.tmp and renamed, so a killed run leaves no partial episode."""
+    tmp = path + ".tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    for name, value in episode.items():
+        file = os.path.join(tmp, *name.split("/")) + ".npy"
+        os.makedirs(os.path.dirname(file), exist_ok=True)
+        np.save(file, np.asarray(value))
+    os.rename(tmp, path)
+
+
+class NpyEpisode:
+    """A directory episode. Each array's header is read once; rows are read with one seek and one read,
+    not memory-mapped, so memory holds what was asked for and nothing more."""
+
+    def __init__(self, path):
+        self.path, self.arrays = path, {}  # name -> (file, dtype, shape, byte offset of row 0)
+        for file in sorted(glob.glob(os.path.join(path, "**", "*.npy"), recursive=True)):
+            header = np.load(file, mmap_mode="r")  # reads the header; dropped at once
+            name = os.path.relpath(file, path)[:-len(".npy")].replace(os.sep, "/")
+            if header.ndim > 1 and not header.flags.c_contiguous:
+                raise DatasetError(f"{file} is stored in Fortran order; rows cannot be read one at a time "
+                                   f"(np.save(np.ascontiguousarray(a)) writes it in C order)")
+            self.arrays[name] = (file, header.dtype, header.shape, header.offset)
+            del header
+
+    def names(self):
+        return list(self.arrays)
+
+    def shape(self, name):
+        return self.arrays[name][2]
+
+    def read(self, name, start=None, stop=None):
+        file, dtype, shape, offset = self.arrays[name]
+        if not shape:
+            return np.fromfile(file, dtype, count=1, offset=offset).reshape(())
+        start, stop = start or 0, shape[0] if stop is None else stop
+        row = int(np.prod(shape[1:], dtype=np.int64))
+        data = np.fromfile(file, dtype, count=(stop - start) * row, offset=offset + start * row * dtype.itemsize)
+        return data.reshape(stop - start, *shape[1:])
+
+
+class HDF5Episode:
+    """An ACT/ALOHA .hdf5 episode, read with h5py by slicing its datasets. The file is opened in the
+    process that reads it (loader workers are separate processes, and an h5py handle cannot cross a fork
+    or be pickled)."""
+
+    def __init__(self, path):
+        h5py = self.h5py(path)
+        self.path, self.handle, self.pid, self.shapes, self.sim = path, None, None, {}, None
+        with h5py.File(path, "r") as f:
+            f.visititems(lambda name, item: self.shapes.__setitem__(name, item.shape)
+                         if isinstance(item, h5py.Dataset) else None)
+            if "sim" not in self.shapes:  # ACT keeps it as an attribute
+                self.shapes["sim"], self.sim = (), np.array(bool(f.attrs.get("sim", False)))
+
+    @staticmethod
+    def h5py(path):
+        try:
+            import h5py
+        except ImportError:
+            raise DatasetError(f"{path} is an HDF5 episode; reading it needs h5py (pip install h5py)")
+        return h5py
+
+    def __getstate__(self):  # to a loader process: without the open file
+        return {**self.__dict__, "handle": None, "pid": None}
+
+    def file(self):
+        if self.pid != os.getpid():
+            self.handle, self.pid = self.h5py(self.path).File(self.path, "r"), os.getpid()
+        return self.handle
+
+    def names(self):
+        return list(self.shapes)
+
+    def shape(self, name):
+        return self.shapes[name]
+
+    def read(self, name, start=None, stop=None):
+        if name == "sim" and self.sim is not None:
+            return self.sim
+        dataset = self.file()[name]
+        return dataset[()] if not dataset.shape else dataset[start:stop]
+
+
+def open_episode(path):
+    """An episode file or directory -> an object with names(), shape(name) and read(name, start, stop)."""
+    try:
+        return HDF5Episode(path) if path.endswith(".hdf5") else NpyEpisode(path)
+    except DatasetError:
+        raise
+    except Exception as e:  # truncated or foreign files
+        raise DatasetError(f"cannot read episode {path}: {type(e).__name__}: {first_line(e)}") from e
+
+
+def read_episode(path):
+    """The whole episode as {name: array} (for tests and small tools; training reads lazily)."""
+    episode = open_episode(path)
+    return {name: episode.read(name) for name in episode.names()}
+
+
+def decode_frame(frame, path):
+    """One stored frame -> (H, W, 3) uint8: as is, or decoded from zero-padded JPEG bytes (ALOHA's
+    compressed recordings) with OpenCV, the library ALOHA's own tools use, if it is installed."""
+    if frame.ndim == 3:
+        return frame
+    try:
+        import cv2
+    except ImportError:
+        raise DatasetError(f"{path} holds JPEG-compressed frames; decoding them needs OpenCV "
+                           f"(pip install opencv-python-headless)")
+    image = cv2.imdecode(frame, cv2.IMREAD_COLOR)  # trailing zero padding is ignored by the decoder
+    if image is None:
+        raise DatasetError(f"{path}: a compressed frame is not a JPEG image")
+    return image  # channels in the order they were encoded in, as ALOHA's own loader
+
+
+def episode_files(directory):
+    """The episodes in `directory`: sub-directories holding action.npy, and .hdf5 files."""
+    if glob.glob(os.path.join(directory, "*.npz")):
+        raise DatasetError(f"{directory} holds .npz episodes, written by an older version of collect; they cannot "
+                           f"be read lazily: delete them and collect again")
+    dirs = [d for d in glob.glob(os.path.join(directory, "*"))  # (a .tmp one is an episode a crash cut short)
+            if not d.endswith(".tmp") and os.path.isfile(os.path.join(d, "action.npy"))]
+    return sorted(dirs + glob.glob(os.path.join(directory, "*.hdf5")))
+
+
+# ----------------------------------------------------------------------------------------------------
+# LeRobot datasets: the format of the hub's ALOHA data (the paper's sim human demonstrations, and most
+# shared real ALOHA recordings). Two versions are in use, both read here:
+#   v2.1  one parquet file and one mp4 per camera per episode; episode metadata in meta/episodes.jsonl
+#   v3.0  many episodes per parquet and per mp4; episode metadata in meta/episodes/*/*.parquet
+# The version is meta/info.json's "codebase_version". Names map as observation.state -> observations/qpos,
+# action -> action, observation.images.<cam> (a "video" or an "image" feature) -> observations/images/<cam>.
+# Only the low-dimensional columns are read up front; a frame is decoded when asked for, from the video at
+# its timestamp (the nearest frame, within half a frame) or from its PNG bytes. LeRobotWriter writes
+# collect's episodes as a v3.0 dataset (v2.1 too, for readers of lerobot 0.3): parquet data, an AV1 mp4
+# per camera (a keyframe every 2 frames, as LeRobot encodes), info.json, the episodes and tasks parquet
+# files, stats.json.
 
 
 def pyarrow_parquet():
@@ -131,7 +286,7 @@ def read_stats(root):
 
 
 class LeRobotEpisode:
-    """One episode of a LeRobot dataset, with the interface of train.py's episode files."""
+    """One episode of a LeRobot dataset, with the interface of the episode files above."""
 
     def __init__(self, root, info, row, cache, videos):
         self.root, self.info, self.index, self.cache, self.videos = root, info, int(row["episode_index"]), cache, videos
@@ -143,7 +298,7 @@ class LeRobotEpisode:
                         if key.startswith(IMAGES) and f["dtype"] in ("video", "image")}
         self.frames = None  # this episode's rows of the data file: low-dimensional columns
 
-    # -- train.py's episode interface
+    # -- the episode interface
 
     def names(self):
         return ["observations/qpos", "action", *(f"observations/images/{c}" for c in self.cameras)]
@@ -253,10 +408,6 @@ def decode_png(data, path):
         for frame in container.decode(video=0):
             return frame.to_ndarray(format="rgb24")
     raise DatasetError(f"{path}: an image feature's bytes hold no PNG frame")
-
-
-# ----------------------------------------------------------------------------------------------------
-# Writing
 
 
 class LeRobotWriter:
@@ -404,3 +555,156 @@ class LeRobotWriter:
             json.dump(stats, f, indent=4)
         shutil.rmtree(self.root, ignore_errors=True)
         os.rename(self.tmp, self.root)
+
+
+# ----------------------------------------------------------------------------------------------------
+# The training dataset: every item is an episode and a uniformly random start step, with the next k actions padded past
+# the episode's end (ACT's sampling). Only the low-dimensional arrays (qpos, actions: 112 bytes a step)
+# are held in memory; each item reads its own frames from disk, and resizes them to the training size.
+
+
+def check_episode(path, episode, cameras):
+    """Reads an episode's qpos and action (T, 14) of any real dtype, finite, as float32, and checks that
+    each camera has T frames, (T, H, W, 3) uint8 or (T, L) uint8 JPEG bytes, without reading them. A
+    one-line error names the file (and the frame)."""
+    names, arrays = episode.names(), {}
+    for key in ("observations/qpos", "action"):
+        if key not in names:
+            raise DatasetError(f"{path} has no {key!r}; expected ACT's layout ({', '.join(sorted(names))} found)")
+        value = episode.read(key)
+        if value.ndim != 2 or value.shape[1] != 14 or not np.issubdtype(value.dtype, np.number):
+            raise DatasetError(f"{path}: {key} must be (T, 14) numbers, got {value.shape} {value.dtype}")
+        bad = np.flatnonzero(~np.isfinite(value).all(1))
+        if bad.size:
+            raise DatasetError(f"{path}: {key} has NaN or inf at frame {bad[0]} ({bad.size} frames in all)")
+        if arrays and len(value) != len(arrays["observations/qpos"]):
+            raise DatasetError(f"{path}: action has {len(value)} frames but observations/qpos has {len(arrays['observations/qpos'])}")
+        arrays[key] = value.astype(np.float32)
+    t = len(arrays["action"])
+    for cam in cameras:
+        key = f"observations/images/{cam}"
+        if key not in names:
+            present = sorted(n.rsplit("/", 1)[1] for n in names if n.startswith("observations/images/"))
+            raise DatasetError(f"{path} has no images for camera {cam!r}; it has {present}")
+        shape = episode.shape(key)
+        if shape[:1] != (t,) or len(shape) not in (2, 4) or (len(shape) == 4 and shape[3] != 3):
+            raise DatasetError(f"{path}: {key} must be ({t}, H, W, 3) uint8 frames or ({t}, L) JPEG bytes, got {shape}")
+    return arrays
+
+
+class RunningStats:
+    """Per-dimension mean and std over all frames, accumulated an episode at a time (float64 sums)."""
+
+    def __init__(self):
+        self.n, self.sum, self.sum_sq = 0, 0.0, 0.0
+
+    def add(self, x):  # (T, A)
+        x = x.astype(np.float64)
+        self.n, self.sum, self.sum_sq = self.n + len(x), self.sum + x.sum(0), self.sum_sq + (x * x).sum(0)
+
+    def mean_std(self):
+        mean = self.sum / self.n
+        return mean.astype(np.float32), np.sqrt(np.maximum(self.sum_sq / self.n - mean ** 2, 0)).astype(np.float32)
+
+
+class EpisodeData(torch.utils.data.Dataset):
+    """The episodes of a directory. An item (episode, t) -> qpos (14,), images (n_cam, 3, H, W) in [0, 1]
+    at `image_size` (default: as recorded), actions (k, 14) and is_pad (k,); qpos and actions not yet
+    normalised. Frames are read when an item asks for them, and resized by area averaging."""
+
+    def __init__(self, directory, cameras, chunk_size=50, image_size=None):
+        given_stats = None
+        if os.path.isdir(directory) and is_lerobot(directory):  # a LeRobot dataset (v2.1, v3.0)
+            self.episodes = open_episodes(directory)
+            files, given_stats = [e.path for e in self.episodes], read_stats(directory)
+        else:
+            files = episode_files(directory) if os.path.isdir(directory) else []
+            self.episodes = [open_episode(f) for f in files]
+        if not files:
+            raise DatasetError(f"no episodes (episode directories, *.hdf5 or a LeRobot dataset) in {directory!r}; "
+                               f"run `python train.py collect` first")
+        self.files, self.cameras, self.chunk_size = files, tuple(cameras), chunk_size
+        qpos_stats, action_stats = RunningStats(), RunningStats()
+        self.qpos, self.actions = [], []
+        for path, episode in zip(files, self.episodes):
+            arrays = check_episode(path, episode, self.cameras)
+            self.qpos.append(arrays["observations/qpos"])
+            self.actions.append(arrays["action"])
+            qpos_stats.add(arrays["observations/qpos"])
+            action_stats.add(arrays["action"])
+        (qpos_mean, qpos_std), (action_mean, action_std) = qpos_stats.mean_std(), action_stats.mean_std()
+        if given_stats is not None:  # the dataset's own meta/stats.json, as LeRobot uses it
+            qpos_mean, qpos_std, action_mean, action_std = (given_stats[k] for k in
+                                                            ("qpos_mean", "qpos_std", "action_mean", "action_std"))
+        self.stats = {"qpos_mean": qpos_mean, "qpos_std": np.clip(qpos_std, 1e-2, None),
+                      "action_mean": action_mean, "action_std": np.clip(action_std, 1e-2, None)}
+        self.lengths = np.array([len(a) for a in self.actions])
+        first = self.frame(0, self.cameras[0], 0)
+        self.recorded_size = first.shape[:2]
+        self.image_size = tuple(image_size or self.recorded_size)
+
+    def frame(self, e, cam, t):  # (H, W, 3) uint8 as recorded
+        return decode_frame(self.episodes[e].read(f"observations/images/{cam}", t, t + 1)[0], self.files[e])
+
+    def __len__(self):
+        return len(self.files)
+
+    def __getitem__(self, item):
+        e, t = item
+        k, length = self.chunk_size, self.lengths[e]
+        chunk = np.zeros((k, 14), np.float32)
+        n = min(k, length - t)
+        chunk[:n] = self.actions[e][t:t + n]
+        frames = np.stack([self.frame(e, cam, t) for cam in self.cameras])  # (n_cam, H, W, 3)
+        images = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255)  # (n_cam, 3, H, W)
+        return (torch.from_numpy(self.qpos[e][t]), resize_images(images, self.image_size), torch.from_numpy(chunk),
+                torch.from_numpy(np.arange(k) >= n))
+
+    def sample_items(self, batch_size, generator):
+        """batch_size uniformly random (episode, start step) pairs."""
+        eps = torch.randint(len(self.episodes), (batch_size,), generator=generator).tolist()
+        return [(e, int(torch.randint(int(self.lengths[e]), (1,), generator=generator))) for e in eps]
+
+    def sample(self, batch_size, generator):
+        """A batch, read in this process: qpos (B, 14), images (B, n_cam, 3, H, W), actions (B, k, 14), is_pad (B, k)."""
+        return collate_items([self[item] for item in self.sample_items(batch_size, generator)])
+
+
+def collate_items(items):
+    return tuple(torch.stack(column) for column in zip(*items))
+
+
+class StepBatches(torch.utils.data.Sampler):
+    """The items of each training step from `start` to `steps`, drawn from that step's own generator
+    (step_seed), so the batches do not depend on --workers and a resumed run draws what it would have."""
+
+    def __init__(self, dataset, batch_size, seed, rank, start, steps):
+        self.dataset, self.batch_size, self.seed, self.rank, self.start, self.steps = dataset, batch_size, seed, rank, start, steps
+
+    def __len__(self):
+        return self.steps - self.start
+
+    def __iter__(self):
+        for step in range(self.start, self.steps):
+            yield self.dataset.sample_items(self.batch_size, torch.Generator().manual_seed(step_seed(self.seed, self.rank, step)))
+
+
+def loader_worker_init(_):
+    """A loader process reads and resizes frames with ONE thread: torch's thread pool in each worker
+    would fight the trainer's for the same cores (measured: a second 2-thread torch process beside a
+    2-core training made it 10x slower)."""
+    torch.set_num_threads(1)
+
+
+def batches(dataset, batch_size, seed, rank, start, steps, workers=0):
+    """Each step's batch, in step order: read in this process (workers=0) or by `workers` loader
+    processes ahead of the trainer."""
+    return iter(torch.utils.data.DataLoader(
+        dataset, batch_sampler=StepBatches(dataset, batch_size, seed, rank, start, steps), num_workers=workers,
+        collate_fn=collate_items, worker_init_fn=loader_worker_init, prefetch_factor=2 if workers else None))
+
+
+def step_seed(seed, rank, step):
+    """Every step's randomness (batch, dropout, CVAE noise) is derived from (seed, rank, step), so an
+    interrupted run resumes exactly and DDP ranks draw different batches."""
+    return (seed * 1_000_003 + rank * 10_007 + step) % (2 ** 63)

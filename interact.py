@@ -67,23 +67,18 @@ class InterACTConfig:
     cls_to_decoder: bool = True  # CLS tokens of the other arm and of vision join each arm's memory
     cross_segment: bool = True  # cross-segment layers between the segment-wise layers
     sync_block: bool = True  # synchronization block between the arm decoders
-    # ours, not the paper's (results/README.md, section 2: an arm decoder learns to reach from its own joint state
-    # rather than the image): while training, hide each arm decoder's own joint tokens from its
-    # cross-attention in this fraction of the samples, so that it must also read the image; 0 (the paper's,
-    # the default here) never, 0.5 in train.py's cpu recipe; at inference they are always seen. ACT has no arm decoders
-    # and ignores it
+    # ours (results/README.md, section 2): while training, hide each arm decoder's own joint tokens from it in
+    # this fraction of the samples, so that it must also read the image; 0 (the paper's) never, 0.5 in
+    # train.py's cpu recipe; always seen at inference. ACT has no arm decoders and ignores it
     own_joint_dropout: float = 0.0
-    # how many of ResNet18's four stages InterACT's backbone keeps. 4 (the paper's) ends at stride 32: 15x20
-    # tokens at 480x640, so 300 visual tokens outnumber the 7 + 7 + 5 CLS tokens and 7 joint tokens of an
-    # arm decoder's memory. At the cpu preset's 120x160 it would leave a 4x5 map: 20 visual tokens beside
-    # 20 others, and an arm decoder gave the image 0.52 of its attention at initialisation. The cpu preset
-    # keeps 3 stages (stride 16, 8x10 = 80 tokens of 256 channels): 0.77 (results/README.md, section 1)
+    # ResNet18 stages InterACT's backbone keeps: 4 (the paper's, stride 32) gives 300 visual tokens at 480x640
+    # but 20 at 120x160, beside 20 CLS and joint tokens in an arm decoder's memory; the cpu preset keeps 3
+    # (stride 16, 80 tokens; results/README.md, section 1)
     backbone_layers: int = 4
     # ACT baseline (Appendix C, "unique hyperparameters of ACT")
     act_encoder_layers: int = 4
-    # ACT's published code builds 7 decoder layers, but only the first one's output reaches the head, so
-    # the ACT the paper measured had one live decoder layer; LeRobot builds 1 for that reason. Here the
-    # head reads the last layer, so every layer built is trained
+    # ACT's published code builds 7 decoder layers but only the first reaches the head: the ACT the paper
+    # measured had one live decoder layer (LeRobot builds 1). Here the head reads the last layer built
     act_decoder_layers: int = 1
     act_backbone_layers: int = 4  # ResNet18 stages of ACT's backbone (ACT's: all four, stride 32)
     # CVAE, as in ACT; use_cvae=False trains L1 only with no latent token, as the public InterACT code
@@ -140,17 +135,12 @@ class InterACTConfig:
 
     @classmethod
     def from_dict(cls, d):
-        """The inverse of to_dict. Fields added since a dict was written take their defaults; the training
-        settings that older configs held (train.py's recipes hold them now) are dropped."""
+        """The inverse of to_dict; fields added since a dict was written take their defaults."""
         fields = {f.name for f in dataclasses.fields(cls)}
-        d = {k: v for k, v in d.items() if k not in RETIRED_FIELDS}
         unknown = set(d) - fields
         if unknown:
             raise ValueError(f"unknown config fields {sorted(unknown)}, expected a subset of {sorted(fields)}")
         return cls(**d)
-
-
-RETIRED_FIELDS = ("lr", "lr_backbone", "weight_decay", "batch_size", "lr_schedule", "image_shift")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -170,13 +160,9 @@ def sinusoid_1d(n, d):
 def sinusoid_2d(h, w, d):
     """2-D sinusoidal positions of a feature map, as DETR/ACT: half the channels encode the row, half
     the column, each over [0, 2 pi] (linspace), with every frequency scaled by 10. Returns (h * w, d),
-    row-major like flatten(2).
-
-    The x10 is ours. DETR's own normalisation ((i + 1) / n * 2 pi, no factor) leaves most channels
-    nearly constant across the cpu preset's 4x5 feature map, and measured worse: ACT trained 5000 steps on
-    the main job's data grasped the cube in 10% of 50 rollouts with it, 38% with x10 (commit 0990391's
-    README, "What we tried"). The price: in the fastest channel the first and last row (and column) coincide; the
-    slower channels still tell them apart (test_sinusoid_2d_tells_every_position_apart)."""
+    row-major like flatten(2). The x10 is ours: DETR's normalisation leaves most channels nearly constant
+    on a small map, and ACT grasped the cube in 10% of 50 rollouts with it against 38% (commit 0990391's
+    README, "What we tried"); the fastest channel then repeats, the slower ones tell every position apart."""
     half = d // 2
     y = torch.linspace(0, 2 * math.pi, h)[:, None].expand(h, w)  # (h, w)
     x = torch.linspace(0, 2 * math.pi, w)[None, :].expand(h, w)  # (h, w)
@@ -819,10 +805,6 @@ class TemporalEnsembler:
         if self.average is not None:
             self.average, self.weight, self.count = self.average[rows], self.weight[rows], self.count[rows]
 
-    def update(self, actions):  # (B, k, A) predicted at the current step -> (B, A) to execute now
-        self.add(actions)
-        return self.next()
-
 
 class ChunkExecutor:
     """The other mode: query once, execute the first `steps` actions of the chunk open loop, query
@@ -866,9 +848,6 @@ class ChunkExecutor:
         if self.queue is not None:
             self.queue = self.queue[rows.to(self.queue.device)]
 
-    def update(self, actions):  # (B, k, A) -> queue the next `steps` actions
-        self.add(actions)
-
 
 def _check_chunk(chunk, rows, batch_size, chunk_size):
     """rows as a (B,) bool mask on chunk's device, checked against chunk (n, k, A)."""
@@ -891,14 +870,7 @@ class Policy(nn.Module):
         policy.reset(batch_size=B)                          # B episodes in lockstep:
         actions = policy.select_action(qpos, images)        # qpos (B, 14), images (B, H, W, 3) -> (B, 14)
 
-    compile=True runs the model's queries through torch.compile (PyTorch's inductor, which needs a C++
-    compiler on a CPU) with the weights frozen into the compiled graph as constants, so that oneDNN packs
-    the convolutions' weights once instead of at every call: at the cpu preset on a 2-core CPU a batch-1
-    query takes about half the time (results/README.md, section 6), after a first query
-    that compiles (10-35 s). One graph per batch size: a query for fewer episodes than reset's batch
-    size (some already ended, or not due a chunk) is padded up to it. For a trained model at run time:
-    the compiled graph keeps the weights of its first query, so a model trained or loaded after that
-    needs a new Policy.
+    compile=True: the model's queries go through torch.compile (compiled_query, the optional block at the end).
     """
 
     def __init__(self, model, stats=None, mode="ensemble", m=0.01, chunk_steps=None, compile=False):
@@ -958,20 +930,7 @@ class Policy(nn.Module):
         return torch.stack(frames, 1).to(self.qpos_mean.device)  # (B, n_cam, 3, H, W)
 
     def query(self, qpos, images):  # (n, A) normalised, (n, n_cam, 3, H, W) -> (n, k, A) normalised chunks
-        if self.compiled is None:
-            return self.model(qpos, images)[0]
-        n, pad = len(qpos), self.padded_batch - len(qpos)  # a compiled graph has one batch size: pad up to it
-        if pad > 0:
-            qpos = torch.cat([qpos, qpos[:1].expand(pad, -1)])  # (padded_batch, A); the padding rows are discarded
-            images = torch.cat([images, images[:1].expand(pad, -1, -1, -1, -1)])
-        import torch._inductor.config as inductor  # only here: importing it costs a second
-        try:
-            with inductor.patch(freezing=True):  # weights as constants (torch.compile's options= does not reach it)
-                return self.compiled(qpos, images)[0][:n]
-        except torch._dynamo.exc.BackendCompilerFailed as e:
-            raise RuntimeError("Policy(compile=True): torch.compile could not build the model (its CPU backend needs a "
-                               f"C++ compiler such as gcc on the PATH); use compile=False. {type(e).__name__}: "
-                               f"{str(e).splitlines()[0] if str(e) else ''}") from e
+        return self.model(qpos, images)[0] if self.compiled is None else self.compiled_query(qpos, images)
 
     @torch.no_grad()
     def select_action(self, qpos, images):
@@ -997,6 +956,27 @@ class Policy(nn.Module):
             self.executor.add(self.unnormalize_actions(chunk.float()), rows)
         action = self.executor.next().cpu().numpy()  # (B, A)
         return action[0] if single else action
+
+    # -- optional: torch.compile (Policy(compile=True)), for a robot's batch-1 latency ------------------------
+    def compiled_query(self, qpos, images):
+        """The query through torch.compile (PyTorch's inductor, which needs a C++ compiler on a CPU) with the
+        weights frozen into the graph as constants, so that oneDNN packs the convolutions' weights once: at the
+        cpu preset on 2 cores a batch-1 query takes about half the time (results/README.md, section 6), after a
+        first query that compiles (10-35 s). One graph per batch size: a query for fewer episodes than reset's
+        batch size is padded up to it. The graph keeps the weights of its first query: a model trained or
+        loaded after that needs a new Policy."""
+        n, pad = len(qpos), self.padded_batch - len(qpos)
+        if pad > 0:
+            qpos = torch.cat([qpos, qpos[:1].expand(pad, -1)])  # (padded_batch, A); the padding rows are discarded
+            images = torch.cat([images, images[:1].expand(pad, -1, -1, -1, -1)])
+        import torch._inductor.config as inductor  # only here: importing it costs a second
+        try:
+            with inductor.patch(freezing=True):  # weights as constants (torch.compile's options= does not reach it)
+                return self.compiled(qpos, images)[0][:n]
+        except torch._dynamo.exc.BackendCompilerFailed as e:
+            raise RuntimeError("Policy(compile=True): torch.compile could not build the model (its CPU backend needs a "
+                               f"C++ compiler such as gcc on the PATH); use compile=False. {type(e).__name__}: "
+                               f"{str(e).splitlines()[0] if str(e) else ''}") from e
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -352,19 +352,20 @@ def test_temporal_ensembling_matches_hand_computation():
     c2 = torch.tensor([[[100.0], [200.0], [300.0]]])  # at t = 2
     c3 = torch.tensor([[[1000.0], [2000.0], [3000.0]]])  # at t = 3
     w0, w1, w2 = 1.0, math.exp(-0.5), math.exp(-1.0)  # i = 0 is the oldest prediction
-    assert ens.update(c0).item() == pytest.approx(1.0)
-    assert ens.update(c1).item() == pytest.approx((w0 * 2 + w1 * 10) / (w0 + w1))
-    assert ens.update(c2).item() == pytest.approx((w0 * 3 + w1 * 20 + w2 * 100) / (w0 + w1 + w2))
+    step = lambda chunk: ens.add(chunk) or ens.next()  # one query, one action
+    assert step(c0).item() == pytest.approx(1.0)
+    assert step(c1).item() == pytest.approx((w0 * 2 + w1 * 10) / (w0 + w1))
+    assert step(c2).item() == pytest.approx((w0 * 3 + w1 * 20 + w2 * 100) / (w0 + w1 + w2))
     # at t = 3, c0 no longer covers the step: c1[2], c2[1], c3[0] with c1 the oldest
-    assert ens.update(c3).item() == pytest.approx((w0 * 30 + w1 * 200 + w2 * 1000) / (w0 + w1 + w2))
+    assert step(c3).item() == pytest.approx((w0 * 30 + w1 * 200 + w2 * 1000) / (w0 + w1 + w2))
     ens.reset()
-    assert ens.update(c3).item() == pytest.approx(1000.0)
+    assert step(c3).item() == pytest.approx(1000.0)
 
 
 def test_chunk_executor_runs_open_loop():
     ex = ChunkExecutor(chunk_size=4, steps=2)
     assert ex.needs_chunk()
-    ex.update(torch.arange(4.0).view(1, 4, 1))
+    ex.add(torch.arange(4.0).view(1, 4, 1))
     assert [ex.next().item(), ex.next().item()] == [0.0, 1.0] and ex.needs_chunk()
     with pytest.raises(ValueError, match="steps must be in 1..chunk_size=4, got 5"):
         ChunkExecutor(4, 5)

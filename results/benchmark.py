@@ -39,25 +39,32 @@ def median_ms(fn, repeats, warmup=2):
     return round(float(np.median(times)) * 1000, 1)
 
 
-def benchmark_sim(steps=400):
+def benchmark_sim(steps=400, repeats=5):
+    """Control steps per second (the median of `repeats` episodes of `steps` from reset), physics only and
+    rendering; the wrapper's cost over MuJoCo's own mj_step on the same model and states; scripted episodes."""
+    import mujoco
     report = {}
-    for cameras, size in [((), (120, 160)), (("top",), InterACTConfig.preset("cpu").image_size), (("top",), (480, 640))]:
-        env = sim_aloha.AlohaEnv("transfer_cube", cameras=cameras, image_size=size)
-        env.reset(seed=0)
-        t = time.perf_counter()
-        for _ in range(steps):
-            env.step(sim_aloha.START_POSE)
-        label = f"top camera {size[0]}x{size[1]}" if cameras else "physics only"
-        report[label] = round(steps / (time.perf_counter() - t))
-        if not cameras:  # how much the wrapper adds over MuJoCo's own mj_step
-            import mujoco
+
+    def rate(env, one_step):
+        times = []
+        for _ in range(repeats):
+            env.reset(seed=0)
             t = time.perf_counter()
             for _ in range(steps):
-                mujoco.mj_step(env.model, env.data, nstep=sim_aloha.SUBSTEPS)
-            report["raw mj_step x10"] = round(steps / (time.perf_counter() - t))
+                one_step()
+            times.append(time.perf_counter() - t)
+        return round(steps / float(np.median(times)))
+
+    for cameras, size in [((), (120, 160)), (("top",), InterACTConfig.preset("cpu").image_size), (("top",), (480, 640))]:
+        env = sim_aloha.AlohaEnv("transfer_cube", cameras=cameras, image_size=size)
+        label = f"top camera {size[0]}x{size[1]}" if cameras else "physics only"
+        report[label] = rate(env, lambda: env.step(sim_aloha.START_POSE))
+        if not cameras:  # how much the wrapper adds over its 10 raw mj_step calls (reset leaves START_POSE's targets)
+            report["raw mj_step x10"] = rate(env, lambda: mujoco.mj_step(env.model, env.data, nstep=sim_aloha.SUBSTEPS))
+            report["step / raw"] = round(report["raw mj_step x10"] / report[label], 2)
         env.close()
-    for label, rate in report.items():
-        print(f"sim {label:24s}: {rate:7d} control steps/s")
+    for label, value in report.items():
+        print(f"sim {label:24s}: {value:7} " + ("" if label == "step / raw" else "control steps/s"))
     for task in sim_aloha.TASKS:  # scripted demonstrations: success rate and time, collect's seeds, 1 cm jitter
         env = sim_aloha.AlohaEnv(task, cameras=(), episode_len=400)
         t, successes = time.perf_counter(), 0

@@ -67,9 +67,11 @@ class InterACTConfig:
     cls_to_decoder: bool = True  # CLS tokens of the other arm and of vision join each arm's memory
     cross_segment: bool = True  # cross-segment layers between the segment-wise layers
     sync_block: bool = True  # synchronization block between the arm decoders
-    # ours (results/README.md, section 2): while training, hide each arm decoder's own joint tokens from it in
-    # this fraction of the samples, so that it must also read the image; 0 (the paper's) never, 0.5 in
-    # train.py's cpu recipe; always seen at inference. ACT has no arm decoders and ignores it
+    # ours (results/README.md, section 2): while training, hide each arm's joint values from the model in this
+    # fraction of the samples (each arm drawn apart), so that its decoder must read the arm's state from the
+    # image: from its own decoder's memory, and from its segment's CLS tokens, which the cross-segment layers
+    # would otherwise carry into every decoder. 0 (the paper's) never, 0.5 in train.py's cpu recipe; never at
+    # inference. ACT has no arm segments and ignores it
     own_joint_dropout: float = 0.0
     # ResNet18 stages InterACT's backbone keeps: 4 (the paper's, stride 32) gives 300 visual tokens at 480x640
     # but 20 at 120x160, beside 20 CLS and joint tokens in an arm decoder's memory; the cpu preset keeps 3
@@ -431,10 +433,12 @@ class HierarchicalAttentionEncoder(nn.Module):
             [EncoderLayer(cfg) for _ in range(cfg.encoder_blocks if cfg.cross_segment else 0)])
         self.norm = nn.LayerNorm(d)
 
-    def forward(self, qpos, visual, visual_pos):
+    def forward(self, qpos, visual, visual_pos, hidden=None):
         """qpos (B, A) normalised joint values, arm1's J then arm2's; visual (B, N, D) visual tokens and
-        visual_pos (B, N, D) their positions. Returns {name: (tokens (B, S, D), positions (B, S, D))} for
-        the names in ENCODER_OUTPUTS: each segment's CLS tokens and its other tokens, encoded."""
+        visual_pos (B, N, D) their positions; hidden (B, 2) bool or None: the arms whose joint tokens the
+        segment-wise layers hide from their CLS tokens (own-joint dropout). Returns {name: (tokens (B, S, D),
+        positions (B, S, D))} for the names in ENCODER_OUTPUTS: each segment's CLS tokens and its other
+        tokens, encoded."""
         cfg, b = self.cfg, qpos.shape[0]
         c_arm, c_vis, j = cfg.n_cls_arm, cfg.n_cls_visual, cfg.arm_dim
         joints = qpos[..., None] * self.joint_weight + self.joint_bias  # (B, 2J, D): joint i's own linear map
@@ -446,10 +450,12 @@ class HierarchicalAttentionEncoder(nn.Module):
         vis = torch.cat([self.cls_tokens["visual"].expand(b, -1, -1), visual], 1)  # (B, C_vis + N, D)
         vis_pos = torch.cat([self.visual_cls_pos.expand(b, -1, -1), visual_pos], 1)  # (B, C_vis + N, D)
         cross_pos = self.cross_pos.expand(b, -1, -1)  # (B, 2 C + C_vis, D)
+        arm_mask = None if hidden is None else torch.cat([  # (2B, C+J): True = a joint token of a hidden arm
+            torch.zeros(2 * b, c_arm, dtype=torch.bool, device=qpos.device), hidden.reshape(2 * b, 1).expand(-1, j)], 1)
 
         for i, segment_layer in enumerate(self.segment_encoder):
             # segment-wise: the same weights on each segment on its own (Algorithm 1 line 9)
-            arms = segment_layer(arms, arm_pos)  # (2B, C+J, D)
+            arms = segment_layer(arms, arm_pos, arm_mask)  # (2B, C+J, D)
             vis = segment_layer(vis, vis_pos)  # (B, C_vis + N, D)
             if cfg.cross_segment:
                 # cross-segment over all CLS tokens (Algorithm 1 lines 12-15), written back in place
@@ -515,18 +521,16 @@ class MultiArmDecoder(nn.Module):
         return ([("latent", 1)] if latent is not None else []) + [
             (self.ARM_MEMORY[arm][n], enc[n][0].shape[1]) for n in self.memory_groups(arm)]
 
-    def memory_masks(self, enc, latent):
-        """While training with cfg.own_joint_dropout = p: per arm a (B, S) mask hiding its own joint tokens
-        from its cross-attention in a random fraction p of the samples (each arm drawn apart); else None."""
-        p = self.cfg.own_joint_dropout
-        if not (self.training and p > 0):
+    def memory_masks(self, enc, latent, hidden):
+        """hidden (B, 2) bool or None -> per arm a (B, S) mask hiding its own joint tokens from its
+        cross-attention in the samples where that arm is hidden (own-joint dropout), or None."""
+        if hidden is None:
             return [None, None]
-        b, device = enc["visual"][0].shape[0], enc["visual"][0].device
         masks = []
-        for arm in ("arm1", "arm2"):
-            own = torch.cat([torch.full((n,), kind == "own_joints", device=device)
+        for a, arm in enumerate(("arm1", "arm2")):
+            own = torch.cat([torch.full((n,), kind == "own_joints", device=hidden.device)
                              for kind, n in self.memory_layout(arm, enc, latent)])  # (S,)
-            masks.append((torch.rand(b, 1, device=device) < p) & own)  # (B, S)
+            masks.append(hidden[:, a:a + 1] & own)  # (B, S)
         return masks
 
     def memories(self, enc, latent):
@@ -540,10 +544,11 @@ class MultiArmDecoder(nn.Module):
             out.append((torch.cat([t for t, _ in parts], 1), torch.cat([p for _, p in parts], 1)))  # (B, S, D) x2
         return out
 
-    def forward(self, enc, latent):
+    def forward(self, enc, latent, hidden=None):
         """enc: the encoder's outputs (ENCODER_OUTPUTS); latent (B, 1, D) the projected CVAE latent z, or
-        None without the CVAE. Returns the chunk (B, k, A): arm1's J values, then arm2's, for each step."""
-        memories, masks = self.memories(enc, latent), self.memory_masks(enc, latent)
+        None without the CVAE; hidden (B, 2) as the encoder's. Returns the chunk (B, k, A): arm1's J values,
+        then arm2's, for each step."""
+        memories, masks = self.memories(enc, latent), self.memory_masks(enc, latent, hidden)
         b = enc["visual"][0].shape[0]
         query_pos = [self.target_tokens[a].expand(b, -1, -1) for a in range(2)]  # 2 x (B, k, D)
         x = [q.clone() for q in query_pos]  # target tokens start as their positional embeddings
@@ -680,9 +685,16 @@ class InterACT(ActionChunkingModel):
     def predict(self, qpos, images, z):
         """qpos (B, A) normalised, images (B, n_cam, 3, H, W) in [0, 1], z (B, L) -> chunk (B, k, A)."""
         visual, visual_pos = self.visual(images)  # (B, N, D) twice
-        enc = self.encoder(qpos, visual, visual_pos)
+        hidden = self.hidden_arms(qpos.shape[0], qpos.device)  # (B, 2) or None
+        enc = self.encoder(qpos, visual, visual_pos, hidden)
         latent = self.latent_proj(z)[:, None] if z is not None else None  # (B, 1, D)
-        return self.decoder(enc, latent)  # (B, k, A)
+        return self.decoder(enc, latent, hidden)  # (B, k, A)
+
+    def hidden_arms(self, b, device):
+        """Own-joint dropout: while training, (B, 2) bool, arm a hidden in sample b with probability
+        cfg.own_joint_dropout, each arm drawn apart; None at inference or with p = 0."""
+        p = self.cfg.own_joint_dropout
+        return torch.rand(b, 2, device=device) < p if self.training and p > 0 else None
 
 
 class ACT(ActionChunkingModel):
@@ -751,19 +763,14 @@ def record_attention(model):
 
 
 class TemporalEnsembler:
-    """ACT's temporal ensembling, for a batch of episodes. The policy is queried every step; the action
-    for the current step is the weighted average of every chunk predicted so far that covers it, with
-    weights exp(-m * i), i = 0 for the OLDEST prediction (so, with m > 0, older predictions weigh more,
-    as in ACT).
+    """ACT's temporal ensembling, for a batch of episodes: queried every step, the action for the current
+    step is the average of every chunk predicted so far that covers it, weighted exp(-m * i), i = 0 for the
+    OLDEST prediction (with m > 0 older predictions weigh more, as in ACT). Kept as a running average per
+    future step j: a new chunk is the (count[b, j] + 1)-th prediction of step j, of weight exp(-m * count),
+    the same sum as ACT's list of past chunks in O(k) a step.
 
-    Kept as a running average per future step: for each episode b and each of the next k steps j,
-    `average[b, j]` over the `count[b, j]` predictions made so far for that step, and their total weight.
-    A new chunk is the (count + 1)-th prediction of each step it covers, with weight exp(-m * count):
-    the same sum as ACT's list of past chunks, in O(k) per step and without keeping the chunks.
-
-        ens.reset(batch_size)               # at the start of the episodes
-        ens.add(chunk)                      # (B, k, A), every step (needs_chunk() is all True)
-        action = ens.next()                 # (B, A) to execute now; the window moves one step on
+        ens.reset(batch_size); ens.add(chunk)  # (B, k, A), every step (needs_chunk() is all True)
+        action = ens.next()                    # (B, A) to execute now; the window moves one step on
     """
 
     def __init__(self, chunk_size, m=0.01):
@@ -904,14 +911,11 @@ class Policy(nn.Module):
         """Go on with only the episodes `rows` ((B,) bool mask) of a batch."""
         self.executor.keep(torch.as_tensor(rows, dtype=torch.bool))
 
-    def normalize_qpos(self, qpos):
+    def normalize_qpos(self, qpos):  # the dataset's mean and std, as ACT
         return (qpos - self.qpos_mean) / self.qpos_std
 
     def normalize_actions(self, actions):
         return (actions - self.action_mean) / self.action_std
-
-    def unnormalize_actions(self, actions):
-        return actions * self.action_std + self.action_mean
 
     def images_to_tensor(self, images, batch_size):
         """dict camera -> (B, H, W, 3) uint8 of any size -> (B, n_cam, 3, H, W) float in [0, 1] at the
@@ -953,7 +957,7 @@ class Policy(nn.Module):
             q = self.normalize_qpos(torch.from_numpy(qpos[rows.numpy()]).to(self.qpos_mean.device))  # (n, A)
             chunk = self.query(q, self.images_to_tensor(images, len(qpos))[rows.to(q.device)])  # (n, k, A)
             self.model.train(was_training)
-            self.executor.add(self.unnormalize_actions(chunk.float()), rows)
+            self.executor.add(chunk.float() * self.action_std + self.action_mean, rows)  # un-normalised
         action = self.executor.next().cpu().numpy()  # (B, A)
         return action[0] if single else action
 

@@ -214,33 +214,30 @@ def test_record_attention_groups_sum_to_one_and_change_nothing(ablations, groups
             pass
 
 
-def test_own_joint_dropout_hides_each_arms_joint_tokens_from_its_decoder_while_training():
-    cfg = tiny_config(dropout=0.0, use_cvae=False)
+def test_own_joint_dropout_cuts_a_hidden_arms_state_off_from_every_output():
+    cfg = tiny_config(dropout=0.0, use_cvae=False, own_joint_dropout=0.5)
     torch.manual_seed(0)
-    model = InterACT(cfg)
+    model = InterACT(cfg).train()
     qpos, images, _, _ = batch(cfg, b=64)
-    with torch.no_grad():
-        enc = model.encoder(qpos, *model.visual(images))
+    moved = qpos.clone()
+    moved[:, :cfg.arm_dim] += 1.0  # arm1's joints
 
-    def run(p, training=True):  # the decoder's chunk, and per arm which samples' own joint tokens got gradient
-        model.decoder.cfg = dataclasses.replace(cfg, own_joint_dropout=p)
-        model.decoder.train(training)
-        leaves = {n: (t.clone().requires_grad_(), pos) for n, (t, pos) in enc.items()}
+    def outputs(q, p=0.5, training=True):  # both arms' chunks, with the same draw of hidden arms
+        model.cfg = model.decoder.cfg = dataclasses.replace(cfg, own_joint_dropout=p)
+        model.train(training)
         torch.manual_seed(1)
-        out = model.decoder(leaves, None)
-        out.sum().backward()
-        return out.detach(), [leaves[arm][0].grad.abs().sum((1, 2)) > 0 for arm in ("arm1", "arm2")]  # (B,) x2
+        with torch.no_grad():
+            return model(q, images)[0]
 
-    plain, seen = run(0.0)
-    assert all(s.all() for s in seen)
-    assert not any(s.any() for s in run(1.0)[1])  # p = 1: no sample's own joints reach its arm's decoder
-    out, seen = run(0.5)
-    assert all(16 < s.sum() < 48 for s in seen) and not torch.equal(seen[0], seen[1])  # about half, each arm apart
-    kept = seen[0] & seen[1]
-    torch.testing.assert_close(out[kept], plain[kept])  # a sample whose joints both decoders saw: unchanged
-    assert (out[~kept] - plain[~kept]).abs().amax((1, 2)).min() > 1e-6  # one that either lost: changed
-    out_eval, seen = run(1.0, training=False)  # at inference they are always seen
-    assert all(s.all() for s in seen) and torch.equal(out_eval, plain)
+    torch.manual_seed(1)
+    hidden = model.hidden_arms(64, "cpu")[:, 0]  # the samples whose arm1 is hidden, as outputs() draws them
+    assert 16 < hidden.sum() < 48
+    change = (outputs(qpos) - outputs(moved)).abs().amax((1, 2))  # (B,): either arm's actions
+    assert change[hidden].max() == 0  # arm1's joints reach neither decoder: not through the CLS tokens either
+    assert change[~hidden].min() > 1e-6
+    assert (outputs(qpos, training=False) - outputs(moved, training=False)).abs().amax((1, 2)).min() > 1e-6
+    assert torch.equal(outputs(qpos, p=1.0), outputs(torch.zeros_like(qpos), p=1.0))  # p = 1: no joint reaches
+    assert torch.equal(outputs(qpos, p=0.0), outputs(qpos, training=False))  # p = 0: as at inference
     with pytest.raises(ValueError, match=r"own_joint_dropout must be a fraction in \[0, 1\], got 1.5"):
         tiny_config(own_joint_dropout=1.5)
 

@@ -67,14 +67,21 @@ def ridge_r2(x_train, y_train, x_test, y_test, alpha=1.0):
 
 def own_state_readback(model, qpos, images, episode):
     """{arm: R^2} of predicting each arm's own normalised joint values from the OTHER arm's encoded CLS tokens,
-    fitted on frames of even-numbered episodes, tested on the odd ones (`episode` (B,) each frame's)."""
+    fitted on frames of even-numbered episodes, tested on the odd ones (`episode` (B,) each frame's); and
+    {"<arm> hidden": R^2} the same with that arm hidden as own-joint dropout hides it in training: what of its
+    state still reaches its decoder when its own joint tokens are withheld (the image's part only, if the
+    dropout leaves no bypass)."""
+    train, test, j, out = episode % 2 == 0, episode % 2 == 1, model.cfg.arm_dim, {}
     with torch.no_grad():
-        enc = model.encoder(qpos, *model.visual(images))
-    train, test, j = episode % 2 == 0, episode % 2 == 1, model.cfg.arm_dim
-    out = {}
-    for arm, other, own in (("arm1", "cls_arm2", slice(0, j)), ("arm2", "cls_arm1", slice(j, 2 * j))):
-        x, y = enc[other][0].flatten(1).float().numpy(), qpos[:, own].numpy()
-        out[arm] = round(ridge_r2(x[train], y[train], x[test], y[test]), 3)
+        visual = model.visual(images)
+    for a, (arm, other, own) in enumerate((("arm1", "cls_arm2", slice(0, j)), ("arm2", "cls_arm1", slice(j, 2 * j)))):
+        hidden = torch.zeros(len(qpos), 2, dtype=torch.bool)
+        hidden[:, a] = True
+        for name, h in ((arm, None), (f"{arm} hidden", hidden)):
+            with torch.no_grad():
+                enc = model.encoder(qpos, *visual, h)
+            x, y = enc[other][0].flatten(1).float().numpy(), qpos[:, own].numpy()
+            out[name] = round(ridge_r2(x[train], y[train], x[test], y[test]), 3)
     return out
 
 

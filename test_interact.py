@@ -1418,7 +1418,7 @@ def test_experiment_refuses_a_result_of_other_settings_and_redo_extends_it(tmp_p
         train_py.experiment(steps=3, **common)
     assert open(path).read() == kept  # nothing lost
     monkeypatch.setattr(train_py, "fast_bf16", lambda: True)  # a machine where auto means bf16: another cell
-    with pytest.raises(train_py.CommandError, match=r"made with \{'precision': 'fp32'\}, this run asks for \{'precision': 'bf16'\}"):
+    with pytest.raises(train_py.CommandError, match=r"made with \{'precision': 'fp32'\}, this run asks for \{'precision': 'bf16'\}; --precision fp32 matches"):
         train_py.experiment(steps=2, **common)
     monkeypatch.setattr(train_py, "fast_bf16", lambda: False)
     train_py.experiment(steps=3, redo=True, **common)  # a result of 2 steps is not one of 3: trained on from step 2

@@ -707,8 +707,9 @@ def finished(path, wanted, redo=False):
     r = read_result(path)
     differ = {k: r.get(k) for k, v in wanted.items() if r.get(k) != v}
     if differ and not redo:
+        hint = f"--precision {differ['precision']} matches it, " if "precision" in differ else ""
         raise CommandError(f"{path} was made with {differ}, this run asks for {({k: wanted[k] for k in differ})}; "
-                           f"--redo replaces it, or give another --results")
+                           f"{hint}--redo replaces it, or give another --results")
     if differ:
         print(f"{path}: made with {differ}, this run asks for {({k: wanted[k] for k in differ})}: redone")
     return not differ

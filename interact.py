@@ -3,30 +3,22 @@
 One-file reference implementation of Lee et al., CoRL 2024 ("the paper"), and of the ACT baseline it
 is compared against (Zhao et al., RSS 2023). Read top to bottom, it follows the paper:
 
-    configuration     InterACTConfig: Appendix C's hyperparameters, presets "paper", "cpu", "tiny"
-    primitives        sinusoidal positions, Dropout (a cheaper mask), Attention, transformer encoder and
-                      decoder layers
-    backbone          ResNet18 with frozen batch norm; resize_images; VisualTokens: images -> one visual
-                      segment
-    Sec. 3.1          hierarchical attention encoder: segment-wise + cross-segment layers, CLS tokens
-                      (Algorithm 1), stacked interleaved
-    Sec. 3.2          multi-arm decoder: two arm decoders and a synchronization block (Algorithm 2)
-    CVAE and loss     as in ACT (the paper's beta = 10, Appendix C, implies it), L1 + KL; input checks
-    the two models    InterACT (Fig. 1), and ACT (with every decoder layer live)
-    run time          TemporalEnsembler, ChunkExecutor (one interface, a batch of episodes), Policy
-                      (normalisation + action selection)
-    checkpoints       save_policy / load_policy (plain dicts that load with weights_only=True)
+    configuration   InterACTConfig: Appendix C's hyperparameters; presets "paper", "cpu", "tiny"
+    primitives      sinusoidal positions, Dropout, Attention, transformer encoder and decoder layers
+    backbone        ResNet18 with frozen batch norm; VisualTokens: images -> one visual segment
+    Sec. 3.1        hierarchical attention encoder: segment-wise + cross-segment layers, CLS tokens (Alg. 1)
+    Sec. 3.2        multi-arm decoder: two arm decoders and a synchronization block (Alg. 2)
+    CVAE and loss   as in ACT (the paper's beta = 10 implies it), L1 + beta KL
+    the two models  InterACT (Fig. 1) and ACT
+    run time        TemporalEnsembler, ChunkExecutor, Policy (normalisation + action selection)
+    checkpoints     save_policy / load_policy (plain dicts that load with weights_only=True)
 
 Imports only torch, numpy and the standard library, so the file can be copied alone.
 
-Shape legend:
-    B      batch                      k      chunk size (actions predicted per query)
-    D      model width (d_model)      A      action / state width, 14 = two arms x (6 joints + gripper)
-    J      joints per arm, 7          C      CLS tokens of one segment (7 per arm, 5 visual)
-    n_cam  cameras                    H, W   image height and width
-    h, w   feature-map size (H/32, W/32; H/16, W/16 with backbone_layers=3, InterACT's at the cpu preset)
-    N      n_cam * h * w visual tokens
-    L      latent width (32)          S      a token sequence's length
+Shapes: B batch; k chunk size; D model width; A state/action width, 14 = two arms x J; J values per arm,
+7 (6 joints + gripper); C CLS tokens of a segment; n_cam cameras; H, W image size; h, w feature map
+(H/32, W/32, or H/16, W/16 with backbone_layers=3); N = n_cam * h * w visual tokens; L latent width;
+S a token sequence's length.
 """
 import contextlib
 import dataclasses
@@ -40,8 +32,6 @@ import torch.nn.functional as F
 
 # ----------------------------------------------------------------------------------------------------
 # Configuration (Appendix C)
-
-
 @dataclasses.dataclass
 class InterACTConfig:
     # robot: two arms, each 6 joints + 1 gripper; arm1 (left) first, as in ALOHA
@@ -54,8 +44,7 @@ class InterACTConfig:
     dim_feedforward: int = 3200
     dropout: float = 0.1
     chunk_size: int = 50  # k; ACT used 100, InterACT 50
-    # hierarchical attention encoder (Appendix C): 3 segment-wise and 3 cross-segment layers,
-    # interleaved, so 3 blocks of (segment-wise layer, cross-segment layer)
+    # hierarchical attention encoder: 3 segment-wise and 3 cross-segment layers, interleaved as 3 blocks
     encoder_blocks: int = 3
     n_cls_arm: int = 7  # CLS tokens prepended to each arm's joint segment
     n_cls_visual: int = 5  # CLS tokens prepended to the visual segment
@@ -67,20 +56,17 @@ class InterACTConfig:
     cls_to_decoder: bool = True  # CLS tokens of the other arm and of vision join each arm's memory
     cross_segment: bool = True  # cross-segment layers between the segment-wise layers
     sync_block: bool = True  # synchronization block between the arm decoders
-    # ours (results/README.md, section 2): while training, hide each arm's joint values from the model in this
-    # fraction of the samples (each arm drawn apart), so that its decoder must read the arm's state from the
-    # image: from its own decoder's memory, and from its segment's CLS tokens, which the cross-segment layers
-    # would otherwise carry into every decoder. 0 (the paper's) never, 0.5 in train.py's cpu recipe; never at
-    # inference. ACT has no arm segments and ignores it
+    # ours (results/README.md, section 2): while training, hide an arm's joint values in this fraction of
+    # the samples (each arm drawn apart), from its decoder and from its segment's CLS tokens, so that the arm's
+    # state must be read from the image. 0 is the paper's; train.py's cpu recipe sets 0.5. ACT ignores it
     own_joint_dropout: float = 0.0
-    # ResNet18 stages InterACT's backbone keeps: 4 (the paper's, stride 32) gives 300 visual tokens at 480x640
-    # but 20 at 120x160, beside 20 CLS and joint tokens in an arm decoder's memory; the cpu preset keeps 3
-    # (stride 16, 80 tokens; results/README.md, section 1)
+    # ResNet18 stages InterACT keeps: 4 (stride 32) gives 300 visual tokens at 480x640 but 20 at 120x160;
+    # the cpu preset keeps 3 (stride 16, 80 tokens; results/README.md, section 1)
     backbone_layers: int = 4
     # ACT baseline (Appendix C, "unique hyperparameters of ACT")
     act_encoder_layers: int = 4
-    # ACT's published code builds 7 decoder layers but only the first reaches the head: the ACT the paper
-    # measured had one live decoder layer (LeRobot builds 1). Here the head reads the last layer built
+    # ACT's code builds 7 decoder layers but only the first reaches the head, so the paper's ACT had one
+    # live decoder layer (LeRobot builds 1). Here the head reads the last layer built
     act_decoder_layers: int = 1
     act_backbone_layers: int = 4  # ResNet18 stages of ACT's backbone (ACT's: all four, stride 32)
     # CVAE, as in ACT; use_cvae=False trains L1 only with no latent token, as the public InterACT code
@@ -90,8 +76,7 @@ class InterACTConfig:
     kl_weight: float = 10.0  # beta
 
     def __post_init__(self):
-        self.cameras = tuple(self.cameras)
-        self.image_size = tuple(self.image_size)
+        self.cameras, self.image_size = tuple(self.cameras), tuple(self.image_size)
         if self.state_dim % 2:
             raise ValueError(f"state_dim must be even (two arms), got {self.state_dim}")
         if self.d_model % self.n_heads or self.d_model % 4:
@@ -102,9 +87,9 @@ class InterACTConfig:
             raise ValueError("cameras must name at least one camera, got ()")
         if not 0 <= self.own_joint_dropout <= 1:
             raise ValueError(f"own_joint_dropout must be a fraction in [0, 1], got {self.own_joint_dropout}")
-        for name in ("backbone_layers", "act_backbone_layers"):
+        for name in ("backbone_layers", "act_backbone_layers"):  # ResNet18's stages kept
             if getattr(self, name) not in (1, 2, 3, 4):
-                raise ValueError(f"{name} must be 1, 2, 3 or 4 (ResNet18's stages kept), got {getattr(self, name)!r}")
+                raise ValueError(f"{name} must be 1, 2, 3 or 4, got {getattr(self, name)!r}")
 
     @property
     def arm_dim(self):  # J: values per arm (6 joints + gripper)
@@ -112,18 +97,15 @@ class InterACTConfig:
 
     @classmethod
     def preset(cls, name, **overrides):
-        """Named configurations: "paper" (Appendix C), "tiny" (toy sizes), and "cpu" (the reduced one train.py
-        runs on 2 CPU cores: the same code path and structure, smaller sizes and 120x160 images; a 480x640
-        training step takes 5 s on such a CPU). InterACT's backbone stops at layer3 there (backbone_layers),
-        so that its arm decoders' memory is mostly image at 120x160. How a model is trained (learning rate,
-        schedule, own-joint dropout) is train.py's recipe, not the model's config."""
+        """"paper" (Appendix C); "cpu", the reduced one train.py runs on 2 CPU cores (the same structure at
+        smaller sizes and 120x160 images); "tiny", toy sizes for the tests. How a model is trained is
+        train.py's recipe, not the model's config."""
         presets = {
             "paper": {},
             "cpu": dict(image_size=(120, 160), d_model=128, n_heads=4, dim_feedforward=512,
                         backbone_layers=3, encoder_blocks=2, decoder_layers=2, sync_after=1, act_encoder_layers=2,
                         act_decoder_layers=2, cvae_encoder_layers=2),
-            # every structural piece (several blocks, sync between decoder layers) at toy sizes: for the
-            # tests and `train.py --smoke`, which check that things connect, not that they learn
+            # every structural piece at toy sizes: things connect, not learn (tests, `train.py --smoke`)
             "tiny": dict(image_size=(48, 64), d_model=32, n_heads=2, dim_feedforward=64, chunk_size=8,
                          encoder_blocks=2, decoder_layers=2, sync_after=1, n_cls_arm=3, n_cls_visual=2,
                          act_encoder_layers=2, act_decoder_layers=2, cvae_encoder_layers=1, latent_dim=4),
@@ -139,16 +121,13 @@ class InterACTConfig:
     def from_dict(cls, d):
         """The inverse of to_dict; fields added since a dict was written take their defaults."""
         fields = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - fields
-        if unknown:
+        if unknown := set(d) - fields:
             raise ValueError(f"unknown config fields {sorted(unknown)}, expected a subset of {sorted(fields)}")
         return cls(**d)
 
 
 # ----------------------------------------------------------------------------------------------------
 # Primitives
-
-
 def sinusoid_1d(n, d):
     """Fixed sinusoidal positions (Vaswani et al.), (n, d)."""
     pos = torch.arange(n, dtype=torch.float32)[:, None]  # (n, 1)
@@ -160,11 +139,9 @@ def sinusoid_1d(n, d):
 
 
 def sinusoid_2d(h, w, d):
-    """2-D sinusoidal positions of a feature map, as DETR/ACT: half the channels encode the row, half
-    the column, each over [0, 2 pi] (linspace), with every frequency scaled by 10. Returns (h * w, d),
-    row-major like flatten(2). The x10 is ours: DETR's normalisation leaves most channels nearly constant
-    on a small map, and ACT grasped the cube in 10% of 50 rollouts with it against 38% (commit 0990391's
-    README, "What we tried"); the fastest channel then repeats, the slower ones tell every position apart."""
+    """2-D sinusoidal positions of a feature map, as DETR/ACT: half the channels encode the row, half the
+    column, each over [0, 2 pi], every frequency x10 (ours: without it most channels are nearly constant on
+    a small map; ACT grasped the cube in 10% of rollouts against 38% with it). (h * w, d), row-major."""
     half = d // 2
     y = torch.linspace(0, 2 * math.pi, h)[:, None].expand(h, w)  # (h, w)
     x = torch.linspace(0, 2 * math.pi, w)[None, :].expand(h, w)  # (h, w)
@@ -178,10 +155,9 @@ def sinusoid_2d(h, w, d):
 
 
 class Dropout(nn.Dropout):
-    """nn.Dropout with a cheaper random mask. On a CPU torch draws random numbers one at a time (about
-    4 ns each): at the cpu preset, nn.Dropout was half the time of the transformer layers. Here one 64-bit
-    draw gives the 16-bit numbers of four elements; an element is kept when its number is at or above p's
-    quantile, so P(keep) = 1 - p to within 1/65536, and kept elements are scaled by 1 / (1 - p)."""
+    """nn.Dropout with a cheaper mask (on a CPU nn.Dropout was half the time of the cpu preset's layers):
+    one 64-bit draw gives four elements' 16-bit numbers; an element is kept when its number is at or above
+    p's quantile, so P(keep) = 1 - p to within 1/65536; kept elements are scaled by 1 / (1 - p)."""
 
     def forward(self, x):
         if not self.training or self.p == 0:
@@ -193,9 +169,8 @@ class Dropout(nn.Dropout):
 
 
 class Attention(nn.Module):
-    """Multi-head attention, softmax(Q K^T / sqrt(d_head)) V, with dropout on the attention weights.
-    The same computation and parameter names as nn.MultiheadAttention(batch_first=True), so its weights
-    load here (tested equal), with the cheaper Dropout."""
+    """softmax(Q K^T / sqrt(d_head)) V over n_heads, dropout on the weights: nn.MultiheadAttention's
+    computation and parameter names (batch_first; its weights load here, tested equal), the cheaper Dropout."""
 
     def __init__(self, d_model, n_heads, dropout):
         super().__init__()
@@ -223,9 +198,8 @@ class Attention(nn.Module):
 
 
 class EncoderLayer(nn.Module):
-    """Pre-norm transformer layer: self-attention + feed-forward. Positions are added to queries and
-    keys at every layer (DETR/ACT style), not to values. Pre-norm trains from scratch more stably at
-    the CPU preset's learning rate than ACT's post-norm."""
+    """Pre-norm transformer layer (from scratch more stable than ACT's post-norm at the cpu preset's rate):
+    self-attention + feed-forward, positions added to queries and keys at every layer (DETR/ACT), not values."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -243,8 +217,7 @@ class EncoderLayer(nn.Module):
 
 
 class DecoderLayer(nn.Module):
-    """Pre-norm transformer decoder layer: self-attention over the action queries, cross-attention
-    to the memory, feed-forward."""
+    """Pre-norm decoder layer: self-attention over the action queries, cross-attention to the memory, feed-forward."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -257,9 +230,8 @@ class DecoderLayer(nn.Module):
         self.dropout = Dropout(cfg.dropout)
 
     def forward(self, x, query_pos, memory, memory_pos, memory_mask=None, attention=None):
-        """x, query_pos (B, k, D); memory, memory_pos (B, S, D); memory_mask (B, S), True = a memory token
-        not to attend to. `attention`: a list to append the cross-attention weights to, (B, k, S)
-        averaged over heads (for record_attention)."""
+        """x, query_pos (B, k, D); memory, memory_pos (B, S, D); memory_mask (B, S), True = not to attend to;
+        attention: None, or a list to append the cross-attention weights (B, k, S) to (record_attention)."""
         h = self.norm1(x)
         x = x + self.dropout(self.self_attn(h + query_pos, h + query_pos, h)[0])
         h = self.norm2(x)
@@ -274,11 +246,9 @@ class DecoderLayer(nn.Module):
 # ----------------------------------------------------------------------------------------------------
 # ResNet18 backbone. Parameter and buffer names are torchvision's, so an ImageNet state dict from a
 # local file loads with load_torchvision_resnet18 (no weights can be downloaded by this file).
-
-
 class FrozenBatchNorm2d(nn.Module):
-    """Batch norm with fixed statistics and affine parameters, all buffers (as in DETR and ACT): with
-    batches of 8 learned statistics are noise. Freshly built it is the identity."""
+    """Batch norm with fixed statistics and affine parameters, all buffers (DETR, ACT): batches of 8 give
+    noisy statistics. Freshly built it is the identity."""
 
     def __init__(self, n):
         super().__init__()
@@ -299,9 +269,8 @@ class BasicBlock(nn.Module):
         self.bn1 = FrozenBatchNorm2d(c_out)
         self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
         self.bn2 = FrozenBatchNorm2d(c_out)
-        self.downsample = None
-        if stride != 1 or c_in != c_out:
-            self.downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), FrozenBatchNorm2d(c_out))
+        self.downsample = (nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), FrozenBatchNorm2d(c_out))
+                           if stride != 1 or c_in != c_out else None)
 
     def forward(self, x):
         identity = x if self.downsample is None else self.downsample(x)
@@ -313,14 +282,13 @@ class ResNet18(nn.Module):
     """ResNet18 up to layer4 (no pooling, no fc): (B, 3, H, W) -> (B, 512, H/32, W/32); with layers=3 up to
     layer3, (B, 256, H/16, W/16) (backbone_layers)."""
 
-    widths = (64, 64, 128, 256, 512)  # the stem's channels, then each stage's
-
+    widths = (64, 64, 128, 256, 512)
     def __init__(self, layers=4):
         super().__init__()
         self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
         self.bn1 = FrozenBatchNorm2d(64)
         self.layers, self.channels = layers, self.widths[layers]
-        widths = self.widths
+        widths = self.widths  # the stem's channels, then each stage's
         for i in range(1, layers + 1):
             stride = 1 if i == 1 else 2
             setattr(self, f"layer{i}", nn.Sequential(BasicBlock(widths[i - 1], widths[i], stride),
@@ -328,8 +296,8 @@ class ResNet18(nn.Module):
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-        # From scratch the frozen BN is the identity, so nothing rescales the residual sum: scale each
-        # block's last conv down so that activations do not double block after block.
+        # from scratch the frozen BN is the identity and nothing rescales the residual sum: each block's
+        # last conv is scaled down so that activations do not double block after block
         for m in self.modules():
             if isinstance(m, BasicBlock):
                 m.conv2.weight.data.mul_(0.2)
@@ -342,8 +310,8 @@ class ResNet18(nn.Module):
 
 
 def load_torchvision_resnet18(backbone, path):
-    """Load a torchvision resnet18 state dict (e.g. ImageNet weights saved with torch.save) from a local
-    file into `backbone`; fc and the stages the backbone does not keep are dropped, num_batches_tracked ignored."""
+    """A torchvision resnet18 state dict from a local file (e.g. ImageNet weights saved with torch.save) into
+    `backbone`, without fc, the stages it does not keep, and num_batches_tracked."""
     state = torch.load(path, map_location="cpu", weights_only=True)
     kept = ("conv1.", "bn1.", *(f"layer{i}." for i in range(1, backbone.layers + 1)))  # stages the backbone has
     state = {k: v for k, v in state.items() if k.startswith(kept) and not k.endswith("num_batches_tracked")}
@@ -351,9 +319,8 @@ def load_torchvision_resnet18(backbone, path):
 
 
 def resize_images(images, size):
-    """(..., 3, H, W) float images -> (..., 3, *size), by area averaging (each output pixel the mean of
-    the input pixels it covers: antialiased). Training data and Policy's camera frames go through it, so
-    a checkpoint sees frames of its training size from recordings, sim or robot cameras of any size."""
+    """(..., 3, H, W) float images -> (..., 3, *size) by area averaging (antialiased). Training data and
+    Policy's camera frames both go through it, so cameras of any size give frames of the training size."""
     size = tuple(size)
     if tuple(images.shape[-2:]) == size:
         return images
@@ -362,22 +329,17 @@ def resize_images(images, size):
     return out.reshape(*lead, 3, *size)
 
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
 class VisualTokens(nn.Module):
-    """All cameras' images -> one sequence of visual tokens with 2-D sinusoidal positions (Sec. 3.1:
-    "convert and flatten the images along the spatial dimension"). Images come in [0, 1] and are
-    ImageNet-normalised here, so every caller feeds the same thing."""
+    """All cameras' images, in [0, 1], -> one sequence of visual tokens with 2-D sinusoidal positions
+    (Sec. 3.1: "convert and flatten the images along the spatial dimension"); ImageNet-normalised here."""
 
     def __init__(self, cfg, backbone_layers):
         super().__init__()
         self.backbone = ResNet18(backbone_layers).to(memory_format=torch.channels_last)  # see forward
         self.project = nn.Conv2d(self.backbone.channels, cfg.d_model, 1)  # 1x1 projection to D
         self.camera_embed = nn.Parameter(torch.randn(len(cfg.cameras), cfg.d_model) * 0.02)  # which camera
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), persistent=False)  # ImageNet's
+        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images):  # (B, n_cam, 3, H, W)
         b, n_cam = images.shape[:2]
@@ -394,7 +356,6 @@ class VisualTokens(nn.Module):
 # ----------------------------------------------------------------------------------------------------
 # Sec. 3.1, Algorithm 1: the hierarchical attention encoder.
 
-
 # What the encoder returns, by name: each a (tokens (B, S, D), positions (B, S, D)) pair. The CLS groups are
 # the segments' summaries (Algorithm 1 line 16); the decoder's memories are built from these names.
 CLS_GROUPS = ("cls_arm1", "cls_arm2", "cls_visual")
@@ -402,21 +363,18 @@ ENCODER_OUTPUTS = ("cls_arm1", "arm1", "cls_arm2", "arm2", "cls_visual", "visual
 
 
 class HierarchicalAttentionEncoder(nn.Module):
-    """Three segments, arm1 joints, arm2 joints and visual features, each with its CLS tokens prepended.
-    A block is one segment-wise layer (ONE set of weights, applied to each segment on its own: no
-    attention across segments) followed by one cross-segment layer over all CLS tokens, whose outputs
-    are written back into their segments before the next block (interleaved stacking)."""
+    """Three segments, arm1 joints, arm2 joints and visual features, each with its CLS tokens prepended. A block
+    is a segment-wise layer (ONE set of weights, applied to each segment on its own) and a cross-segment layer
+    over all CLS tokens, whose outputs are written back into their segments before the next block."""
 
     def __init__(self, cfg):
         super().__init__()
         d, j = cfg.d_model, cfg.arm_dim
         self.cfg = cfg
-        # Sec. 3.1: "each raw joint position is embedded into a single token through a linear layer". We give
-        # every joint its own linear map (a weight and a bias per joint, nn.Linear(1, D)'s initialisation), so
-        # a token says which joint it is as strongly as what value it holds. One shared Linear(1, D) with a
-        # small learned joint embedding (the official code's form) makes equal values nearly the same token:
-        # permuting an arm's joints then moved its CLS outputs by 0.02 of what other values do, against 0.9-1.0
-        # here (test_joint_tokens_tell_the_joints_apart; train.py's probe; results/README.md, section 1)
+        # Sec. 3.1: "each raw joint position is embedded into a single token through a linear layer". Each joint
+        # has its own (a weight and a bias, nn.Linear(1, D)'s init), so a token says which joint it is as strongly
+        # as its value: with one shared Linear(1, D) and a small joint embedding (the official code's), permuting
+        # an arm's joints moved its CLS outputs by 0.02 of what new values do; 0.9-1.0 here (results/README.md, 1)
         self.joint_weight = nn.Parameter(torch.empty(2 * j, d).uniform_(-1, 1))  # (2J, D)
         self.joint_bias = nn.Parameter(torch.empty(2 * j, d).uniform_(-1, 1))  # (2J, D)
         self.cls_tokens = nn.ParameterDict({
@@ -434,11 +392,9 @@ class HierarchicalAttentionEncoder(nn.Module):
         self.norm = nn.LayerNorm(d)
 
     def forward(self, qpos, visual, visual_pos, hidden=None):
-        """qpos (B, A) normalised joint values, arm1's J then arm2's; visual (B, N, D) visual tokens and
-        visual_pos (B, N, D) their positions; hidden (B, 2) bool or None: the arms whose joint tokens the
-        segment-wise layers hide from their CLS tokens (own-joint dropout). Returns {name: (tokens (B, S, D),
-        positions (B, S, D))} for the names in ENCODER_OUTPUTS: each segment's CLS tokens and its other
-        tokens, encoded."""
+        """qpos (B, A) normalised, arm1's J then arm2's; visual, visual_pos (B, N, D) the visual tokens and their
+        positions; hidden (B, 2) bool or None, the arms whose joint tokens are hidden (own-joint dropout).
+        Returns {name: (tokens (B, S, D), positions (B, S, D))} for the names in ENCODER_OUTPUTS."""
         cfg, b = self.cfg, qpos.shape[0]
         c_arm, c_vis, j = cfg.n_cls_arm, cfg.n_cls_visual, cfg.arm_dim
         joints = qpos[..., None] * self.joint_weight + self.joint_bias  # (B, 2J, D): joint i's own linear map
@@ -467,8 +423,7 @@ class HierarchicalAttentionEncoder(nn.Module):
 
         arms, vis = self.norm(arms).reshape(b, 2, c_arm + j, -1), self.norm(vis)  # (B, 2, C+J, D), (B, C_vis+N, D)
         arm_pos = arm_pos.reshape(b, 2, c_arm + j, -1)
-        # Algorithm 1 line 16: {CLS_arm1, S'_arm1, CLS_arm2, S'_arm2, CLS_visual, S'_visual}, as (tokens, pos),
-        # under the names ENCODER_OUTPUTS gives
+        # Algorithm 1 line 16: {CLS_arm1, S'_arm1, CLS_arm2, S'_arm2, CLS_visual, S'_visual} as (tokens, pos)
         return {
             "cls_arm1": (arms[:, 0, :c_arm], arm_pos[:, 0, :c_arm]), "arm1": (arms[:, 0, c_arm:], arm_pos[:, 0, c_arm:]),
             "cls_arm2": (arms[:, 1, :c_arm], arm_pos[:, 1, :c_arm]), "arm2": (arms[:, 1, c_arm:], arm_pos[:, 1, c_arm:]),
@@ -478,17 +433,12 @@ class HierarchicalAttentionEncoder(nn.Module):
 
 # ----------------------------------------------------------------------------------------------------
 # Sec. 3.2, Algorithm 2: the multi-arm decoder.
-
-
 class MultiArmDecoder(nn.Module):
-    """Two arm decoders run in parallel on their own memories; after `sync_after` layers the
-    synchronization block (self-attention over both arms' intermediate queries) shares information
-    between them; then the rest of the layers; then one 7-value head per arm.
-
-    Where the paper is open we chose: the sync block sits after layer 2 of 4 (`sync_after`, as the
-    official code), with residuals like any transformer layer; the CVAE latent z enters as one extra
-    memory token of both arms (the paper does not say; ACT puts it in its encoder input, which here
-    would make it one segment's token)."""
+    """Two arm decoders run in parallel on their own memories; after `sync_after` layers the synchronization
+    block (self-attention over both arms' intermediate queries) shares information between them; then the
+    rest of the layers; then one 7-value head per arm. Where the paper is open we chose: the sync block after
+    layer 2 of 4 (the official code's), with residuals like any transformer layer; the CVAE latent z as one
+    extra memory token of both arms (ACT puts it in its encoder input: here that would be one segment's)."""
 
     def __init__(self, cfg):
         super().__init__()
@@ -506,49 +456,30 @@ class MultiArmDecoder(nn.Module):
         self.heads = nn.ModuleList([nn.Linear(d, cfg.arm_dim) for _ in range(2)])
         self.recording = None  # a dict while record_attention is on
 
-    # Algorithm 2 lines 8 and 13, by the encoder's output names (ENCODER_OUTPUTS), in memory order: arm1
-    # sees {S_arm1, CLS_arm2, CLS_visual, S_visual}, arm2 the mirror; the no-CLS ablation (Table 2) drops
-    # CLS_GROUPS. Each name maps to its kind of token for record_attention (Figure 2).
+    # Algorithm 2 lines 8 and 13, by the encoder's output names, in memory order: arm1 sees {S_arm1, CLS_arm2,
+    # CLS_visual, S_visual}, arm2 the mirror (no-CLS, Table 2, drops CLS_GROUPS); each to its kind (Figure 2)
     ARM_MEMORY = {"arm1": {"arm1": "own_joints", "cls_arm2": "other_cls", "cls_visual": "visual_cls", "visual": "visual"},
                   "arm2": {"cls_arm1": "other_cls", "arm2": "own_joints", "cls_visual": "visual_cls", "visual": "visual"}}
 
-    def memory_groups(self, arm):
-        """The names of the groups in `arm`'s memory, in order, after the latent token."""
-        return [n for n in self.ARM_MEMORY[arm] if self.cfg.cls_to_decoder or n not in CLS_GROUPS]
-
-    def memory_layout(self, arm, enc, latent):
-        """[(kind, tokens)] of `arm`'s memory in order: the latent, if any, then its groups by kind."""
-        return ([("latent", 1)] if latent is not None else []) + [
-            (self.ARM_MEMORY[arm][n], enc[n][0].shape[1]) for n in self.memory_groups(arm)]
-
-    def memory_masks(self, enc, latent, hidden):
-        """hidden (B, 2) bool or None -> per arm a (B, S) mask hiding its own joint tokens from its
-        cross-attention in the samples where that arm is hidden (own-joint dropout), or None."""
-        if hidden is None:
-            return [None, None]
-        masks = []
-        for a, arm in enumerate(("arm1", "arm2")):
-            own = torch.cat([torch.full((n,), kind == "own_joints", device=hidden.device)
-                             for kind, n in self.memory_layout(arm, enc, latent)])  # (S,)
-            masks.append(hidden[:, a:a + 1] & own)  # (B, S)
-        return masks
-
-    def memories(self, enc, latent):
-        """enc: {name: (tokens, pos)} as ENCODER_OUTPUTS; latent (B, 1, D), or None without the CVAE.
-        Each arm's memory: [latent, its groups] as tokens (B, S, D) and positions (B, S, D)."""
+    def memories(self, enc, latent, hidden=None):
+        """Per arm: its memory [latent, its groups] as tokens (B, S, D) and positions (B, S, D); a mask (B, S)
+        hiding its own joint tokens where hidden (B, 2) says so, or None; its layout [(kind, n_tokens)]."""
         out = []
-        for arm in ("arm1", "arm2"):
-            parts = [enc[n] for n in self.memory_groups(arm)]
+        for a, arm in enumerate(("arm1", "arm2")):
+            parts = [(kind, *enc[n]) for n, kind in self.ARM_MEMORY[arm].items()
+                     if self.cfg.cls_to_decoder or n not in CLS_GROUPS]
             if latent is not None:
-                parts.insert(0, (latent, self.latent_pos.expand(latent.shape[0], -1, -1)))
-            out.append((torch.cat([t for t, _ in parts], 1), torch.cat([p for _, p in parts], 1)))  # (B, S, D) x2
+                parts.insert(0, ("latent", latent, self.latent_pos.expand(latent.shape[0], -1, -1)))
+            layout = [(kind, t.shape[1]) for kind, t, _ in parts]
+            mask = None if hidden is None else hidden[:, a:a + 1] & torch.cat(  # (B, S)
+                [torch.full((n,), kind == "own_joints", device=hidden.device) for kind, n in layout])
+            out.append((torch.cat([t for _, t, _ in parts], 1), torch.cat([p for _, _, p in parts], 1), mask, layout))
         return out
 
     def forward(self, enc, latent, hidden=None):
-        """enc: the encoder's outputs (ENCODER_OUTPUTS); latent (B, 1, D) the projected CVAE latent z, or
-        None without the CVAE; hidden (B, 2) as the encoder's. Returns the chunk (B, k, A): arm1's J values,
-        then arm2's, for each step."""
-        memories, masks = self.memories(enc, latent), self.memory_masks(enc, latent, hidden)
+        """enc: the encoder's outputs; latent (B, 1, D) the projected CVAE latent z, or None without the CVAE;
+        hidden (B, 2) as the encoder's. Returns the chunk (B, k, A): arm1's J values, then arm2's, per step."""
+        memories = self.memories(enc, latent, hidden)
         b = enc["visual"][0].shape[0]
         query_pos = [self.target_tokens[a].expand(b, -1, -1) for a in range(2)]  # 2 x (B, k, D)
         x = [q.clone() for q in query_pos]  # target tokens start as their positional embeddings
@@ -556,21 +487,17 @@ class MultiArmDecoder(nn.Module):
         for i in range(self.cfg.decoder_layers):
             if i == self.cfg.sync_after and self.cfg.sync_block:
                 x = self.synchronize(x, query_pos)
-            x = [self.arm_decoders[a][i](x[a], query_pos[a], *memories[a], masks[a], attention[a])
+            x = [self.arm_decoders[a][i](x[a], query_pos[a], *memories[a][:3], attention[a])
                  for a in range(2)]  # 2 x (B, k, D)
         if self.cfg.sync_after == self.cfg.decoder_layers and self.cfg.sync_block:
             x = self.synchronize(x, query_pos)
-        if self.recording is not None:
-            self.record(enc, latent, attention)
+        if self.recording is not None:  # Figure 2: {arm: {kind: (B, layers, k) attention mass on its tokens}}
+            for a, arm in enumerate(("arm1", "arm2")):
+                weights = torch.stack(attention[a], 1).detach().float()  # (B, layers, k, S)
+                layout = memories[a][3]
+                masses = weights.split([n for _, n in layout], dim=-1)  # per kind (B, layers, k, n)
+                self.recording[arm] = {kind: m.sum(-1) for (kind, _), m in zip(layout, masses)}
         return torch.cat([self.heads[a](self.norms[a](x[a])) for a in range(2)], -1)  # (B, k, 2J): arm1, arm2
-
-    def record(self, enc, latent, attention):  # Figure 2: attention per kind of memory token
-        """Into self.recording: {arm: {group: (B, decoder_layers, k) attention mass on its tokens}}."""
-        for a, arm in enumerate(("arm1", "arm2")):
-            weights = torch.stack(attention[a], 1).detach().float()  # (B, layers, k, S)
-            names = self.memory_layout(arm, enc, latent)
-            masses = weights.split([size for _, size in names], dim=-1)  # per group (B, layers, k, size)
-            self.recording[arm] = {name: m.sum(-1) for (name, _), m in zip(names, masses)}
 
     def synchronize(self, x, query_pos):  # Algorithm 2 lines 17-20
         k = x[0].shape[1]
@@ -582,10 +509,7 @@ class MultiArmDecoder(nn.Module):
 
 
 # ----------------------------------------------------------------------------------------------------
-# CVAE encoder (as in ACT; the paper's beta = 10 implies it). It sees qpos and the action chunk, not the
-# images, and outputs the mean and log-variance of the style latent z.
-
-
+# CVAE encoder (ACT's; the paper's beta = 10 implies it): qpos and the action chunk -> the latent's mean, log-variance
 class CVAEEncoder(nn.Module):
     def __init__(self, cfg):
         super().__init__()
@@ -604,8 +528,7 @@ class CVAEEncoder(nn.Module):
         mask = torch.cat([torch.zeros(b, 2, dtype=torch.bool, device=is_pad.device), is_pad], 1)  # (B, k+2)
         for layer in self.layers:
             x = layer(x, self.pos, key_padding_mask=mask)
-        mu, logvar = self.to_latent(self.norm(x[:, 0])).chunk(2, dim=-1)  # (B, L) each
-        return mu, logvar
+        return self.to_latent(self.norm(x[:, 0])).chunk(2, dim=-1)  # mu, logvar: (B, L) each
 
 
 def kl_divergence(mu, logvar):
@@ -614,10 +537,7 @@ def kl_divergence(mu, logvar):
 
 
 # ----------------------------------------------------------------------------------------------------
-# Shared by InterACT and ACT: input checks, the CVAE, and the loss. Subclasses implement
-# predict(qpos, images, z) -> (B, k, A).
-
-
+# Shared by InterACT and ACT: input checks, the CVAE and the loss; subclasses implement predict(qpos, images, z)
 class ActionChunkingModel(nn.Module):
     def __init__(self, cfg):
         super().__init__()
@@ -625,11 +545,9 @@ class ActionChunkingModel(nn.Module):
         self.cvae_encoder = CVAEEncoder(cfg) if cfg.use_cvae else None
 
     def check_inputs(self, qpos, images, actions, is_pad):
-        cfg = self.cfg
+        cfg, b, n_cam = self.cfg, qpos.shape[0], len(self.cfg.cameras)
         if qpos.ndim != 2 or qpos.shape[1] != cfg.state_dim:
             raise ValueError(f"qpos must be (B, {cfg.state_dim}), got {tuple(qpos.shape)}")
-        b = qpos.shape[0]
-        n_cam = len(cfg.cameras)
         if images.ndim != 5 or images.shape[:3] != (b, n_cam, 3):
             raise ValueError(f"images must be (B={b}, n_cam={n_cam}, 3, H, W), got {tuple(images.shape)}")
         named = [("qpos", qpos), ("images", images)]
@@ -652,13 +570,11 @@ class ActionChunkingModel(nn.Module):
         if actions is None:  # inference: z is the prior's mean (ACT); None without the CVAE
             z = qpos.new_zeros(b, self.cfg.latent_dim) if self.cfg.use_cvae else None  # (B, L)
             return self.predict(qpos, images, z), {}
-        if is_pad is None:
-            is_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device)
+        is_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device) if is_pad is None else is_pad
+        z = None
         if self.cfg.use_cvae:
             mu, logvar = self.cvae_encoder(qpos, actions, is_pad)  # (B, L) each
             z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)  # reparameterised sample, (B, L)
-        else:
-            z = None
         a_hat = self.predict(qpos, images, z)  # (B, k, A)
         # L1 over the valid (non-padded) steps, divided by their number of entries, not by B * k * A
         valid = (~is_pad)[..., None].to(a_hat.dtype)  # (B, k, 1)
@@ -669,8 +585,6 @@ class ActionChunkingModel(nn.Module):
 
 # ----------------------------------------------------------------------------------------------------
 # The two models: InterACT (Fig. 1) and the ACT baseline. Each implements predict(qpos, images, z).
-
-
 class InterACT(ActionChunkingModel):
     """Visual tokens -> hierarchical attention encoder -> multi-arm decoder (Fig. 1)."""
 
@@ -698,9 +612,8 @@ class InterACT(ActionChunkingModel):
 
 
 class ACT(ActionChunkingModel):
-    """The baseline: one transformer encoder over [latent, qpos, image tokens], one decoder with k
-    learned queries, one linear head. Unlike ACT's published code, the head reads the LAST decoder
-    layer, so all decoder layers are trained."""
+    """The baseline: one transformer encoder over [latent, qpos, image tokens], one decoder with k learned
+    queries, one linear head, which (unlike in ACT's code) reads the LAST decoder layer: every layer is live."""
 
     def __init__(self, cfg=None):
         cfg = cfg or InterACTConfig()
@@ -709,8 +622,7 @@ class ACT(ActionChunkingModel):
         self.visual = VisualTokens(cfg, cfg.act_backbone_layers)
         self.latent_proj = nn.Linear(cfg.latent_dim, d) if cfg.use_cvae else None
         self.qpos_proj = nn.Linear(cfg.state_dim, d)
-        n_extra = 2 if cfg.use_cvae else 1
-        self.extra_pos = nn.Parameter(torch.randn(1, n_extra, d) * 0.02)  # learned positions of [latent,] qpos
+        self.extra_pos = nn.Parameter(torch.randn(1, 1 + cfg.use_cvae, d) * 0.02)  # learned positions of [latent,] qpos
         self.encoder = nn.ModuleList([EncoderLayer(cfg) for _ in range(cfg.act_encoder_layers)])
         self.encoder_norm = nn.LayerNorm(d)
         self.queries = nn.Parameter(torch.randn(1, cfg.chunk_size, d) * 0.02)
@@ -740,19 +652,16 @@ MODELS = {"interact": InterACT, "act": ACT}
 
 @contextlib.contextmanager
 def record_attention(model):
-    """Figure 2: record where each arm decoder's cross-attention goes, grouped by memory token kind.
+    """Figure 2: where each arm decoder's cross-attention goes, by kind of memory token; outputs unchanged.
 
         with record_attention(model) as rec:
             model(qpos, images)
-        rec["arm1"]["other_cls"]   # (B, decoder_layers, k): attention mass on arm2's CLS tokens
+        rec["arm1"]["other_cls"]   # (B, decoder_layers, k): attention mass on arm2's CLS tokens, the last pass
 
-    Groups: "latent" (with the CVAE), "own_joints", "other_cls", "visual_cls" (with CLS tokens to the
-    decoder), "visual"; each entry sums the attention weights over the group's tokens, averaged over
-    heads, so the groups of an arm add up to 1. `rec` holds the last forward pass. Outputs are unchanged."""
+    Kinds: "latent", "own_joints", "other_cls", "visual_cls", "visual" (those the memory has); they add up to 1."""
     if not isinstance(model, InterACT):
         raise ValueError(f"record_attention needs an InterACT model (the multi-arm decoder), got {type(model).__name__}")
-    rec = {}
-    model.decoder.recording = rec
+    rec = model.decoder.recording = {}
     try:
         yield rec
     finally:
@@ -760,18 +669,34 @@ def record_attention(model):
 
 # ----------------------------------------------------------------------------------------------------
 # Run time: temporal ensembling (ACT), open-loop chunk execution, and the policy wrapper.
+class Executor:
+    """TemporalEnsembler's and ChunkExecutor's interface, for B episodes in lockstep: reset(B); add(chunk, rows),
+    chunk (n, k, A) for the episodes rows ((B,) bool) that needs_chunk(); next() -> (B, A); keep(rows)."""
+    state = ()  # the names of the (B, ...) tensors held per episode
+
+    def check(self, chunk, rows):  # -> rows as a (B,) bool mask on chunk's device, checked against chunk
+        b = self.batch_size
+        rows = torch.ones(b, dtype=torch.bool) if rows is None else torch.as_tensor(rows, dtype=torch.bool)
+        if rows.shape != (b,):
+            raise ValueError(f"rows must be a ({b},) bool mask, got shape {tuple(rows.shape)}")
+        n = int(rows.sum())
+        if chunk.ndim != 3 or chunk.shape[:2] != (n, self.chunk_size):
+            raise ValueError(f"chunk must be (n={n}, k={self.chunk_size}, A), got {tuple(chunk.shape)}")
+        return rows.to(chunk.device)
+
+    def keep(self, rows):  # rows (B,) bool
+        self.batch_size = int(rows.sum())
+        for name in self.state:
+            t = getattr(self, name)
+            if t is not None:
+                setattr(self, name, t[rows.to(t.device)])
 
 
-class TemporalEnsembler:
-    """ACT's temporal ensembling, for a batch of episodes: queried every step, the action for the current
-    step is the average of every chunk predicted so far that covers it, weighted exp(-m * i), i = 0 for the
-    OLDEST prediction (with m > 0 older predictions weigh more, as in ACT). Kept as a running average per
-    future step j: a new chunk is the (count[b, j] + 1)-th prediction of step j, of weight exp(-m * count),
-    the same sum as ACT's list of past chunks in O(k) a step.
-
-        ens.reset(batch_size); ens.add(chunk)  # (B, k, A), every step (needs_chunk() is all True)
-        action = ens.next()                    # (B, A) to execute now; the window moves one step on
-    """
+class TemporalEnsembler(Executor):
+    """ACT's temporal ensembling: queried every step, the action now is the average of every chunk predicted
+    so far that covers this step, weighted exp(-m * i), i = 0 for the OLDEST (m > 0: older ones weigh more, as
+    ACT). A running average per future step: ACT's sum over its list of past chunks in O(k) a step."""
+    state = ("average", "weight", "count")
 
     def __init__(self, chunk_size, m=0.01):
         if chunk_size < 1 or m < 0:
@@ -787,8 +712,7 @@ class TemporalEnsembler:
         return torch.ones(self.batch_size, dtype=torch.bool)
 
     def add(self, chunk, rows=None):
-        """chunk (n, k, A) predicted now for the episodes `rows` ((B,) bool mask; None = all)."""
-        rows = _check_chunk(chunk, rows, self.batch_size, self.chunk_size)
+        rows = self.check(chunk, rows)
         if self.average is None:
             b, k, a = self.batch_size, self.chunk_size, chunk.shape[-1]
             self.average = chunk.new_zeros(b, k, a)
@@ -806,17 +730,11 @@ class TemporalEnsembler:
         self.average, self.weight, self.count = shift(self.average), shift(self.weight), shift(self.count)
         return action
 
-    def keep(self, rows):
-        """Keep only the episodes `rows` ((B,) bool mask), e.g. drop those that ended."""
-        self.batch_size = int(rows.sum())
-        if self.average is not None:
-            self.average, self.weight, self.count = self.average[rows], self.weight[rows], self.count[rows]
 
-
-class ChunkExecutor:
+class ChunkExecutor(Executor):
     """The other mode: query once, execute the first `steps` actions of the chunk open loop, query
-    again (LeRobot measured this above ensembling on transfer cube: 87.6% against 70.8%). Same
-    interface as TemporalEnsembler, for a batch of episodes."""
+    again (LeRobot measured this above ensembling on transfer cube: 87.6% against 70.8%)."""
+    state = ("queue", "position")
 
     def __init__(self, chunk_size, steps=None):
         steps = chunk_size if steps is None else steps
@@ -834,12 +752,11 @@ class ChunkExecutor:
         return self.position >= self.steps
 
     def add(self, chunk, rows=None):
-        """chunk (n, k, A) predicted now for the episodes `rows` ((B,) bool mask; None = all)."""
-        rows = _check_chunk(chunk, rows, self.batch_size, self.chunk_size)
+        rows = self.check(chunk, rows)
         if self.queue is None:
             self.queue = chunk.new_zeros(self.batch_size, self.steps, chunk.shape[-1])
         self.queue[rows] = chunk[:, :self.steps]
-        self.position[rows] = 0
+        self.position[rows.cpu()] = 0
 
     def next(self):  # -> (B, A)
         if self.queue is None or bool(self.needs_chunk().any()):
@@ -847,24 +764,6 @@ class ChunkExecutor:
         action = self.queue[torch.arange(self.batch_size), self.position.to(self.queue.device)]  # (B, A)
         self.position += 1
         return action
-
-    def keep(self, rows):
-        """Keep only the episodes `rows` ((B,) bool mask), e.g. drop those that ended."""
-        self.batch_size = int(rows.sum())
-        self.position = self.position[rows]
-        if self.queue is not None:
-            self.queue = self.queue[rows.to(self.queue.device)]
-
-
-def _check_chunk(chunk, rows, batch_size, chunk_size):
-    """rows as a (B,) bool mask on chunk's device, checked against chunk (n, k, A)."""
-    rows = torch.ones(batch_size, dtype=torch.bool) if rows is None else torch.as_tensor(rows, dtype=torch.bool)
-    if rows.shape != (batch_size,):
-        raise ValueError(f"rows must be a ({batch_size},) bool mask, got shape {tuple(rows.shape)}")
-    n = int(rows.sum())
-    if chunk.ndim != 3 or chunk.shape[:2] != (n, chunk_size):
-        raise ValueError(f"chunk must be (n={n}, k={chunk_size}, A), got {tuple(chunk.shape)}")
-    return rows.to(chunk.device)
 
 
 class Policy(nn.Module):
@@ -877,8 +776,7 @@ class Policy(nn.Module):
         policy.reset(batch_size=B)                          # B episodes in lockstep:
         actions = policy.select_action(qpos, images)        # qpos (B, 14), images (B, H, W, 3) -> (B, 14)
 
-    compile=True: the model's queries go through torch.compile (compiled_query, the optional block at the end).
-    """
+    compile=True: the queries go through torch.compile (compiled_query, the optional block at the end)."""
 
     def __init__(self, model, stats=None, mode="ensemble", m=0.01, chunk_steps=None, compile=False):
         super().__init__()
@@ -893,12 +791,10 @@ class Policy(nn.Module):
             if name.endswith("std"):
                 value = value.clamp(min=1e-2)  # ACT: a joint that never moves must not blow up
             self.register_buffer(name, value)
-        executors = {"ensemble": lambda: TemporalEnsembler(model.cfg.chunk_size, m),
-                     "chunk": lambda: ChunkExecutor(model.cfg.chunk_size, chunk_steps)}
-        if mode not in executors:
+        if mode not in ("ensemble", "chunk"):
             raise ValueError(f"mode must be 'ensemble' or 'chunk', got {mode!r}")
-        self.mode = mode
-        self.executor = executors[mode]()
+        self.mode, k = mode, model.cfg.chunk_size
+        self.executor = TemporalEnsembler(k, m) if mode == "ensemble" else ChunkExecutor(k, chunk_steps)
         # a function, not a module attribute, so that the state_dict does not hold the model twice
         self.compiled = torch.compile(model.forward, dynamic=False) if compile else None
         self.padded_batch = 1
@@ -907,21 +803,18 @@ class Policy(nn.Module):
         self.executor.reset(batch_size)
         self.padded_batch = batch_size
 
-    def keep(self, rows):
-        """Go on with only the episodes `rows` ((B,) bool mask) of a batch."""
+    def keep(self, rows):  # go on with only the episodes rows ((B,) bool) of a batch
         self.executor.keep(torch.as_tensor(rows, dtype=torch.bool))
 
     def normalize_qpos(self, qpos):  # the dataset's mean and std, as ACT
         return (qpos - self.qpos_mean) / self.qpos_std
 
-    def normalize_actions(self, actions):
+    def normalize_actions(self, actions):  # the training targets
         return (actions - self.action_mean) / self.action_std
 
     def images_to_tensor(self, images, batch_size):
-        """dict camera -> (B, H, W, 3) uint8 of any size -> (B, n_cam, 3, H, W) float in [0, 1] at the
-        config's image size (resize_images, as the training data was), in config order."""
-        missing = [c for c in self.model.cfg.cameras if c not in images]
-        if missing:
+        """{camera: (B, H, W, 3) uint8, any size} -> (B, n_cam, 3, H, W) in [0, 1] at the config's size and order."""
+        if missing := [c for c in self.model.cfg.cameras if c not in images]:
             raise ValueError(f"images lacks cameras {missing}; got {sorted(images)}")
         frames = []
         for cam in self.model.cfg.cameras:
@@ -963,15 +856,13 @@ class Policy(nn.Module):
 
     # -- optional: torch.compile (Policy(compile=True)), for a robot's batch-1 latency ------------------------
     def compiled_query(self, qpos, images):
-        """The query through torch.compile (PyTorch's inductor, which needs a C++ compiler on a CPU) with the
-        weights frozen into the graph as constants, so that oneDNN packs the convolutions' weights once: at the
-        cpu preset on 2 cores a batch-1 query takes about half the time (results/README.md, section 6), after a
-        first query that compiles (10-35 s). One graph per batch size: a query for fewer episodes than reset's
-        batch size is padded up to it. The graph keeps the weights of its first query: a model trained or
-        loaded after that needs a new Policy."""
+        """The query through torch.compile (inductor; a C++ compiler on a CPU) with the weights frozen in as
+        constants: at the cpu preset on 2 cores a batch-1 query takes about half the time (results/README.md,
+        section 6), after a first query that compiles (10-35 s). One graph per batch size, so fewer episodes
+        than reset's batch are padded up to it; the graph keeps the weights of its first query."""
         n, pad = len(qpos), self.padded_batch - len(qpos)
-        if pad > 0:
-            qpos = torch.cat([qpos, qpos[:1].expand(pad, -1)])  # (padded_batch, A); the padding rows are discarded
+        if pad > 0:  # the padding rows are discarded
+            qpos = torch.cat([qpos, qpos[:1].expand(pad, -1)])  # (padded_batch, A)
             images = torch.cat([images, images[:1].expand(pad, -1, -1, -1, -1)])
         import torch._inductor.config as inductor  # only here: importing it costs a second
         try:
@@ -979,17 +870,13 @@ class Policy(nn.Module):
                 return self.compiled(qpos, images)[0][:n]
         except torch._dynamo.exc.BackendCompilerFailed as e:
             raise RuntimeError("Policy(compile=True): torch.compile could not build the model (its CPU backend needs a "
-                               f"C++ compiler such as gcc on the PATH); use compile=False. {type(e).__name__}: "
-                               f"{str(e).splitlines()[0] if str(e) else ''}") from e
+                               f"C++ compiler such as gcc); use compile=False. {str(e).splitlines()[0] if str(e) else ''}") from e
 
 
 # ----------------------------------------------------------------------------------------------------
 # Checkpoints: plain dicts of tensors, numbers and strings, so torch.load(..., weights_only=True) works.
-
-
 def atomic_save(obj, path, save=None):
-    """save(obj, tmp) (default torch.save) to a temporary file, then rename it to path: a crash never
-    leaves a half-written file, and an older file at path survives intact."""
+    """save(obj, tmp) (torch.save by default), then rename tmp to path: a crash never leaves half a file."""
     tmp = f"{path}.tmp{os.getpid()}"
     try:
         (save or torch.save)(obj, tmp)
@@ -1005,12 +892,8 @@ def save_policy(path, policy):
 
 
 def load_policy(path, mode="ensemble", m=0.01, chunk_steps=None, map_location="cpu", compile=False):
-    """Rebuild a Policy from save_policy's file or from train.py's checkpoint (same keys)."""
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    return policy_from_checkpoint(ckpt, mode, m, chunk_steps, compile)
-
-
-def policy_from_checkpoint(ckpt, mode="ensemble", m=0.01, chunk_steps=None, compile=False):
+    """A Policy from save_policy's file or train.py's checkpoint (same keys), or from such a dict, loaded."""
+    ckpt = path if isinstance(path, dict) else torch.load(path, map_location=map_location, weights_only=True)
     model = MODELS[ckpt["policy"]](InterACTConfig.from_dict(ckpt["config"]))
     policy = Policy(model, mode=mode, m=m, chunk_steps=chunk_steps, compile=compile)
     policy.load_state_dict(ckpt["model"])

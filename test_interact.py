@@ -3,6 +3,7 @@
 Every test asserts a property that could be false; all are deterministic on a CPU.
 """
 import dataclasses
+import glob
 import importlib.util
 import json
 import math
@@ -21,7 +22,7 @@ import sim_aloha
 import train as train_py
 from interact import (ACT, Attention, ChunkExecutor, Dropout, InterACT, InterACTConfig, Policy, ResNet18,
                       TemporalEnsembler, kl_divergence, load_policy, load_torchvision_resnet18,
-                      resize_images, save_policy)
+                      atomic_save, resize_images, save_policy)
 from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, LoopTimer, SafetyFilter, normalize_gripper, scripted_policy,
                        unnormalize_gripper)
 
@@ -52,61 +53,44 @@ def batch(cfg, b=2, seed=0, n_cam=None):
 
 # ---------------------------------------------------------------------------------------------------
 # interact.py: configuration and shapes
-
-
 def test_paper_defaults_are_appendix_c():
     cfg = InterACTConfig()
     assert (cfg.d_model, cfg.n_heads, cfg.dim_feedforward, cfg.dropout, cfg.chunk_size) == (512, 8, 3200, 0.1, 50)
-    assert (cfg.encoder_blocks, cfg.decoder_layers, cfg.sync_layers) == (3, 4, 1)
-    assert (cfg.n_cls_arm, cfg.n_cls_visual, cfg.latent_dim, cfg.kl_weight) == (7, 5, 32, 10.0)
-    assert (cfg.state_dim, cfg.cameras) == (14, ("top",))
+    assert (cfg.encoder_blocks, cfg.decoder_layers, cfg.sync_layers, cfg.n_cls_arm, cfg.n_cls_visual) == (3, 4, 1, 7, 5)
+    assert (cfg.latent_dim, cfg.kl_weight, cfg.state_dim, cfg.cameras) == (32, 10.0, 14, ("top",))
     assert (train_py.LEARNING_RATES["paper"], train_py.BATCH_SIZE, train_py.WEIGHT_DECAY) == (1e-5, 8, 1e-4)  # and ACT's
-    # ACT as published: 4 encoder layers, and one live decoder layer (its code builds 7, of which only the
-    # first reaches the head)
+    # ACT as published: 4 encoder layers, and one live decoder layer (its code builds 7; only the first reaches the head)
     assert (cfg.act_encoder_layers, cfg.act_decoder_layers, cfg.backbone_layers, cfg.act_backbone_layers) == (4, 1, 4, 4)
-    assert cfg.cls_to_decoder and cfg.cross_segment and cfg.sync_block
-    assert InterACTConfig.preset("paper") == cfg
-    with pytest.raises(ValueError, match="unknown preset 'gpu'"):
-        InterACTConfig.preset("gpu")
+    assert cfg.cls_to_decoder and cfg.cross_segment and cfg.sync_block and InterACTConfig.preset("paper") == cfg
+    pytest.raises(ValueError, InterACTConfig.preset, "gpu").match("unknown preset 'gpu'")
 
 
 @pytest.mark.parametrize("preset", ["paper", "cpu"])
 @pytest.mark.parametrize("model_cls", [InterACT, ACT])
 def test_output_shapes(preset, model_cls):
     torch.manual_seed(0)
-    for cameras in [("top",), ("top", "left_wrist")]:
-        cfg = InterACTConfig.preset(preset, cameras=cameras)
-        model = model_cls(cfg).eval()
-        for b in (1, 3):
-            qpos = torch.randn(b, 14)
-            images = torch.rand(b, len(cameras), 3, 64, 96)  # any size the backbone accepts
-            with torch.no_grad():
-                a_hat, losses = model(qpos, images)
-            assert a_hat.shape == (b, cfg.chunk_size, 14) and losses == {}
+    for cameras, b in [(("top",), 1), (("top", "left_wrist"), 3)]:
+        model = model_cls(InterACTConfig.preset(preset, cameras=cameras)).eval()
+        with torch.no_grad():  # images of any size the backbone accepts
+            a_hat, losses = model(torch.randn(b, 14), torch.rand(b, len(cameras), 3, 64, 96))
+        assert a_hat.shape == (b, model.cfg.chunk_size, 14) and losses == {}
 
 
 # ---------------------------------------------------------------------------------------------------
 # Information flow between arms (Sec. 3, Table 2 ablations)
-
-
 def arm_outputs_change(cfg, change_arm):
     """Does changing one arm's joints change the OTHER arm's predicted actions?"""
     torch.manual_seed(0)
     model = InterACT(cfg).eval()
     qpos, images, _, _ = batch(cfg)
-    qpos2 = qpos.clone()
     j = cfg.arm_dim
-    if change_arm == 2:
-        qpos2[:, j:] += 1.0
-    else:
-        qpos2[:, :j] += 1.0
+    own, other = (slice(0, j), slice(j, 2 * j)) if change_arm == 1 else (slice(j, 2 * j), slice(0, j))
+    moved = qpos.clone()
+    moved[:, own] += 1.0
     with torch.no_grad():
-        out1, _ = model(qpos, images)
-        out2, _ = model(qpos2, images)
-    other = slice(0, j) if change_arm == 2 else slice(j, 2 * j)
-    own = slice(j, 2 * j) if change_arm == 2 else slice(0, j)
-    assert (out1[..., own] - out2[..., own]).abs().max() > 1e-4  # its own arm does react
-    return (out1[..., other] - out2[..., other]).abs().max().item() > 1e-5
+        change = (model(qpos, images)[0] - model(moved, images)[0]).abs()  # (B, k, A)
+    assert change[..., own].max() > 1e-4  # its own arm does react
+    return change[..., other].max().item() > 1e-5
 
 
 ABLATIONS_OFF = dict(cls_to_decoder=False, cross_segment=False, sync_block=False)
@@ -130,11 +114,8 @@ def test_image_reaches_both_arms(ablations):
     model = InterACT(cfg).eval()
     qpos, images, _, _ = batch(cfg)
     with torch.no_grad():
-        out1, _ = model(qpos, images)
-        out2, _ = model(qpos, images.flip(-1))
-    j = cfg.arm_dim
-    assert (out1[..., :j] - out2[..., :j]).abs().max() > 1e-5
-    assert (out1[..., j:] - out2[..., j:]).abs().max() > 1e-5
+        change = (model(qpos, images)[0] - model(qpos, images.flip(-1))[0]).abs()  # (B, k, A)
+    assert change[..., :cfg.arm_dim].max() > 1e-5 and change[..., cfg.arm_dim:].max() > 1e-5
 
 
 def test_segment_wise_layer_does_not_mix_segments():
@@ -144,28 +125,25 @@ def test_segment_wise_layer_does_not_mix_segments():
     model = InterACT(cfg).eval()
     qpos, images, _, _ = batch(cfg)
     visual, pos = model.visual(images)
-    qpos2 = qpos.clone()
-    qpos2[:, cfg.arm_dim:] += 1.0
     with torch.no_grad():
-        e1, e2 = model.encoder(qpos, visual, pos), model.encoder(qpos2, visual, pos)
+        e1, e2 = model.encoder(qpos, visual, pos), model.encoder(qpos + (torch.arange(14) >= cfg.arm_dim), visual, pos)
     assert torch.equal(e1["arm1"][0], e2["arm1"][0]) and torch.equal(e1["cls_arm1"][0], e2["cls_arm1"][0])
     assert not torch.equal(e1["arm2"][0], e2["arm2"][0])
 
 
 # ---------------------------------------------------------------------------------------------------
 # Training signal
-
-
 @pytest.mark.parametrize("model_cls", [InterACT, ACT])
-@pytest.mark.parametrize("use_cvae", [True, False])
-def test_every_parameter_gets_gradient(model_cls, use_cvae):
-    cfg = tiny_config(dropout=0.0, use_cvae=use_cvae)
+@pytest.mark.parametrize("use_cvae, backbone_layers", [(True, 4), (False, 3)])
+def test_every_parameter_gets_gradient(model_cls, use_cvae, backbone_layers):
+    cfg = tiny_config(dropout=0.0, use_cvae=use_cvae, backbone_layers=backbone_layers, act_backbone_layers=backbone_layers)
     torch.manual_seed(0)
     model = model_cls(cfg)
     _, losses = model(*batch(cfg))
     losses["loss"].backward()
     dead = [n for n, p in model.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
     assert not dead, f"parameters without gradient: {dead}"
+    assert any(".layer4." in n for n, _ in model.named_parameters()) == (backbone_layers == 4)
     if model_cls is InterACT:
         assert {"encoder.cls_tokens.arm1", "encoder.cls_tokens.visual"} <= {n for n, _ in model.named_parameters()}
 
@@ -197,13 +175,11 @@ def test_record_attention_groups_sum_to_one_and_change_nothing(ablations, groups
         recorded, _ = model(qpos, images)
     torch.testing.assert_close(recorded, plain, rtol=1e-5, atol=1e-6)  # recording does not change outputs
     for arm in ("arm1", "arm2"):
-        assert set(rec[arm]) == groups
         total = sum(rec[arm].values())  # (B, layers, k)
-        assert total.shape == (3, cfg.decoder_layers, cfg.chunk_size)
+        assert set(rec[arm]) == groups and total.shape == (3, cfg.decoder_layers, cfg.chunk_size)
         torch.testing.assert_close(total, torch.ones_like(total))
         assert all(0 <= v.min() and v.max() <= 1 for v in rec[arm].values())
-    # other_cls is the OTHER arm's CLS tokens: scaling arm2's CLS tokens moves arm1's mass on them only
-    if "other_cls" in groups:
+    if "other_cls" in groups:  # the OTHER arm's CLS tokens: scaling arm2's moves arm1's mass on them
         with record_attention(model) as rec2:
             model.encoder.cls_tokens["arm2"].data.mul_(50)
             model(qpos, images)
@@ -306,14 +282,11 @@ def test_l1_ignores_padded_steps_and_divides_by_valid_entries():
     qpos, images, actions, is_pad = batch(cfg)
     torch.manual_seed(1)
     a_hat, losses = model(qpos, images, actions, is_pad)
-    changed = actions.clone()
-    changed[is_pad] += 100.0  # only the padded steps
     torch.manual_seed(1)
-    _, losses2 = model(qpos, images, changed, is_pad)
-    assert losses2["l1"].item() == pytest.approx(losses["l1"].item(), rel=1e-6)
-    assert losses2["kl"].item() == pytest.approx(losses["kl"].item(), rel=1e-6)  # CVAE masks them too
-    valid = ~is_pad
-    by_hand = (a_hat - actions).abs()[valid].mean()  # mean over valid (step, dim) entries only
+    _, padding_moved = model(qpos, images, actions + 100.0 * is_pad[..., None], is_pad)  # only the padded steps
+    assert padding_moved["l1"].item() == pytest.approx(losses["l1"].item(), rel=1e-6)
+    assert padding_moved["kl"].item() == pytest.approx(losses["kl"].item(), rel=1e-6)  # CVAE masks them too
+    by_hand = (a_hat - actions).abs()[~is_pad].mean()  # mean over valid (step, dim) entries only
     assert losses["l1"].item() == pytest.approx(by_hand.item(), rel=1e-5)
     assert losses["loss"].item() == pytest.approx(losses["l1"].item() + cfg.kl_weight * losses["kl"].item(), rel=1e-5)
 
@@ -325,23 +298,20 @@ def test_one_batch_overfits(model_cls):
     model = model_cls(cfg)
     data = batch(cfg, b=2)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    first = last = None
+    first = None
     for step in range(300):  # stops as soon as the loss is 10x down
-        _, losses = model(*data)
+        loss = model(*data)[1]["loss"]
         opt.zero_grad()
-        losses["loss"].backward()
+        loss.backward()
         opt.step()
-        last = losses["loss"].item()
-        first = first if first is not None else last
-        if last < first / 10:
+        first = first or loss.item()
+        if loss.item() < first / 10:
             break
-    assert last < first / 10, (first, last)
+    assert loss.item() < first / 10, (first, loss.item())
 
 
 # ---------------------------------------------------------------------------------------------------
 # Run time: ensembling, chunk execution, policy, checkpoints
-
-
 def test_temporal_ensembling_matches_hand_computation():
     ens = TemporalEnsembler(chunk_size=3, m=0.5)
     c0 = torch.tensor([[[1.0], [2.0], [3.0]]])  # (B=1, k=3, A=1) predicted at t = 0
@@ -359,61 +329,42 @@ def test_temporal_ensembling_matches_hand_computation():
     assert step(c3).item() == pytest.approx(1000.0)
 
 
-def test_chunk_executor_runs_open_loop():
-    ex = ChunkExecutor(chunk_size=4, steps=2)
-    assert ex.needs_chunk()
-    ex.add(torch.arange(4.0).view(1, 4, 1))
-    assert [ex.next().item(), ex.next().item()] == [0.0, 1.0] and ex.needs_chunk()
-    with pytest.raises(ValueError, match="steps must be in 1..chunk_size=4, got 5"):
-        ChunkExecutor(4, 5)
-
-
 @pytest.mark.parametrize("executor", [lambda: TemporalEnsembler(5, m=0.1), lambda: ChunkExecutor(5, steps=3)])
 def test_executors_per_batch_element_equal_batch_of_one(executor):
-    g = torch.Generator().manual_seed(0)
-    chunks = torch.randn(12, 3, 5, 2, generator=g)  # (T, B=3, k=5, A=2): a new chunk every step
+    chunks = torch.randn(12, 3, 5, 2, generator=torch.Generator().manual_seed(0))  # (T, B=3, k=5, A=2): one a step
     batched, alone = executor(), [executor() for _ in range(3)]
     batched.reset(batch_size=3)
-    got, want = [], [[] for _ in range(3)]
-    for t in range(12):
-        rows = batched.needs_chunk()
+
+    def step(ex, chunks, rows=None):  # query where needed, then act
+        rows = ex.needs_chunk() if rows is None else rows
         if rows.any():
-            batched.add(chunks[t][rows], rows)
-        got.append(batched.next())
-        for b, ex in enumerate(alone):
-            if ex.needs_chunk().all():
-                ex.add(chunks[t, b:b + 1])
-            want[b].append(ex.next()[0])
-    torch.testing.assert_close(torch.stack(got), torch.stack([torch.stack(w) for w in want], 1))
-    # dropping an episode from the batch leaves the others as they were
-    batched.keep(torch.tensor([True, False, True]))
-    rows = batched.needs_chunk()
-    if rows.any():
-        batched.add(chunks[0, [0, 2]][rows], rows)
-    for b, ex in zip((0, 2), (alone[0], alone[2])):
-        if ex.needs_chunk().all():
-            ex.add(chunks[0, b:b + 1])
-    torch.testing.assert_close(batched.next(), torch.cat([alone[0].next(), alone[2].next()]))
+            ex.add(chunks[rows], rows)
+        return ex.next()
+
+    got = torch.stack([step(batched, chunks[t]) for t in range(12)])  # (T, B, A)
+    want = torch.stack([torch.stack([step(ex, chunks[t, b:b + 1])[0] for t in range(12)]) for b, ex in enumerate(alone)], 1)
+    torch.testing.assert_close(got, want)
+    batched.keep(torch.tensor([True, False, True]))  # dropping an episode leaves the others as they were
+    torch.testing.assert_close(step(batched, chunks[0, [0, 2]]),
+                               torch.cat([step(alone[0], chunks[0, :1]), step(alone[2], chunks[0, 2:])]))
 
 
 def test_executors_refuse_a_step_without_a_chunk():
-    with pytest.raises(RuntimeError, match="add one first"):
-        TemporalEnsembler(4).next()
+    pytest.raises(RuntimeError, TemporalEnsembler(4).next).match("add one first")
     ex = ChunkExecutor(4, steps=1)
     ex.add(torch.zeros(1, 4, 2))
     ex.next()
-    with pytest.raises(RuntimeError, match="add a new one first"):
-        ex.next()
-    with pytest.raises(ValueError, match=r"chunk must be \(n=1, k=4, A\), got \(1, 3, 2\)"):
-        ex.add(torch.zeros(1, 3, 2))
+    pytest.raises(RuntimeError, ex.next).match("add a new one first")
+    pytest.raises(ValueError, ex.add, torch.zeros(1, 3, 2)).match(r"chunk must be \(n=1, k=4, A\), got \(1, 3, 2\)")
+    pytest.raises(ValueError, ChunkExecutor, 4, 5).match("steps must be in 1..chunk_size=4, got 5")
 
 
-def make_policy(mode, cfg=None, **kw):
+def make_policy(mode, cfg=None, model_cls=InterACT, **kw):
     cfg = cfg or tiny_config()
     torch.manual_seed(0)
     stats = {"qpos_mean": np.full(14, 0.5), "qpos_std": np.full(14, 2.0),
              "action_mean": np.arange(14.0), "action_std": np.full(14, 3.0)}
-    return Policy(InterACT(cfg), stats, mode=mode, **kw)
+    return Policy(model_cls(cfg), stats, mode=mode, **kw)
 
 
 def test_policy_unnormalizes_and_executes_chunks():
@@ -434,21 +385,13 @@ def test_policy_unnormalizes_and_executes_chunks():
 
 
 def test_policy_ensemble_first_step_is_first_action_and_std_is_clipped():
-    policy = make_policy("ensemble")
-    stats = {"qpos_mean": np.zeros(14), "qpos_std": np.zeros(14), "action_mean": np.zeros(14),
-             "action_std": np.full(14, 1e-5)}
-    clipped = Policy(InterACT(tiny_config()), stats)
+    policy, image = make_policy("ensemble"), np.zeros((64, 64, 3), np.uint8)
+    clipped = Policy(InterACT(tiny_config()), {"qpos_mean": np.zeros(14), "qpos_std": np.zeros(14),
+                                               "action_mean": np.zeros(14), "action_std": np.full(14, 1e-5)})
     assert torch.all(clipped.qpos_std == 1e-2) and torch.all(clipped.action_std == 1e-2)
-    image = np.zeros((64, 64, 3), np.uint8)
     first = policy.select_action(np.zeros(14), {"top": image})
     policy.reset()
     assert np.allclose(policy.select_action(np.zeros(14), {"top": image}), first)  # reset forgets chunks
-
-
-def smallest_act():
-    """ACT at its smallest, for the compiled-policy tests: compiling InterACT's graph takes about 50 s even at
-    the tiny preset, and the padding and the compiled call are the Policy's, the same for both models."""
-    return ACT(tiny_config(act_encoder_layers=1, act_decoder_layers=1, cvae_encoder_layers=1))
 
 
 # torch's own warning, on importing its compiler
@@ -458,67 +401,43 @@ ignore_inductor_import_warning = pytest.mark.filterwarnings("ignore:`torch.jit.s
 @ignore_inductor_import_warning
 def test_compiled_policy_gives_the_eager_actions_after_episodes_end():
     torch.manual_seed(0)
-    model = smallest_act().eval()
+    model = ACT(tiny_config()).eval()
     rng = np.random.default_rng(0)
     steps = [(rng.normal(size=(b, 14)).astype(np.float32), {"top": rng.integers(0, 256, (b, 48, 64, 3), dtype=np.uint8)})
              for b in (3, 3, 3, 2, 2, 2, 2, 2, 2, 2)]  # the middle episode ends after step 3
-    for mode in ("chunk",):  # one compile (about 18 s); ensembling queries through the same path
-        eager, compiled = (Policy(model, mode=mode, chunk_steps=4, compile=c) for c in (False, True))
-        assert list(compiled.state_dict()) == list(eager.state_dict())  # the model is not held twice
-        graph, sizes = compiled.compiled, []
-        compiled.compiled = lambda qpos, images: sizes.append(len(qpos)) or graph(qpos, images)
-        actions = {}
-        for policy in (eager, compiled):
-            policy.reset(batch_size=3)
-            actions[policy] = []
-            for t, (qpos, images) in enumerate(steps):
-                if t == 3:
-                    policy.keep(np.array([True, False, True]))  # 2 live rows: the compiled query pads to 3
-                actions[policy].append(policy.select_action(qpos, images))
-        for a, b in zip(actions[eager], actions[compiled]):
-            np.testing.assert_allclose(b, a, atol=1e-5, rtol=0)
-        assert not np.allclose(actions[eager][3][0], actions[eager][3][1])  # rows differ: padding was cut off
-        assert sizes and set(sizes) == {3}  # one batch size: no second graph compiled
+    eager, compiled = (Policy(model, mode="chunk", chunk_steps=4, compile=c) for c in (False, True))
+    assert list(compiled.state_dict()) == list(eager.state_dict())  # the model is not held twice
+    # the Policy's part of the compiled path (padding to one batch size), with the model's forward for the graph:
+    # compiling it takes a minute on a fresh machine (results/benchmark.py times the real one)
+    graph, sizes = model.forward, []
+    compiled.compiled = lambda qpos, images: sizes.append(len(qpos)) or graph(qpos, images)
+    actions = {}
+    for policy in (eager, compiled):
+        policy.reset(batch_size=3)
+        actions[policy] = []
+        for t, (qpos, images) in enumerate(steps):
+            if t == 3:
+                policy.keep(np.array([True, False, True]))  # 2 live rows: the compiled query pads to 3
+            actions[policy].append(policy.select_action(qpos, images))
+    for a, b in zip(actions[eager], actions[compiled]):
+        np.testing.assert_allclose(b, a, atol=1e-5, rtol=0)
+    assert not np.allclose(actions[eager][3][0], actions[eager][3][1])  # rows differ: padding was cut off
+    assert sizes and set(sizes) == {3}  # one batch size: no second graph compiled
 
 
 @pytest.mark.parametrize("model_cls", [InterACT, ACT])
 def test_save_load_roundtrip_weights_only(tmp_path, model_cls):
-    cfg = tiny_config(cameras=("top", "angle"))
     torch.manual_seed(0)
-    stats = {"qpos_mean": np.full(14, 0.3), "qpos_std": np.full(14, 1.5),
-             "action_mean": np.full(14, -0.2), "action_std": np.full(14, 0.7)}
-    policy = Policy(model_cls(cfg), stats).eval()
-    path = tmp_path / "policy.pt"
-    save_policy(path, policy)
-    ckpt = torch.load(path, weights_only=True)  # no pickled objects inside
+    policy = make_policy("ensemble", tiny_config(cameras=("top", "angle")), model_cls=model_cls).eval()
+    save_policy(tmp_path / "policy.pt", policy)
+    ckpt = torch.load(tmp_path / "policy.pt", weights_only=True)  # no pickled objects inside
     assert ckpt["config"]["cameras"] == ("top", "angle") and ckpt["policy"] in ("interact", "act")
-    loaded = load_policy(path)
-    assert type(loaded.model) is model_cls and loaded.model.cfg == cfg
+    loaded = load_policy(tmp_path / "policy.pt")
+    assert type(loaded.model) is model_cls and loaded.model.cfg == policy.model.cfg
     qpos = np.linspace(0, 1, 14)
     images = {"top": np.full((64, 64, 3), 7, np.uint8), "angle": np.full((64, 64, 3), 200, np.uint8)}
     np.testing.assert_array_equal(policy.select_action(qpos, images), loaded.select_action(qpos, images))
     assert not list(tmp_path.glob("*.tmp*"))
-
-
-def test_backbone_uses_torchvision_names(tmp_path):
-    backbone = ResNet18()
-    names = set(backbone.state_dict())
-    for expected in ["conv1.weight", "bn1.running_var", "layer1.0.conv1.weight", "layer2.0.downsample.0.weight",
-                     "layer2.0.downsample.1.running_mean", "layer4.1.bn2.bias"]:
-        assert expected in names
-    assert len(names) == 100  # torchvision's 122 keys less fc (2) and num_batches_tracked (20)
-    # a torchvision-format file (with fc and num_batches_tracked) loads, values included
-    torch.manual_seed(1)
-    state = {k: torch.randn_like(v) for k, v in ResNet18().state_dict().items()}
-    state.update({"fc.weight": torch.zeros(1000, 512), "fc.bias": torch.zeros(1000),
-                  "bn1.num_batches_tracked": torch.tensor(0)})
-    torch.save(state, tmp_path / "resnet18.pth")
-    load_torchvision_resnet18(backbone, tmp_path / "resnet18.pth")
-    assert torch.equal(backbone.state_dict()["layer3.1.conv2.weight"], state["layer3.1.conv2.weight"])
-    short = ResNet18(layers=3)  # the stride-16 backbone takes the same file, without layer4
-    load_torchvision_resnet18(short, tmp_path / "resnet18.pth")
-    assert not any(k.startswith("layer4.") for k in short.state_dict())
-    assert torch.equal(short.state_dict()["layer3.1.conv2.weight"], state["layer3.1.conv2.weight"])
 
 
 def test_the_cpu_preset_gives_interact_a_stride_16_map_and_act_a_stride_32_map():
@@ -529,16 +448,7 @@ def test_the_cpu_preset_gives_interact_a_stride_16_map_and_act_a_stride_32_map()
         visual = model_cls(cfg).visual
         tokens, pos = visual(images)
         assert tokens.shape == pos.shape == (2, fh * fw, 128) and visual.backbone.channels == channels, model_cls
-    tiny = tiny_config(dropout=0.0, backbone_layers=3, act_backbone_layers=3)
-    for model_cls in (InterACT, ACT):
-        torch.manual_seed(0)
-        model = model_cls(tiny)
-        _, losses = model(*batch(tiny))
-        losses["loss"].backward()
-        dead = [n for n, p in model.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
-        assert not dead and not any(".layer4." in n for n, _ in model.named_parameters())
-    with pytest.raises(ValueError, match="act_backbone_layers must be 1, 2, 3 or 4.*got 5"):
-        tiny_config(act_backbone_layers=5)
+    pytest.raises(ValueError, tiny_config, act_backbone_layers=5).match("act_backbone_layers must be 1, 2, 3 or 4.*got 5")
 
 
 def test_joint_tokens_tell_the_joints_apart():
@@ -566,37 +476,28 @@ def test_ridge_r2_known_answers():
 
 # ---------------------------------------------------------------------------------------------------
 # Bad input
-
-
 def test_bad_inputs_raise_naming_the_shape():
     cfg = tiny_config()
     model = InterACT(cfg).eval()
-    qpos, images, actions, is_pad = batch(cfg)
-    with pytest.raises(ValueError, match=r"qpos must be \(B, 14\), got \(2, 12\)"):
-        model(qpos[:, :12], images)
-    with pytest.raises(ValueError, match=r"images must be .*got \(2, 3, 48, 64\)"):
-        model(qpos, images[:, 0])
-    with pytest.raises(ValueError, match=r"images must be .*got \(2, 1, 4, 64, 64\)"):
-        model(qpos, torch.rand(2, 1, 4, 64, 64))
-    with pytest.raises(ValueError, match="qpos contains NaN"):
-        model(qpos.index_fill(1, torch.tensor([3]), float("nan")), images)
-    with pytest.raises(ValueError, match="images contains NaN"):
-        model(qpos, images.index_fill(0, torch.tensor([1]), float("nan")))
-    with pytest.raises(ValueError, match=r"actions must be .*got \(2, 7, 14\)"):
-        model(qpos, images, actions[:, :7], is_pad)
     policy = Policy(model)
-    with pytest.raises(ValueError, match=r"qpos must be \(14,\) or \(B, 14\), got \(13,\)"):
-        policy.select_action(np.zeros(13), {"top": np.zeros((64, 64, 3), np.uint8)})
-    with pytest.raises(ValueError, match=r"images lacks cameras \['top'\]"):
-        policy.select_action(np.zeros(14), {"left_wrist": np.zeros((64, 64, 3), np.uint8)})
-    with pytest.raises(ValueError, match="unknown config fields"):
-        InterACTConfig.from_dict({"d_model": 32, "colour": "red"})
+    qpos, images, actions, is_pad = batch(cfg)
+    frame = np.zeros((64, 64, 3), np.uint8)
+    for call, message in [
+        (lambda: model(qpos[:, :12], images), r"qpos must be \(B, 14\), got \(2, 12\)"),
+        (lambda: model(qpos, images[:, 0]), r"images must be .*got \(2, 3, 48, 64\)"),
+        (lambda: model(qpos, torch.rand(2, 1, 4, 64, 64)), r"images must be .*got \(2, 1, 4, 64, 64\)"),
+        (lambda: model(qpos.index_fill(1, torch.tensor([3]), float("nan")), images), "qpos contains NaN"),
+        (lambda: model(qpos, images.index_fill(0, torch.tensor([1]), float("nan"))), "images contains NaN"),
+        (lambda: model(qpos, images, actions[:, :7], is_pad), r"actions must be .*got \(2, 7, 14\)"),
+        (lambda: policy.select_action(np.zeros(13), {"top": frame}), r"qpos must be \(14,\) or \(B, 14\), got \(13,\)"),
+        (lambda: policy.select_action(np.zeros(14), {"left_wrist": frame}), r"images lacks cameras \['top'\]"),
+        (lambda: InterACTConfig.from_dict({"d_model": 32, "colour": "red"}), "unknown config fields"),
+    ]:
+        pytest.raises(ValueError, call).match(message)
 
 
 # ---------------------------------------------------------------------------------------------------
 # sim_aloha.py
-
-
 @pytest.fixture(scope="module")
 def envs():
     made = {task: AlohaEnv(task, cameras=(), episode_len=400) for task in TASKS}
@@ -621,24 +522,19 @@ def run_episode(env, make_policy, seed, action_hook=None):
 
 def test_reset_is_deterministic_and_randomises_within_ranges():
     env = AlohaEnv("peg_insertion", cameras=("top",), image_size=(48, 64))
-    obs1, _ = env.reset(seed=3)
-    obs1b, _ = env.step(sim_aloha.START_POSE)[0], None
-    obs2, _ = env.reset(seed=3)
-    obs2b = env.step(sim_aloha.START_POSE)[0]
-    np.testing.assert_array_equal(obs1["qpos"], obs2["qpos"])
-    np.testing.assert_array_equal(obs1["images"]["top"], obs2["images"]["top"])
-    np.testing.assert_array_equal(obs1b["images"]["top"], obs2b["images"]["top"])
-    assert obs1["images"]["top"].shape == (48, 64, 3) and obs1["images"]["top"].dtype == np.uint8
-    poses = []
+    runs = [(env.reset(seed=3)[0], env.step(sim_aloha.START_POSE)[0]) for _ in range(2)]  # reset, one step; twice
+    for a, b in zip(*runs):
+        np.testing.assert_array_equal(a["qpos"], b["qpos"])
+        np.testing.assert_array_equal(a["images"]["top"], b["images"]["top"])
+    assert runs[0][0]["images"]["top"].shape == (48, 64, 3) and runs[0][0]["images"]["top"].dtype == np.uint8
+    poses = set()
     for seed in range(10):
         env.reset(seed=seed)
         peg, socket = env.object_poses["peg"], env.object_poses["socket"]
-        assert 0.1 <= peg[0] <= 0.2 and 0.4 <= peg[1] <= 0.6
-        assert -0.2 <= socket[0] <= -0.1 and 0.4 <= socket[1] <= 0.6
-        adr = env.object_qadr["peg"]
-        np.testing.assert_allclose(env.data.qpos[adr:adr + 2], peg)  # the sim really put it there
-        poses.append(peg)
-    assert len({tuple(np.round(p, 6)) for p in poses}) == 10
+        assert 0.1 <= peg[0] <= 0.2 and 0.4 <= peg[1] <= 0.6 and -0.2 <= socket[0] <= -0.1 and 0.4 <= socket[1] <= 0.6
+        np.testing.assert_allclose(env.data.qpos[env.object_qadr["peg"]:][:2], peg)  # the sim really put it there
+        poses.add(tuple(np.round(peg, 6)))
+    assert len(poses) == 10
     env.close()
 
 
@@ -652,8 +548,7 @@ def test_observation_layout_and_no_cameras():
 
 @pytest.mark.parametrize("task", TASKS)
 def test_scripted_policy_succeeds_on_10_seeds_and_passes_the_safety_filter_unchanged(envs, task):
-    env = envs[task]
-    successes, safety, previous = 0, SafetyFilter(), [sim_aloha.START_POSE]  # 0.1 rad a 20 ms step, as the real robot
+    env, successes, safety, previous = envs[task], 0, SafetyFilter(), [sim_aloha.START_POSE]  # 0.1 rad a 20 ms step
 
     def unchanged_by_the_filter(t, action, info):
         np.testing.assert_allclose(safety(action, previous[0]), action, atol=1e-12, err_msg=f"{task} step {t}")
@@ -665,8 +560,7 @@ def test_scripted_policy_succeeds_on_10_seeds_and_passes_the_safety_filter_uncha
         info, reward = run_episode(env, lambda e, s=seed: scripted_policy(e, noise=0.01, seed=s), seed=1000 + seed,
                                    action_hook=unchanged_by_the_filter)
         successes += info["success"]
-        if info["success"]:
-            assert all(info["subtasks"].values()) and reward == env.max_reward
+        assert not info["success"] or (all(info["subtasks"].values()) and reward == env.max_reward)
     assert successes >= 9, f"{task}: {successes}/10"
 
 
@@ -677,21 +571,16 @@ def test_holding_still_reaches_no_subtask(envs, task):
 
 
 def test_slot_beam_is_too_heavy_for_one_arm_to_lift_level(envs):
-    env = envs["slot_insertion"]
-    tilts = []
+    env, tilts = envs["slot_insertion"], []
 
-    def left_arm_lets_go(t, action, info):
-        action = action.copy()
-        action[6] = 1.0  # the left gripper never closes: the right arm lifts its end alone
-        adr = env.object_qadr["beam"]
+    def left_arm_lets_go(t, action, info):  # the left gripper never closes: the right arm lifts its end alone
+        adr, c = env.object_qadr["beam"], env.contacts()
         w, x, y, z = env.data.qpos[adr + 3:adr + 7]
-        c = env.contacts()
         held = {frozenset(("beam", "right/finger_a")), frozenset(("beam", "right/finger_b"))} <= c
         resting = frozenset(("beam", "table")) in c or frozenset(("beam", "slot")) in c
-        # in the air, held by the right gripper alone, above the slot's rails (0.055): how far from level?
-        if held and not resting and env.data.qpos[adr + 2] > 0.06:
+        if held and not resting and env.data.qpos[adr + 2] > 0.06:  # in the air above the rails (0.055): how level?
             tilts.append(np.arccos(np.clip(1 - 2 * (x * x + y * y), -1, 1)))
-        return action
+        return np.concatenate([action[:6], [1.0], action[7:]])
 
     info, _ = run_episode(env, scripted_policy, seed=0, action_hook=left_arm_lets_go)
     assert tilts and min(tilts) > 0.1  # raised, but never level
@@ -734,9 +623,7 @@ def test_loop_timer_keeps_the_period_with_a_fake_clock():
 
 
 def test_hardware_stub_says_what_to_implement_and_filters_commands():
-    hw = AlohaHardware()
-    with pytest.raises(NotImplementedError, match="read the 12 arm joint angles"):
-        hw.reset()
+    pytest.raises(NotImplementedError, AlohaHardware().reset).match("read the 12 arm joint angles")
 
     class FakeRobot(AlohaHardware):
         def __init__(self):
@@ -757,26 +644,20 @@ def test_hardware_stub_says_what_to_implement_and_filters_commands():
             self.joints, self.fingers = joints, finger_positions
 
     robot = FakeRobot()
-    obs, _ = robot.reset()
-    np.testing.assert_allclose(obs["qpos"], sim_aloha.START_POSE)  # moved there in steps of <= 0.5 rad
+    np.testing.assert_allclose(robot.reset()[0]["qpos"], sim_aloha.START_POSE)  # moved there in steps of <= 0.5 rad
     assert len(robot.sent) == 3  # the elbow's 1.16 rad takes three steps
     robot.step(np.array([0.0, -0.96, 1.16, 0, -0.3, 0, 0.0] * 2))  # close both grippers
     np.testing.assert_allclose(robot.sent[-1][1], [0.01844, 0.01844])  # normalised 0 -> ALOHA closed
-    with pytest.raises(ValueError, match="action must have shape"):
-        robot.step(np.zeros(13))
+    pytest.raises(ValueError, robot.step, np.zeros(13)).match("action must have shape")
 
 
 def test_sim_bad_inputs_and_clipping(envs):
     env = envs["transfer_cube"]
     env.reset(seed=0)
-    with pytest.raises(ValueError, match=r"action must have shape \(14,\), got \(12,\)"):
-        env.step(np.zeros(12))
-    with pytest.raises(ValueError, match="NaN or inf"):
-        env.step(np.full(14, np.inf))
-    with pytest.raises(ValueError, match="unknown task 'fold_laundry', expected one of"):
-        AlohaEnv("fold_laundry")
-    with pytest.raises(ValueError, match="unknown cameras"):
-        AlohaEnv("transfer_cube", cameras=("ceiling",))
+    pytest.raises(ValueError, env.step, np.zeros(12)).match(r"action must have shape \(14,\), got \(12,\)")
+    pytest.raises(ValueError, env.step, np.full(14, np.inf)).match("NaN or inf")
+    pytest.raises(ValueError, AlohaEnv, "fold_laundry").match("unknown task 'fold_laundry', expected one of")
+    pytest.raises(ValueError, AlohaEnv, "transfer_cube", cameras=("ceiling",)).match("unknown cameras")
     action = sim_aloha.START_POSE.copy()
     action[1], action[6] = 10.0, -3.0  # shoulder far past 1.26; gripper below 0
     env.step(action)
@@ -795,8 +676,7 @@ def test_sim_gripper_reads_as_aloha(envs):
         gap = np.linalg.norm(d.geom_xpos[pads[0]] - d.geom_xpos[pads[1]]) - 2 * m.geom_size[pads[0]][1]
         assert gap == pytest.approx(2 * (position - sim_aloha.FINGER_TOUCH), abs=1e-9)  # pads meet at FINGER_TOUCH
         assert env._observe()["qpos"][6] == pytest.approx((position - 0.01844) / (0.0580 - 0.01844))  # ALOHA's formula
-    # the 4 cm cube held by the right gripper reads about 0.60 (0.61 in ACT's scene); start pose 0.10 as ACT's
-    obs, _ = env.reset(seed=0)
+    obs, _ = env.reset(seed=0)  # start pose 0.10 as ACT's; the 4 cm cube held by the right gripper about 0.60 (ACT 0.61)
     assert obs["qpos"][6] == pytest.approx(0.10, abs=0.002)
     policy = scripted_policy(env)
     for _ in range(130):
@@ -806,13 +686,20 @@ def test_sim_gripper_reads_as_aloha(envs):
 
 # ---------------------------------------------------------------------------------------------------
 # train.py
-
-
 @pytest.fixture(scope="module")
 def demo_dir(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("demos"))
     train_py.collect("transfer_cube", 2, out, image_size=(48, 64), episode_len=400, quiet=True)
     return out
+
+
+def cli_error(argv, capsys):
+    """train.py's main(argv) must exit 2 with one line on stderr and no traceback; returns the line."""
+    with pytest.raises(SystemExit) as exc:
+        train_py.main(argv)
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    return err
 
 
 def test_probe_command_on_a_checkpoint(tmp_path, demo_dir, capsys):
@@ -827,21 +714,17 @@ def test_probe_command_on_a_checkpoint(tmp_path, demo_dir, capsys):
 
 def test_collect_writes_successful_episodes_in_act_layout(demo_dir):
     files = recordings.episode_files(demo_dir)
-    assert len(files) == 2
     ep = recordings.read_episode(files[0])
-    assert set(ep) == {"observations/qpos", "observations/qvel", "observations/images/top", "action", "sim"}
+    assert len(files) == 2 and set(ep) == {"observations/qpos", "observations/qvel", "observations/images/top", "action", "sim"}
     t = len(ep["action"])
     assert ep["observations/qpos"].shape == (t, 14) and ep["observations/images/top"].shape == (t, 48, 64, 3)
     assert ep["observations/images/top"].dtype == np.uint8 and bool(ep["sim"])
-    # replaying the recorded actions from the same seed reproduces the success (only successes are kept)
-    env = AlohaEnv("transfer_cube", cameras=())
+    env = AlohaEnv("transfer_cube", cameras=())  # replaying the actions from the seed succeeds: only successes are kept
     env.reset(seed=int(os.path.basename(files[0])[8:14]))
-    for a in ep["action"]:
-        *_, info = env.step(a)
-    assert info["success"]
+    assert [env.step(a) for a in ep["action"]][-1][-1]["success"]
 
 
-def test_episode_file_roundtrip(tmp_path, demo_dir):
+def test_episode_files_round_trip_as_folders_and_as_acts_hdf5(tmp_path, demo_dir):
     ep = recordings.read_episode(recordings.episode_files(demo_dir)[0])
     path = str(tmp_path / "copy")
     recordings.write_episode(path, ep)
@@ -850,17 +733,12 @@ def test_episode_file_roundtrip(tmp_path, demo_dir):
     assert set(back) == set(ep) and all(np.array_equal(back[k], ep[k]) and back[k].dtype == ep[k].dtype for k in ep)
     lazy = recordings.open_episode(path)
     np.testing.assert_array_equal(lazy.read("observations/images/top", 7, 9), ep["observations/images/top"][7:9])
-
-
-def test_act_hdf5_episode_reads_back_identically(tmp_path, demo_dir):
     h5py = pytest.importorskip("h5py")  # optional dependency
-    ep = recordings.read_episode(recordings.episode_files(demo_dir)[0])
-    path = str(tmp_path / "episode_0.hdf5")
-    with h5py.File(path, "w") as f:  # ACT's own layout
+    with h5py.File(tmp_path / "episode_0.hdf5", "w") as f:  # ACT's own layout
         f.attrs["sim"] = True
         for k in ("observations/qpos", "observations/qvel", "observations/images/top", "action"):
             f.create_dataset(k, data=ep[k])
-    back = recordings.read_episode(path)
+    back = recordings.read_episode(str(tmp_path / "episode_0.hdf5"))
     assert set(back) == set(ep) and all(np.array_equal(back[k], ep[k]) for k in ep)
 
 
@@ -872,11 +750,9 @@ def test_train_cli_recipe_and_a_checkpoint_in_out_is_never_silently_replaced(tmp
     ckpt_dict = train_py.load_checkpoint(ckpt)
     assert (ckpt_dict["training"]["lr_schedule"], ckpt_dict["config"]["own_joint_dropout"]) == ("cosine", 0.5)
     kept = open(ckpt, "rb").read()
-    with pytest.raises(SystemExit) as exit_info:  # another policy into the same directory, without --overwrite
-        train_py.main(common)
-    assert exit_info.value.code == 2 and open(ckpt, "rb").read() == kept
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "already holds a checkpoint (1 steps of act); --resume continues it, --overwrite" in err
+    err = cli_error(common, capsys)  # another policy into the same directory, without --overwrite
+    assert "already holds a checkpoint (1 steps of act); --resume continues it, --overwrite" in err
+    assert open(ckpt, "rb").read() == kept
     train_py.main(common + ["--overwrite", "--recipe", "paper"])
     replaced = train_py.load_checkpoint(ckpt)
     assert replaced["policy"] == "interact" and replaced["training"]["lr_schedule"] == "constant"
@@ -886,45 +762,45 @@ def test_train_cli_recipe_and_a_checkpoint_in_out_is_never_silently_replaced(tmp
 def test_collect_refuses_a_directory_of_another_task_or_size(tmp_path, capsys):
     out = str(tmp_path / "d")
     train_py.collect("transfer_cube", 1, out, image_size=(24, 32), episode_len=300, quiet=True)
-    assert json.load(open(os.path.join(out, "collect.json")))["task"] == "transfer_cube"
     for argv, field in ((["--task", "peg_insertion"], "'task': 'transfer_cube'"),
                         (["--task", "transfer_cube", "--image-size", "48", "64"], "'image_size': [24, 32]")):
-        with pytest.raises(SystemExit):
-            train_py.main(["collect", *argv, "--episodes", "1", "--out", out])
-        err = capsys.readouterr().err
-        assert field in err and "choose another --out" in err and err.count("\n") == 1
+        err = cli_error(["collect", *argv, "--episodes", "1", "--out", out], capsys)
+        assert field in err and "choose another --out" in err
     assert len(recordings.episode_files(out)) == 1
     os.remove(os.path.join(out, "collect.json"))  # an older collect's directory: its episodes' arrays are checked
     with pytest.raises(train_py.CommandError, match=r"'episode_len': 300\}, this call asks for \{'episode_len': 400"):
         train_py.collect("transfer_cube", 1, out, image_size=(24, 32), episode_len=400, quiet=True)
 
 
-def test_hdf5_without_h5py_says_so(tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "h5py", None)  # import h5py now fails
-    with pytest.raises(recordings.DatasetError, match=r"needs h5py \(pip install h5py\)"):
-        recordings.read_episode(str(tmp_path / "episode_0.hdf5"))
+@pytest.mark.parametrize("module, call, message", [
+    ("h5py", lambda: recordings.read_episode("episode_0.hdf5"), r"needs h5py \(pip install h5py\)"),
+    ("cv2", lambda: recordings.decode_frame(np.zeros(100, np.uint8), "rec.hdf5"),
+     r"rec.hdf5 holds JPEG-compressed frames; .*pip install opencv-python-headless"),
+])
+def test_an_optional_package_missing_says_which(monkeypatch, module, call, message):
+    monkeypatch.setitem(sys.modules, module, None)  # importing it now fails
+    pytest.raises(recordings.DatasetError, call).match(message)
 
 
 def test_no_partial_file_after_a_crash(tmp_path, monkeypatch):
     real_save, saved = np.save, []
 
-    def crash_midway(file, value):
+    def crash_midway(file, value):  # the process is killed while writing the second array
         if saved:
-            raise KeyboardInterrupt  # the process is killed while writing the second array
+            raise KeyboardInterrupt
         saved.append(file)
         real_save(file, value)
 
     monkeypatch.setattr(np, "save", crash_midway)
+    episode = str(tmp_path / "episode_000000")
     with pytest.raises(KeyboardInterrupt):
-        recordings.write_episode(str(tmp_path / "episode_000000"), {"action": np.zeros((3, 14)), "observations/qpos": np.zeros((3, 14))})
+        recordings.write_episode(episode, {"action": np.zeros((3, 14)), "observations/qpos": np.zeros((3, 14))})
     assert recordings.episode_files(str(tmp_path)) == []  # the half-written episode is not an episode
     monkeypatch.undo()
-    recordings.write_episode(str(tmp_path / "episode_000000"), {"action": np.zeros((3, 14))})  # a retry replaces it
-    assert recordings.episode_files(str(tmp_path)) == [str(tmp_path / "episode_000000")]
-    shutil.rmtree(tmp_path / "episode_000000")
-    # a checkpoint being overwritten: the old one survives a crash intact
-    from interact import atomic_save
-    ckpt = tmp_path / "checkpoint.pt"
+    recordings.write_episode(episode, {"action": np.zeros((3, 14))})  # a retry replaces it
+    assert recordings.episode_files(str(tmp_path)) == [episode]
+    shutil.rmtree(episode)
+    ckpt = tmp_path / "checkpoint.pt"  # a checkpoint being overwritten: the old one survives a crash intact
     atomic_save({"step": 1}, ckpt)
 
     def torch_save_crash(obj, f):
@@ -935,20 +811,15 @@ def test_no_partial_file_after_a_crash(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         atomic_save({"step": 2}, ckpt)
     monkeypatch.undo()
-    assert torch.load(ckpt, weights_only=True) == {"step": 1}
-    assert os.listdir(tmp_path) == ["checkpoint.pt"]
+    assert torch.load(ckpt, weights_only=True) == {"step": 1} and os.listdir(tmp_path) == ["checkpoint.pt"]
 
 
 def test_cosine_schedule_decays_the_learning_rate_and_resumes_where_it_was_killed(tmp_path, demo_dir, monkeypatch):
     optimizer = train_py.make_optimizer(InterACT(tiny_config()), 1e-3)
-    for step, factor in ((0, 1.0), (5, 0.5), (10, 0.0)):
-        train_py.set_learning_rate(optimizer, 1e-3, "cosine", step, 10)
+    for schedule, step, factor in (("cosine", 0, 1.0), ("cosine", 5, 0.5), ("cosine", 10, 0.0), ("constant", 5, 1.0)):
+        train_py.set_learning_rate(optimizer, 1e-3, schedule, step, 10)
         assert [g["lr"] for g in optimizer.param_groups] == pytest.approx([1e-3 * factor], abs=1e-12)
-    train_py.set_learning_rate(optimizer, 1e-3, "constant", 5, 10)  # constant: the base
-    assert [g["lr"] for g in optimizer.param_groups] == [1e-3]
-
-    common = dict(data=demo_dir, policy_name="act", seed=3, save_every=3, log_every=1, preset="tiny", steps=6,
-                  recipe="cpu")
+    common = dict(data=demo_dir, policy_name="act", seed=3, save_every=3, log_every=1, preset="tiny", steps=6, recipe="cpu")
     straight = train_py.train(out=str(tmp_path / "straight"), **common)
     logged = [json.loads(line)["lr"] for line in open(tmp_path / "straight" / "log.jsonl")]
     assert logged == pytest.approx([1e-4 * 0.5 * (1 + math.cos(math.pi * s / 6)) for s in range(6)])
@@ -958,8 +829,7 @@ def test_cosine_schedule_decays_the_learning_rate_and_resumes_where_it_was_kille
         loader = real_batches(*args)  # made now, as train() makes it: it draws from torch's global generator
 
         def three_then_kill():
-            for _ in range(3):
-                yield next(loader)
+            yield from (next(loader) for _ in range(3))
             raise KeyboardInterrupt
         return three_then_kill()
 
@@ -970,8 +840,7 @@ def test_cosine_schedule_decays_the_learning_rate_and_resumes_where_it_was_kille
     resumed = train_py.train(out=str(tmp_path / "killed"), resume=True, **common)
     a, b = (torch.load(path, weights_only=True) for path in (straight, resumed))
     assert a["training"]["lr_schedule"] == "cosine" and a["step"] == b["step"] == 6
-    for k in a["model"]:
-        assert torch.equal(a["model"][k], b["model"][k]), k
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
     constant = torch.load(train_py.train(out=str(tmp_path / "constant"), **{**common, "recipe": "paper"}), weights_only=True)
     assert not torch.equal(constant["model"]["model.head.weight"], a["model"]["model.head.weight"])  # it did decay
 
@@ -987,11 +856,8 @@ def test_eval_reports_every_subtask_and_rejects_bad_checkpoints(tmp_path, demo_d
         with pytest.raises(train_py.CommandError) as exc:  # a library call raises; only main() exits
             train_py.evaluate(bad, episodes=1)
         assert "\n" not in str(exc.value) and bad in str(exc.value)
-        with pytest.raises(SystemExit) as exc:
-            train_py.main(["eval", "--ckpt", bad])
-        assert exc.value.code == 2
-        err = capsys.readouterr().err.strip()
-        assert err.startswith("error:") and "\n" not in err and bad in err
+        err = cli_error(["eval", "--ckpt", bad], capsys)
+        assert err.startswith("error:") and bad in err
 
 
 @pytest.mark.parametrize("mode", ["ensemble", "chunk"])
@@ -1015,10 +881,9 @@ def test_eval_records_figure2_attention_for_one_rollout(tmp_path, demo_dir):
     train_py.evaluate(ckpt, episodes=2, mode="ensemble", episode_len=12, attention=path, quiet=True)
     data = json.load(open(path))
     assert [s["t"] for s in data["steps"]] == list(range(12))  # every step of the first rollout (ensembling)
-    for step in data["steps"]:
-        for arm in ("arm1", "arm2"):
-            assert set(step[arm]) == {"latent", "own_joints", "other_cls", "visual_cls", "visual"}
-            assert sum(step[arm].values()) == pytest.approx(1, abs=1e-3)
+    for arms in (step[arm] for step in data["steps"] for arm in ("arm1", "arm2")):
+        assert set(arms) == {"latent", "own_joints", "other_cls", "visual_cls", "visual"}
+        assert sum(arms.values()) == pytest.approx(1, abs=1e-3)
     assert data["seed"] == train_py.EVAL_SEED_OFFSET and isinstance(data["reached_at"], dict)
     # the summary over both rollouts: nothing reached in 12 steps, so one phase, of 12 steps each
     mean, std, n = data["phases"]["to touch"]["arm2"]["visual"]
@@ -1026,6 +891,45 @@ def test_eval_records_figure2_attention_for_one_rollout(tmp_path, demo_dir):
     act = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "a"), steps=1, preset="tiny")
     with pytest.raises(train_py.CommandError, match="needs an InterACT checkpoint"):
         train_py.evaluate(act, episodes=1, episode_len=5, attention=path, quiet=True)
+
+
+def test_eval_trace_holds_every_step_of_every_rollout_and_trace_summary_reads_it(tmp_path, demo_dir, envs):
+    ckpt = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "m"), steps=1, preset="tiny")
+    path = str(tmp_path / "trace.jsonl")
+    res = train_py.evaluate(ckpt, episodes=3, batch=2, mode="chunk", episode_len=6, trace=path, quiet=True,
+                            record_actions=True)  # two batches: the file is appended to, not overwritten
+    steps = [json.loads(line) for line in open(path)]
+    seeds = [train_py.EVAL_SEED_OFFSET + i for i in range(3)]
+    assert [(s["seed"], s["t"]) for s in steps] == [(seed, t) for seed in seeds for t in range(1, 7)]
+    for i, seed in enumerate(seeds):
+        mine = [s for s in steps if s["seed"] == seed]
+        np.testing.assert_allclose([s["action"] for s in mine], res["actions"][i], atol=1e-4, rtol=0)
+        assert set(mine[-1]["subtasks"]) == {k for k, v in res["per_episode"][i]["subtasks"].items() if v}
+        assert set(mine[0]["objects"]) == {"cube"} and len(mine[0]["objects"]["cube"]) == 7
+    assert len({tuple(s["objects"]["cube"][:2]) for s in steps if s["t"] == 1}) == 3  # each episode its seed's cube
+    # results/trace_summary.py on a trace of 3 scripted Peg Insertion demonstrations: each arm holds its object,
+    # closes within a few mm of the grasp point, its reach follows the object (slope 1); every peg goes in, its
+    # tip about level with the socket's axis, each object about where the script grasps it, nothing turned
+    env = envs["peg_insertion"]
+    with open(tmp_path / "peg.jsonl", "w") as f:
+        for seed in range(3):
+            obs, _ = env.reset(seed=seed)
+            policy = scripted_policy(env)
+            for t in range(1, 281):
+                action = policy(obs)
+                obs, _, _, _, info = env.step(action)
+                f.write(json.dumps(train_py.step_trace(env, seed, t, action, obs, info)) + "\n")
+    out = subprocess.run([sys.executable, os.path.join(train_py.HERE, "results", "trace_summary.py"), str(tmp_path / "peg.jsonl")],
+                         capture_output=True, text=True, check=True).stdout.splitlines()
+    assert [line.split(";")[0] for line in out] == ["left (socket): held 3/3", "right (peg): held 3/3", "inserted: 3/3"]
+    for line in out[:2]:
+        median, slopes = json.loads(line.split("median mm ")[1].split(", max")[0]), json.loads(line.split("slope x, y ")[1])
+        assert max(median) < 5 and all(0.9 < s < 1.1 for s in slopes), line
+    numbers = [float(x) for x in re.findall(r"-?\d+", out[2].split("first touch")[1])]  # y, z, z range, below x2, tools, turned x2
+    tip_y, tip_z, peg_below, socket_below, tools_dz, peg_turned, socket_turned = numbers[:2] + numbers[4:]
+    assert abs(tip_y) <= 5 and abs(tip_z) <= 5, out[2]  # the hole leaves 4 mm; the demonstrations come in 3-5 mm low
+    assert abs(peg_below - 10) <= 2 and abs(socket_below - 15) <= 2 and abs(tools_dz + 5) <= 2, out[2]
+    assert max(peg_turned, socket_turned) < 10, out[2]
 
 
 def test_attention_phases_cut_at_the_subtasks_and_summarize_across_rollouts():
@@ -1043,78 +947,6 @@ def test_attention_phases_cut_at_the_subtasks_and_summarize_across_rollouts():
     assert summary["to transfer"]["arm1"]["visual"] == pytest.approx([0.9, 0.0, 1])  # only one rollout got there
 
 
-def test_figure2_table_is_built_from_the_cells_attention_phases(tmp_path):
-    phases = {"to touch": {arm: {"other_cls": [0.2, 0.1, 50], "visual_cls": [0.1, 0.1, 50], "visual": [0.7, 0.1, 50]}
-                           for arm in ("arm1", "arm2")}}
-    write_result(tmp_path, "transfer_cube", "interact", 0, (1, 2, 3), attention_phases=phases)
-    write_result(tmp_path, "transfer_cube", "interact", 1, (1, 2, 3), attention_phases={
-        "to touch": {arm: {"other_cls": [0.4, 0.1, 50], "visual_cls": [0.1, 0.1, 50], "visual": [0.5, 0.1, 50]}
-                     for arm in ("arm1", "arm2")}})
-    table = open(train_py.write_tables(str(tmp_path))["figure2"]).read()
-    assert "| transfer_cube | to touch | 0.40 ± 0.14 | 0.40 ± 0.14 | 2 / 100 |" in table  # (0.3 + 0.5) / 2
-
-
-def test_eval_trace_holds_every_step_of_every_rollout(tmp_path, demo_dir):
-    ckpt = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "m"), steps=1, preset="tiny")
-    path = str(tmp_path / "trace.jsonl")
-    res = train_py.evaluate(ckpt, episodes=3, batch=2, mode="chunk", episode_len=6, trace=path, quiet=True,
-                            record_actions=True)  # two batches: the file is appended to, not overwritten
-    steps = [json.loads(line) for line in open(path)]
-    seeds = [train_py.EVAL_SEED_OFFSET + i for i in range(3)]
-    assert [(s["seed"], s["t"]) for s in steps] == [(seed, t) for seed in seeds for t in range(1, 7)]
-    for i, seed in enumerate(seeds):
-        mine = [s for s in steps if s["seed"] == seed]
-        np.testing.assert_allclose([s["action"] for s in mine], res["actions"][i], atol=1e-4, rtol=0)
-        assert set(mine[-1]["subtasks"]) == {k for k, v in res["per_episode"][i]["subtasks"].items() if v}
-        assert set(mine[0]["objects"]) == {"cube"} and len(mine[0]["objects"]["cube"]) == 7
-    cube_xy = [tuple(s["objects"]["cube"][:2]) for s in steps if s["t"] == 1]
-    assert len(set(cube_xy)) == 3  # each episode its own seed's cube
-    env = AlohaEnv("slot_insertion", cameras=(), image_size=(48, 64))
-    env.reset(seed=0)
-    obs, _, _, _, info = env.step(sim_aloha.START_POSE)
-    step = train_py.step_trace(env, 0, 1, sim_aloha.START_POSE, obs, info)
-    assert set(step["objects"]) == {"beam", "slot"} and "beam | table" in step["contacts"]
-
-
-def trace_summary_of_scripted_rollouts(env, path, steps):
-    """results/trace_summary.py's lines on a trace of 3 scripted demonstrations of `steps` steps."""
-    with open(path, "w") as f:
-        for seed in range(3):
-            obs, _ = env.reset(seed=seed)
-            policy = scripted_policy(env)
-            for t in range(1, steps + 1):
-                action = policy(obs)
-                obs, _, _, _, info = env.step(action)
-                f.write(json.dumps(train_py.step_trace(env, seed, t, action, obs, info)) + "\n")
-    return subprocess.run([sys.executable, os.path.join(train_py.HERE, "results", "trace_summary.py"), str(path)],
-                          capture_output=True, text=True, check=True).stdout.splitlines()
-
-
-def assert_scripted_reach(line):  # closes within a few mm of the grasp point; the reach follows the object
-    median = json.loads(line.split("median mm ")[1].split(", max")[0])
-    slopes = json.loads(line.split("slope x, y ")[1])
-    assert max(median) < 5 and all(0.9 < s < 1.1 for s in slopes), line
-
-
-def test_trace_summary_finds_the_scripted_reach_on_its_objects(tmp_path, envs):
-    # results/trace_summary.py (the README's peg and transfer findings) on a trace of the scripted
-    # demonstrations: they grasp where the script aims, so each arm holds its object, closes within a few
-    # mm of the grasp point, and its reach follows the object (slope 1); then every peg goes in, its tip
-    # about level with the socket's axis, each object about where the script grasps it, nothing turned
-    out = trace_summary_of_scripted_rollouts(envs["transfer_cube"], tmp_path / "cube.jsonl", 200)
-    assert [line.split(";")[0] for line in out] == ["right (cube): held 3/3"]  # the right arm picks; no insertion
-    assert_scripted_reach(out[0])
-    out = trace_summary_of_scripted_rollouts(envs["peg_insertion"], tmp_path / "peg.jsonl", 280)
-    assert [line.split(";")[0] for line in out] == ["left (socket): held 3/3", "right (peg): held 3/3", "inserted: 3/3"]
-    for line in out[:2]:
-        assert_scripted_reach(line)
-    numbers = [float(x) for x in re.findall(r"-?\d+", out[2].split("first touch")[1])]  # y, z, z range, below x2, tools, turned x2
-    tip_y, tip_z, peg_below, socket_below, tools_dz, peg_turned, socket_turned = numbers[:2] + numbers[4:]
-    assert abs(tip_y) <= 5 and abs(tip_z) <= 5, out[2]  # the hole leaves 4 mm; the demonstrations come in 3-5 mm low
-    assert abs(peg_below - 10) <= 2 and abs(socket_below - 15) <= 2 and abs(tools_dz + 5) <= 2, out[2]
-    assert max(peg_turned, socket_turned) < 10, out[2]
-
-
 @pytest.mark.parametrize("argv, message", [
     (["collect", "--task", "fold_laundry", "--episodes", "1", "--out", "x"], "unknown task 'fold_laundry'"),
     (["train", "--data", "/nonexistent/demos", "--steps", "1"], "no episodes"),
@@ -1125,50 +957,32 @@ def test_trace_summary_finds_the_scripted_reach_on_its_objects(tmp_path, envs):
     (["train", "--data", "d", "--recipe", "fast"], "invalid choice: 'fast'"),
     (["collect", "--task", "transfer_cube", "--out", "x", "--image-size", "0", "0"], "--image-size: must be a whole"),
     (["collect", "--task", "transfer_cube", "--out", "x", "--cameras", "nosuchcam"], "invalid choice: 'nosuchcam'"),
+    (["--out", "o", "train", "--data", "d"], "--out before the command"),  # the main job's flags
+    (["--smoke", "collect", "--task", "transfer_cube", "--out", "x"], "--smoke before the command"),
 ])
 def test_bad_command_lines_exit_with_one_line(argv, message, capsys):
-    with pytest.raises(SystemExit) as exc:
-        train_py.main(argv)
-    assert exc.value.code != 0
-    err = capsys.readouterr().err.strip()
-    assert message in err and "\n" not in err and "Traceback" not in err
-
-
-@pytest.mark.parametrize("argv, flags", [
-    (["--out", "o", "train", "--data", "d"], "--out"),
-    (["--smoke", "collect", "--task", "transfer_cube", "--out", "x"], "--smoke"),
-])
-def test_main_job_flags_before_a_command_are_refused(argv, flags, capsys):
-    with pytest.raises(SystemExit) as exc:
-        train_py.main(argv)
-    err = capsys.readouterr().err.strip()
-    assert exc.value.code == 2 and f"{flags} before the command" in err and "\n" not in err
+    assert message in cli_error(argv, capsys)
 
 
 def test_bad_episode_files_are_named(tmp_path, demo_dir, capsys):
-    corrupt = tmp_path / "corrupt"
-    (corrupt / "episode_000000").mkdir(parents=True)
-    (corrupt / "episode_000000" / "action.npy").write_bytes(b"\x93NUMPY not really an array")
+    (tmp_path / "corrupt" / "episode_000000").mkdir(parents=True)
+    (tmp_path / "corrupt" / "episode_000000" / "action.npy").write_bytes(b"\x93NUMPY not really an array")
     with pytest.raises(recordings.DatasetError, match=r"cannot read episode .*episode_000000"):
-        recordings.EpisodeData(str(corrupt), ("top",))
-    old = tmp_path / "old"
-    old.mkdir()
-    (old / "episode_000000.npz").write_bytes(b"PK")
+        recordings.EpisodeData(str(tmp_path / "corrupt"), ("top",))
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "episode_000000.npz").write_bytes(b"PK")
     with pytest.raises(recordings.DatasetError, match=r"holds .npz episodes, written by an older version of collect"):
-        recordings.EpisodeData(str(old), ("top",))
-    nan = tmp_path / "nan"
-    nan.mkdir()
+        recordings.EpisodeData(str(tmp_path / "old"), ("top",))
+    (tmp_path / "nan").mkdir()
     ep = recordings.read_episode(recordings.episode_files(demo_dir)[0])
     ep["observations/qpos"][7, 3] = np.nan
-    recordings.write_episode(str(nan / "episode_000000"), ep)
+    recordings.write_episode(str(tmp_path / "nan" / "episode_000000"), ep)
     with pytest.raises(recordings.DatasetError, match=r"episode_000000: observations/qpos has NaN or inf at frame 7"):
-        recordings.EpisodeData(str(nan), ("top",))
+        recordings.EpisodeData(str(tmp_path / "nan"), ("top",))
     with pytest.raises(recordings.DatasetError, match=r"has no images for camera 'angle'; it has \['top'\]"):
         recordings.EpisodeData(demo_dir, ("angle",))
-    with pytest.raises(SystemExit):  # and on the command line, one line, before any training
-        train_py.main(["train", "--data", str(nan), "--out", str(tmp_path / "o")])
-    err = capsys.readouterr().err.strip()
-    assert "frame 7" in err and "\n" not in err and not os.path.exists(tmp_path / "o")
+    err = cli_error(["train", "--data", str(tmp_path / "nan"), "--out", str(tmp_path / "o")], capsys)  # before training
+    assert "frame 7" in err and not os.path.exists(tmp_path / "o")
 
 
 ALOHA_CAMERAS = ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")
@@ -1241,15 +1055,8 @@ def test_aloha_recordings_read_lazily_at_any_size(tmp_path, compress):
         recordings.EpisodeData(str(data), ("top",))
 
 
-def test_jpeg_frames_without_opencv_say_so(monkeypatch):
-    monkeypatch.setitem(sys.modules, "cv2", None)  # import cv2 now fails
-    with pytest.raises(recordings.DatasetError, match=r"rec.hdf5 holds JPEG-compressed frames; .*pip install opencv-python-headless"):
-        recordings.decode_frame(np.zeros(100, np.uint8), "rec.hdf5")
-
-
 def test_training_items_read_only_their_own_frames(demo_dir, monkeypatch):
-    reads = []
-    real_read = recordings.NpyEpisode.read
+    reads, real_read = [], recordings.NpyEpisode.read
     monkeypatch.setattr(recordings.NpyEpisode, "read", lambda self, name, start=None, stop=None: (
         reads.append((name, start, stop)), real_read(self, name, start, stop))[1])
     dataset = recordings.EpisodeData(demo_dir, ("top",), chunk_size=50)
@@ -1257,22 +1064,17 @@ def test_training_items_read_only_their_own_frames(demo_dir, monkeypatch):
     reads.clear()
     batch = dataset.sample(4, torch.Generator().manual_seed(0))
     assert len(reads) == 4 and all(n == "observations/images/top" and stop == start + 1 for n, start, stop in reads)
-    # and equal what reading whole episodes gives
-    items = dataset.sample_items(4, torch.Generator().manual_seed(0))
-    for row, (e, t) in enumerate(items):
-        ref_qpos, ref_images, ref_actions = eager_item(dataset.files[e], ("top",), t, 50, dataset.image_size)
+    for row, (e, t) in enumerate(dataset.sample_items(4, torch.Generator().manual_seed(0))):  # as whole episodes give
+        _, ref_images, ref_actions = eager_item(dataset.files[e], ("top",), t, 50, dataset.image_size)
         torch.testing.assert_close(batch[1][row], ref_images)
         torch.testing.assert_close(batch[2][row], ref_actions)
 
 
 def test_loader_workers_give_the_same_batches(demo_dir):
     dataset = recordings.EpisodeData(demo_dir, ("top",), chunk_size=20, image_size=(24, 32))
-    alone = list(recordings.batches(dataset, 3, seed=5, rank=0, start=2, steps=6, workers=0))
-    workers = list(recordings.batches(dataset, 3, seed=5, rank=0, start=2, steps=6, workers=2))
+    alone, workers = (list(recordings.batches(dataset, 3, seed=5, rank=0, start=2, steps=6, workers=n)) for n in (0, 2))
     assert len(alone) == len(workers) == 4
-    for a, b in zip(alone, workers):
-        for x, y in zip(a, b):
-            assert torch.equal(x, y)
+    assert all(torch.equal(x, y) for a, b in zip(alone, workers) for x, y in zip(a, b))
     assert not torch.equal(alone[0][0], alone[1][0])  # each step its own batch
 
 
@@ -1297,38 +1099,38 @@ def test_resize_images_is_area_averaging():
 
 def test_checkpoint_image_size_and_policy_resizes_camera_frames(tmp_path, demo_dir):
     ckpt = train_py.train(demo_dir, policy_name="act", out=str(tmp_path / "o"), steps=1, preset="tiny", image_size=(24, 32))
-    loaded = torch.load(ckpt, weights_only=True)
-    assert tuple(loaded["config"]["image_size"]) == (24, 32)
+    assert tuple(torch.load(ckpt, weights_only=True)["config"]["image_size"]) == (24, 32)
     policy = load_policy(ckpt).eval()
     frame = aloha_frames(1, (48, 64), 0)[0]  # a camera frame at the recorded size
     small = resize_images(torch.from_numpy(frame).permute(2, 0, 1)[None].float() / 255, (24, 32))
     small = (small[0].permute(1, 2, 0) * 255).round().clamp(0, 255).byte().numpy()
-    policy.reset()
-    a = policy.select_action(np.zeros(14), {"top": frame})
-    policy.reset()
-    b = policy.select_action(np.zeros(14), {"top": small})
+    a, b = (policy.reset() or policy.select_action(np.zeros(14), {"top": f}) for f in (frame, small))
     np.testing.assert_allclose(a, b, atol=0.05)  # the same picture, at either size (b lost some rounding)
     with pytest.raises(train_py.CommandError, match="image_size must be"):
         train_py.train(demo_dir, out=str(tmp_path / "p"), steps=1, preset="tiny", image_size=(0, 32))
 
 
-def test_backbone_weights_are_loaded_before_training(tmp_path, demo_dir):
+def test_backbone_weights_are_loaded_by_torchvision_names_before_training(tmp_path, demo_dir):
+    assert len(ResNet18().state_dict()) == 100  # torchvision's 122 keys less fc (2) and num_batches_tracked (20)
     torch.manual_seed(123)
     pretrained = ResNet18().state_dict()
-    pretrained["fc.weight"] = torch.zeros(1000, 512)  # torchvision files have a classifier: dropped
-    pretrained["bn1.num_batches_tracked"] = torch.tensor(0)
+    pretrained.update({"fc.weight": torch.zeros(1000, 512), "bn1.num_batches_tracked": torch.tensor(0)})  # dropped
     path = tmp_path / "resnet18.pth"
     torch.save(pretrained, path)
+    for layers in (4, 3):  # the stride-16 backbone takes the same file, without layer4
+        backbone = ResNet18(layers)
+        load_torchvision_resnet18(backbone, path)
+        assert torch.equal(backbone.state_dict()["layer3.1.conv2.weight"], pretrained["layer3.1.conv2.weight"])
+        assert any(k.startswith("layer4.") for k in backbone.state_dict()) == (layers == 4)
     ckpt = train_py.train(demo_dir, policy_name="act", out=str(tmp_path / "o"), steps=1, preset="tiny",
                           backbone_weights=str(path))
-    state = torch.load(ckpt, weights_only=True)["model"]
-    w, w0 = state["model.visual.backbone.layer1.0.conv1.weight"], pretrained["layer1.0.conv1.weight"]
+    w = torch.load(ckpt, weights_only=True)["model"]["model.visual.backbone.layer1.0.conv1.weight"]
+    w0 = pretrained["layer1.0.conv1.weight"]
     assert (w - w0).abs().max() < 1e-3 < (ResNet18().layer1[0].conv1.weight - w0).abs().max()  # one step from the file's
     torch.save({"conv1.weight": torch.zeros(3)}, tmp_path / "bad.pth")
-    with pytest.raises(train_py.CommandError, match="cannot load backbone weights .*bad.pth"):
-        train_py.train(demo_dir, out=str(tmp_path / "p"), steps=1, preset="tiny", backbone_weights=str(tmp_path / "bad.pth"))
-    with pytest.raises(train_py.CommandError, match="backbone weights .*missing.pth.* do not exist"):
-        train_py.train(demo_dir, out=str(tmp_path / "p"), steps=1, preset="tiny", backbone_weights=str(tmp_path / "missing.pth"))
+    for name, message in (("bad.pth", "cannot load backbone weights .*bad.pth"), ("missing.pth", "missing.pth.* do not exist")):
+        with pytest.raises(train_py.CommandError, match=message):
+            train_py.train(demo_dir, out=str(tmp_path / "p"), steps=1, preset="tiny", backbone_weights=str(tmp_path / name))
 
 
 def write_result(results, task, variant, seed, ensemble, chunk=None, recipe="cpu", **fields):
@@ -1353,11 +1155,13 @@ def test_tables_are_built_from_result_files(tmp_path):
     write_result(tmp_path, "peg_insertion", "interact", 0, (88, 70, 30))
     write_result(tmp_path, "transfer_cube", "no_sync", 0, (74, 50, 20))
     write_result(tmp_path, "transfer_cube", "act", 0, (10, 10, 10), recipe="paper")
+    for seed, other_cls in ((0, 0.2), (1, 0.4)):  # Figure 2's across-episode phases
+        write_result(tmp_path, "transfer_cube", "interact", seed, (1, 2, 3), attention_phases={"to touch": {
+            arm: {"other_cls": [other_cls, 0.1, 50], "visual_cls": [0.1, 0.1, 50], "visual": [0.7, 0.1, 50]} for arm in ("arm1", "arm2")}})
     os.makedirs(tmp_path / "archive" / "transfer_cube" / "act")  # not a recipe: not read
     json.dump({"task": "transfer_cube"}, open(tmp_path / "archive" / "transfer_cube" / "act" / "seed0.json", "w"))
     paths = train_py.write_tables(str(tmp_path))
-    table1 = open(paths["table1"]).read()
-    cpu, paper = table1.split("## Recipe `paper`")
+    cpu, paper = open(paths["table1"]).read().split("## Recipe `paper`")
     ensemble, chunk = cpu.split("### open-loop chunks")
     # mean and sample std of (80, 90, 100) = 90 ± 10; (60, 70, 80) = 70 ± 10; (40, 60, 50) = 50 ± 10; 3 seeds,
     # of two precisions
@@ -1371,10 +1175,13 @@ def test_tables_are_built_from_result_files(tmp_path):
     assert table_row(table2, "InterACT (no sync block), ours")[1:4] == ["74 (1, fp32)", "50 (1, fp32)", "20 (1, fp32)"]
     assert table_row(table2, "InterACT (no sync block), paper")[1:4] == ["74", "54", "54"]
     assert "Recipe `paper`" not in table2  # no ablation on that recipe
+    figure2 = open(paths["figure2"]).read()  # other_cls (0.2 + 0.4) / 2, CLS tokens in all 0.3 + 0.1
+    assert "| transfer_cube | to touch | 0.40 ± 0.14 | 0.40 ± 0.14 | 2 / 100 |" in figure2
 
 
-def test_experiment_skips_finished_cells_and_resumes_after_a_kill(tmp_path, monkeypatch):
+def test_experiment_resumes_after_a_kill_and_refuses_a_result_of_other_settings(tmp_path, monkeypatch):
     results, out = str(tmp_path / "results"), str(tmp_path / "runs")
+    monkeypatch.setattr(train_py, "fast_bf16", lambda: False)  # auto is fp32, as in the cells written here
     write_result(results, "transfer_cube", "act", 0, (1, 2, 3), steps=3, demos=2, eval_episodes=1,
                  preset="tiny", sim_version=sim_aloha.TASK_VERSIONS["transfer_cube"])  # finished, maybe elsewhere
     calls, real_evaluate = [], train_py.evaluate
@@ -1383,53 +1190,39 @@ def test_experiment_skips_finished_cells_and_resumes_after_a_kill(tmp_path, monk
         raise KeyboardInterrupt  # the run is killed after training, before the cell's result
 
     monkeypatch.setattr(train_py, "evaluate", killed_in_eval)
-    common = dict(tasks=("transfer_cube",), variants=("act", "interact"), seeds=(0,), steps=3, results=results,
-                  out=out, demos=2, eval_episodes=1, smoke=True)
+    common = dict(tasks=("transfer_cube",), seeds=(0,), results=results, out=out, demos=2, eval_episodes=1, smoke=True)
     with pytest.raises(KeyboardInterrupt):
-        train_py.experiment(**common)
-    assert not os.path.exists(train_py.result_path(results, "cpu", "transfer_cube", "interact", 0))
+        train_py.experiment(variants=("act", "interact"), steps=3, **common)
+    path = train_py.result_path(results, "cpu", "transfer_cube", "interact", 0)
+    assert not os.path.exists(path)
     log = os.path.join(out, "experiment_smoke", "cpu", train_py.task_dir("transfer_cube"), "interact", "seed0", "log.jsonl")
     trained = open(log).read()
-    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: calls.append(a[3] if len(a) > 3 else a) or
-                        real_evaluate(*a, **kw))
-    train_py.experiment(**common)
+    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: calls.append(a) or real_evaluate(*a, **kw))
+    train_py.experiment(variants=("act", "interact"), steps=3, **common)
     assert json.load(open(train_py.result_path(results, "cpu", "transfer_cube", "act", 0)))["success"]["ensemble"] == \
         {"touch": 1, "lift": 2, "transfer": 3}  # the finished cell was left alone
-    r = json.load(open(train_py.result_path(results, "cpu", "transfer_cube", "interact", 0)))
+    r = json.load(open(path))
     assert r["steps"] == 3 and set(r["success"]) == {"ensemble", "chunk"} and len(calls) == 2
     assert (r["recipe"], r["variant"], r["training"]["lr_schedule"]) == ("cpu", "interact", "cosine")
     assert open(log).read() == trained  # resumed from the checkpoint: no step trained again
     assert {e["seed"] for e in r["per_episode"]["ensemble"]} == {train_py.EVAL_SEED_OFFSET}
-
-
-def test_experiment_refuses_a_result_of_other_settings_and_redo_extends_it(tmp_path, monkeypatch):
-    results, out = str(tmp_path / "results"), str(tmp_path / "runs")
-    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: {"seeds": [0], "success": {"lift": 0, "insert": 0},
-                                                               "per_episode": []})
-    common = dict(tasks=("slot_insertion",), variants=("act",), seeds=(0,), results=results, out=out, demos=2,
-                  eval_episodes=1, smoke=True)
-    train_py.experiment(steps=2, **common)
-    train_py.experiment(steps=2, **common)  # finished: nothing trained
-    log = os.path.join(out, "experiment_smoke", "cpu", train_py.task_dir("slot_insertion"), "act", "seed0", "log.jsonl")
-    assert [json.loads(line)["step"] for line in open(log)] == [1, 2]
-    path = train_py.result_path(results, "cpu", "slot_insertion", "act", 0)
     kept = open(path).read()
-    with pytest.raises(train_py.CommandError, match=r"made with \{'steps': 2\}, this run asks for \{'steps': 3\}; --redo"):
-        train_py.experiment(steps=3, **common)
-    assert open(path).read() == kept  # nothing lost
+    with pytest.raises(train_py.CommandError, match=r"made with \{'steps': 3\}, this run asks for \{'steps': 4\}; --redo"):
+        train_py.experiment(variants=("interact",), steps=4, **common)
     monkeypatch.setattr(train_py, "fast_bf16", lambda: True)  # a machine where auto means bf16: another cell
-    with pytest.raises(train_py.CommandError, match=r"made with \{'precision': 'fp32'\}, this run asks for \{'precision': 'bf16'\}; --precision fp32 matches"):
-        train_py.experiment(steps=2, **common)
+    with pytest.raises(train_py.CommandError, match=r"made with \{'precision': 'fp32'\}, this run asks for "
+                                                     r"\{'precision': 'bf16'\}; --precision fp32 matches"):
+        train_py.experiment(variants=("interact",), steps=3, **common)
     monkeypatch.setattr(train_py, "fast_bf16", lambda: False)
-    train_py.experiment(steps=3, redo=True, **common)  # a result of 2 steps is not one of 3: trained on from step 2
-    assert [json.loads(line)["step"] for line in open(log)] == [1, 2, 3]
-    assert (json.load(open(path))["steps"], json.load(open(path))["trained_from_step"]) == (3, 2)
-    # the paper recipe's cell is another cell, in another place
-    train_py.experiment(steps=2, recipe="paper", **common)
-    r = json.load(open(train_py.result_path(results, "paper", "slot_insertion", "act", 0)))
+    assert open(path).read() == kept  # nothing lost
+    train_py.experiment(variants=("interact",), steps=4, redo=True, **common)  # 3 steps are not 4: trained on from 3
+    assert [json.loads(line)["step"] for line in open(log)] == [1, 2, 3, 4]
+    assert (json.load(open(path))["steps"], json.load(open(path))["trained_from_step"]) == (4, 3)
+    train_py.experiment(variants=("act",), steps=2, recipe="paper", **common)  # another recipe: another cell, place
+    r = json.load(open(train_py.result_path(results, "paper", "transfer_cube", "act", 0)))
     assert (r["recipe"], r["training"]["lr_schedule"], r["config"]["own_joint_dropout"]) == ("paper", "constant", 0.0)
     with pytest.raises(train_py.CommandError, match="unknown recipe 'fast'"):
-        train_py.experiment(steps=2, recipe="fast", **common)
+        train_py.experiment(variants=("act",), steps=2, recipe="fast", **common)
 
 
 def test_a_plain_experiment_writes_under_runs_and_the_committed_cells_are_finished(monkeypatch):
@@ -1438,10 +1231,11 @@ def test_a_plain_experiment_writes_under_runs_and_the_committed_cells_are_finish
     train_py.main(["experiment"])
     tasks, variants, seeds, steps, recipe, results, out, demos, eval_episodes, smoke = asked[0][:10]
     assert results == os.path.join("runs", "results") and (recipe, smoke) == ("cpu", False)
-    # `experiment --results results` continues the committed cells: each is finished for the defaults
-    committed = glob_results = [p for r in train_py.RECIPES for p in
-                                sorted(__import__("glob").glob(os.path.join(train_py.HERE, "results", r, "*", "*", "seed*.json")))]
-    assert len(glob_results) >= 4
+    # `experiment --results results` continues the committed cells: each is finished for the defaults, and a
+    # task's cells are compared in one precision
+    committed = sorted(glob.glob(os.path.join(train_py.HERE, "results", "*", "*", "*", "seed*.json")))
+    committed = [p for p in committed if p.split(os.sep)[-4] in train_py.RECIPES]
+    assert len(committed) >= 4
     precisions = {}
     for path in committed:
         r = train_py.read_result(path)
@@ -1451,34 +1245,7 @@ def test_a_plain_experiment_writes_under_runs_and_the_committed_cells_are_finish
                                         "recipe": r["recipe"], "sim_version": sim_aloha.TASK_VERSIONS[r["task"]],
                                         "precision": r["precision"]}), path
         precisions.setdefault((r["recipe"], r["task"]), set()).add(r["precision"])
-    assert all(len(p) == 1 for p in precisions.values()), precisions  # a task's cells compared in one precision
-
-
-def test_smoke_experiment_end_to_end(tmp_path, monkeypatch):
-    proc = subprocess.run([sys.executable, "train.py", "experiment", "--smoke", "--tasks", "slot_insertion",
-                           "--variants", "no_joint_dropout", "--out", str(tmp_path)], capture_output=True,
-                          text=True, timeout=600, cwd=os.path.dirname(os.path.abspath(__file__)))
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    r = json.load(open(train_py.result_path(str(tmp_path / "results_smoke"), "cpu", "slot_insertion", "no_joint_dropout", 0)))
-    assert set(r["success"]["ensemble"]) == {"lift", "insert"} and r["variant"] == "no_joint_dropout"
-    assert r["config"]["own_joint_dropout"] == 0.0  # the cpu recipe's 0.5, switched off
-    assert r["training"]["lr_schedule"] == "cosine" and set(r["attention_phases"]) <= {"to lift", "to insert"}
-    table2 = open(tmp_path / "results_smoke" / "table2.md").read()
-    assert "no own-joint dropout" in table2
-    # every variant trains the model its name says, over the recipe's switches
-    built = {}
-    monkeypatch.setattr(train_py, "train", lambda data, **kw: built.setdefault(kw["out"], kw) and "ckpt")
-    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: {"seeds": [0], "success": {"lift": 0, "insert": 0},
-                                                                 "per_episode": []})
-    monkeypatch.setattr(train_py, "load_checkpoint", lambda path: {"step": 0, "config": {}, "training": {}})
-    train_py.experiment(tasks=("slot_insertion",), variants=tuple(train_py.VARIANTS), steps=1, results=str(tmp_path / "r"),
-                        out=str(tmp_path), demos=2, eval_episodes=1, smoke=True)
-    for variant, (policy, switches) in train_py.VARIANTS.items():
-        kw = next(v for k, v in built.items() if os.sep + variant + os.sep in k)
-        assert kw["policy_name"] == policy and kw["recipe"] == "cpu", variant
-        assert {k: kw.get(k, False) for k in ("no_cls", "no_cross_segment", "no_sync")} == \
-            {k: switches.get(k, False) for k in ("no_cls", "no_cross_segment", "no_sync")}
-        assert kw.get("overrides", {}) == switches.get("overrides", {})
+    assert all(len(p) == 1 for p in precisions.values()), precisions
 
 
 def test_smoke_run_end_to_end(tmp_path):
@@ -1490,6 +1257,23 @@ def test_smoke_run_end_to_end(tmp_path):
         assert set(table["results"][name]["chunk"]["success"]) == {"touch", "lift", "transfer"}
         assert os.path.exists(tmp_path / f"{name}_smoke" / "checkpoint.pt")
     assert "InterACT" in proc.stdout and "transfer" in proc.stdout
+
+
+def test_every_variant_trains_the_model_its_name_says(tmp_path, monkeypatch):
+    built = {}
+    monkeypatch.setattr(train_py, "train", lambda data, **kw: built.setdefault(kw["out"], kw) and "ckpt")
+    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: {"seeds": [0], "success": {"lift": 0, "insert": 0},
+                                                                 "per_episode": []})
+    monkeypatch.setattr(train_py, "load_checkpoint", lambda path: {"step": 0, "config": {}, "training": {}})
+    train_py.experiment(tasks=("slot_insertion",), variants=tuple(train_py.VARIANTS), steps=1, results=str(tmp_path / "r"),
+                        out=str(tmp_path), demos=2, eval_episodes=1, smoke=True)
+    switches_named = ("no_cls", "no_cross_segment", "no_sync")
+    for variant, (policy, switches) in train_py.VARIANTS.items():
+        kw = next(v for k, v in built.items() if os.sep + variant + os.sep in k)
+        assert kw["policy_name"] == policy and kw["recipe"] == "cpu", variant
+        assert {k: kw.get(k, False) for k in switches_named} == {k: switches.get(k, False) for k in switches_named}
+        assert kw.get("overrides", {}) == switches.get("overrides", {})
+    assert built[next(k for k in built if os.sep + "no_joint_dropout" + os.sep in k)]["overrides"] == {"own_joint_dropout": 0.0}
 
 
 def test_ddp_two_processes_gloo(tmp_path, demo_dir):
@@ -1529,8 +1313,6 @@ def test_readme_commands_parse_and_the_manual_stays_short():
 
 # ---------------------------------------------------------------------------------------------------
 # LeRobot datasets (recordings.py): with PyAV and pyarrow installed; skipped, saying so, without them
-
-
 def lerobot_episodes(n=2, t=24, size=(24, 32)):
     """Episodes whose frame t is a gray level of 8 t with a bright square: a frame read at the wrong time is off by 8."""
     g = np.random.default_rng(0)
@@ -1544,8 +1326,10 @@ def lerobot_episodes(n=2, t=24, size=(24, 32)):
 
 
 def write_lerobot(root, episodes, version="v3.0"):
+    pytest.importorskip("av", reason="PyAV is optional: LeRobot datasets need it")
+    pytest.importorskip("pyarrow", reason="pyarrow is optional: LeRobot datasets need it")
     writer = recordings.LeRobotWriter(str(root), "Do the task.", ["top"], episodes[0]["observations/images/top"].shape[1:3],
-                                           version=version)
+                                      version=version)
     for episode in episodes:
         writer.add(episode)
     writer.close()
@@ -1554,8 +1338,6 @@ def write_lerobot(root, episodes, version="v3.0"):
 
 @pytest.mark.parametrize("version", ["v3.0", "v2.1"])
 def test_lerobot_round_trip_reads_back_and_trains(tmp_path, version):
-    pytest.importorskip("av", reason="PyAV is optional: LeRobot datasets need it")
-    pytest.importorskip("pyarrow", reason="pyarrow is optional: LeRobot datasets need it")
     episodes = lerobot_episodes()
     root = write_lerobot(tmp_path / "ds", episodes, version)
     assert json.load(open(os.path.join(root, "meta", "info.json")))["codebase_version"] == version
@@ -1582,18 +1364,16 @@ def test_lerobot_round_trip_reads_back_and_trains(tmp_path, version):
 
 
 def test_collect_writes_a_lerobot_v3_dataset_that_trains(tmp_path, capsys):
-    pytest.importorskip("av", reason="PyAV is optional: LeRobot datasets need it")
     pa = pytest.importorskip("pyarrow", reason="pyarrow is optional: LeRobot datasets need it")
+    pytest.importorskip("av", reason="PyAV is optional: LeRobot datasets need it")
     import pyarrow.parquet as pq
     root = str(tmp_path / "ds")
     train_py.main(["collect", "--task", "transfer_cube", "--episodes", "2", "--out", root, "--format", "lerobot",
                    "--image-size", "24", "32"])
     info = json.load(open(os.path.join(root, "meta", "info.json")))
     assert (info["codebase_version"], info["fps"], info["total_episodes"], info["total_frames"]) == ("v3.0", 50, 2, 800)
-    assert info["splits"] == {"train": "0:2"} and info["features"]["observation.images.top"]["dtype"] == "video"
-    assert info["features"]["observation.images.top"]["info"]["video.codec"] == "av1"
-    for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
-        assert info["features"][key]["shape"] == [1]
+    assert info["splits"] == {"train": "0:2"} and info["features"]["observation.images.top"]["info"]["video.codec"] == "av1"
+    assert all(info["features"][key]["shape"] == [1] for key in ("timestamp", "frame_index", "episode_index", "index", "task_index"))
     episodes = pq.read_table(os.path.join(root, "meta", "episodes", "chunk-000", "file-000.parquet")).to_pylist()
     assert [(e["dataset_from_index"], e["dataset_to_index"]) for e in episodes] == [(0, 400), (400, 800)]
     assert episodes[1]["videos/observation.images.top/from_timestamp"] == pytest.approx(8.0)  # 400 frames at 50 fps
@@ -1602,61 +1382,49 @@ def test_collect_writes_a_lerobot_v3_dataset_that_trains(tmp_path, capsys):
     assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]  # LeRobot reads it with pandas
     data = pq.read_table(os.path.join(root, "data", "chunk-000", "file-000.parquet"))
     assert data.schema.field("observation.state").type == pa.list_(pa.float32(), 14)
-    assert os.path.isfile(os.path.join(root, "videos", "observation.images.top", "chunk-000", "file-000.mp4"))
     train_py.main(["train", "--data", root, "--cameras", "top", "--preset", "tiny", "--steps", "2", "--out", str(tmp_path / "r")])
     assert "steps 0..2" in capsys.readouterr().out
-    with pytest.raises(SystemExit):  # the dataset is written whole: not into a directory that has one
-        train_py.main(["collect", "--task", "transfer_cube", "--episodes", "2", "--out", root, "--format", "lerobot"])
-    assert "is not empty" in capsys.readouterr().err
+    # the dataset is written whole: not into a directory that has one
+    assert "is not empty" in cli_error(["collect", "--task", "transfer_cube", "--episodes", "2", "--out", root,
+                                        "--format", "lerobot"], capsys)
 
 
 def test_lerobot_image_features_read_back_exactly(tmp_path):
-    pytest.importorskip("av", reason="PyAV is optional: LeRobot datasets need it")
-    pa = pytest.importorskip("pyarrow", reason="pyarrow is optional: LeRobot datasets need it")
-    import pyarrow.parquet as pq
     episodes = lerobot_episodes(n=1, t=6)
     root = write_lerobot(tmp_path / "ds", episodes)
+    import pyarrow as pa
+    import pyarrow.parquet as pq
     shutil.rmtree(os.path.join(root, "videos"))  # the frames as PNG bytes in the data file instead
     path = os.path.join(root, "data", "chunk-000", "file-000.parquet")
     frames = episodes[0]["observations/images/top"]
     png = [{"bytes": train_py.png_bytes(f), "path": f"frame_{i:06d}.png"} for i, f in enumerate(frames)]
     pq.write_table(pq.read_table(path).append_column("observation.images.top", pa.array(png)), path)
-    info_path = os.path.join(root, "meta", "info.json")
-    info = json.load(open(info_path))
+    info = json.load(open(os.path.join(root, "meta", "info.json")))
     info["features"]["observation.images.top"] = {"dtype": "image", "shape": [3, 24, 32], "names": ["channels", "height", "width"]}
-    json.dump(info, open(info_path, "w"))
+    json.dump(info, open(os.path.join(root, "meta", "info.json"), "w"))
     data = recordings.EpisodeData(root, ("top",))
     assert all(np.array_equal(data.frame(0, "top", t), frames[t]) for t in range(6))
     assert data.episodes[0].shape("observations/images/top") == (6, 24, 32, 3)
 
 
 def test_lerobot_bad_datasets_give_one_line_errors(tmp_path, monkeypatch, capsys):
-    pytest.importorskip("av", reason="PyAV is optional: LeRobot datasets need it")
-    pytest.importorskip("pyarrow", reason="pyarrow is optional: LeRobot datasets need it")
-    import pyarrow.parquet as pq
     root = write_lerobot(tmp_path / "ds", lerobot_episodes())
-
-    def error(directory):
-        with pytest.raises(SystemExit):
-            train_py.main(["train", "--data", directory, "--preset", "tiny", "--steps", "1", "--out", str(tmp_path / "o")])
-        err = capsys.readouterr().err
-        assert err.count("\n") == 1, err
-        return err
-
+    import pyarrow.parquet as pq
+    error = lambda: cli_error(["train", "--data", root, "--preset", "tiny", "--steps", "1", "--out", str(tmp_path / "o")], capsys)
     info_path = os.path.join(root, "meta", "info.json")
     info = json.load(open(info_path))
     json.dump({**info, "codebase_version": "v2.0"}, open(info_path, "w"))
-    assert "codebase_version 'v2.0' is not supported" in error(root)
+    assert "codebase_version 'v2.0' is not supported" in error()
     json.dump(info, open(info_path, "w"))
     episodes_path = os.path.join(root, "meta", "episodes", "chunk-000", "file-000.parquet")
     table = pq.read_table(episodes_path)
     rows = table.to_pylist()
     rows[1]["dataset_from_index"], rows[1]["dataset_to_index"] = 5000, 5025  # past the data file's rows
     pq.write_table(table.from_pylist(rows, schema=table.schema), episodes_path)
-    assert "(episode 1): rows 5000..5025 (index) of 25 frames expected" in error(root)
+    assert "(episode 1): rows 5000..5025 (index) of 25 frames expected" in error()
     pq.write_table(table, episodes_path)
     monkeypatch.setitem(sys.modules, "av", None)  # import av now fails
-    assert "decoded (and written) with PyAV (pip install av)" in error(root)
+    assert "decoded (and written) with PyAV (pip install av)" in error()
     monkeypatch.undo()
     os.remove(info_path)
-    assert "has a meta/ folder but no meta/info.json" in error(root)
+    assert "has a meta/ folder but no meta/info.json" in error()

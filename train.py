@@ -32,7 +32,7 @@ import sim_aloha
 from recordings import (DatasetError, EpisodeData, batches, episode_files, first_line, open_episode, step_seed,
                       write_episode)
 from interact import (MODELS, InterACT, InterACTConfig, Policy, atomic_save,
-                      load_torchvision_resnet18, policy_from_checkpoint, record_attention)
+                      load_policy, load_torchvision_resnet18, record_attention)
 
 HERE = os.path.dirname(os.path.abspath(__file__))  # the repository's top: results/ is beside train.py
 EVAL_SEED_OFFSET = 1_000_000  # evaluation seeds start here; demonstrations use seeds 0, 1, 2, ...
@@ -436,7 +436,7 @@ def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chun
         raise CommandError(f"episodes, batch and episode_len must be >= 1, got {episodes}, {batch}, {episode_len}")
     ckpt = load_checkpoint(ckpt_path)
     try:
-        policy = policy_from_checkpoint(ckpt, mode=mode, m=m, chunk_steps=chunk_steps, compile=compile).to(pick_device(device))
+        policy = load_policy(ckpt, mode=mode, m=m, chunk_steps=chunk_steps, compile=compile).to(pick_device(device))
     except (RuntimeError, KeyError, ValueError, TypeError) as e:
         raise CommandError(f"checkpoint {ckpt_path!r} does not match this code: {type(e).__name__}: {first_line(e)}") from e
     if attention and not isinstance(policy.model, InterACT):

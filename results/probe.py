@@ -22,7 +22,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sim_aloha  # noqa: E402
-from interact import MODELS, InterACT, InterACTConfig, Policy, policy_from_checkpoint, record_attention  # noqa: E402
+from interact import MODELS, InterACT, InterACTConfig, Policy, load_policy, record_attention  # noqa: E402
 from recordings import EpisodeData, collate_items  # noqa: E402
 from train import (EVAL_SEED_OFFSET, CommandError, collect, load_checkpoint, mean_std, task_dir,  # noqa: E402
                    write_json)
@@ -149,7 +149,7 @@ def probe(ckpt=None, task="transfer_cube", data=None, rollouts=8, json_path=None
     dataset = EpisodeData(data, ("top",))
     if ckpt is not None:
         c = load_checkpoint(ckpt)
-        policies = {c["policy"]: policy_from_checkpoint(c)}
+        policies = {c["policy"]: load_policy(c)}
     else:
         policies = {}
         for name in ("act", "interact"):

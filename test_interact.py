@@ -1252,11 +1252,11 @@ def test_smoke_run_end_to_end(tmp_path):
     proc = subprocess.run([sys.executable, "train.py", "--smoke", "--out", str(tmp_path)], capture_output=True,
                           text=True, timeout=600, cwd=os.path.dirname(os.path.abspath(__file__)))
     assert proc.returncode == 0, proc.stderr[-2000:]
-    table = json.load(open(tmp_path / "table1_smoke.json"))
-    for name in ("act", "interact"):
-        assert set(table["results"][name]["chunk"]["success"]) == {"touch", "lift", "transfer"}
-        assert os.path.exists(tmp_path / f"{name}_smoke" / "checkpoint.pt")
-    assert "InterACT" in proc.stdout and "transfer" in proc.stdout
+    for name in ("act", "interact"):  # the main job is Table 1's Transfer Cube cells of seed 0
+        r = json.load(open(train_py.result_path(str(tmp_path / "results_smoke"), "cpu", "transfer_cube", name, 0)))
+        assert set(r["success"]["chunk"]) == {"touch", "lift", "transfer"} and r["preset"] == "tiny"
+        assert os.path.exists(tmp_path / "experiment_smoke" / "cpu" / train_py.task_dir("transfer_cube") / name / "seed0" / "checkpoint.pt")
+    assert "InterACT, temporal ensemble" in proc.stdout and "transfer" in proc.stdout
 
 
 def test_every_variant_trains_the_model_its_name_says(tmp_path, monkeypatch):

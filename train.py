@@ -613,43 +613,26 @@ def write_json(path, obj):
 # The main job: the reduced Table-1 experiment on Transfer Cube
 
 
-def main_job(out="runs", smoke=False, seed=0, steps=None, episodes=None, eval_episodes=None, precision="auto",
-             device="auto", modes=MODES):
-    start = time.time()
-    task = "transfer_cube"
-    bf16 = use_bf16(precision)
-    if smoke:  # the same pipeline with the "tiny" preset: checks that everything connects, learns nothing
-        n_demos, steps, n_eval, episode_len, preset = 2, steps or 4, eval_episodes or 2, 60, "tiny"
-        data_dir = os.path.join(out, "data", task_dir(task, smoke))
-    else:
-        n_demos, steps, n_eval, episode_len, preset = episodes or 50, steps or CPU_STEPS, eval_episodes or 50, 400, "cpu"
-        data_dir = os.path.join(out, "data", task_dir(task))
-    collect(task, n_demos, data_dir, image_size=InterACTConfig.preset(preset).image_size)  # cached if there
-    results = {}
-    for name in ("act", "interact"):
-        run_dir = os.path.join(out, f"{name}_smoke" if smoke else name)
-        ckpt = train(data_dir, policy_name=name, out=run_dir, steps=steps, preset=preset, seed=seed, resume=True,
-                     log_every=max(1, min(100, steps // 4)), device=device, precision=precision)
-        # both execution modes on the same seeds: temporal ensembling (the paper's) and open-loop chunks
-        results[name] = {mode: evaluate(ckpt, n_eval, task, mode=mode, episode_len=episode_len, device=device,
-                                        precision=precision,
-                                        out=os.path.join(run_dir, f"eval_{mode}.json"),
-                                        save_frames=os.path.join(run_dir, f"rollout_{mode}.png"))
-                         for mode in modes}
-    names = sim_aloha.SUBTASKS[task]
-    print(f"\nTransfer Cube, {n_demos} scripted demos, {steps} steps{' (bf16)' if bf16 else ''}, {n_eval} rollouts, "
-          f"seed {seed}: success (%)")
-    print(f"{'':30s}" + "".join(f"{n:>10s}" for n in names))
+def main_job(out="runs", smoke=False, precision="auto", device="auto"):
+    """The main job: Table 1's Transfer Cube cells of seed 0, ACT and InterACT, run by `experiment` into
+    <out>/results (so it resumes, and its cells are the committed ones' when those are copied there), then
+    printed with both execution modes. smoke: the same at the "tiny" preset, which learns nothing."""
+    start, task = time.time(), "transfer_cube"
+    results = os.path.join(out, "results_smoke" if smoke else "results")
+    experiment(tasks=(task,), variants=("act", "interact"), seeds=(0,), results=results, out=out, smoke=smoke,
+               precision=precision, device=device, **(dict(steps=4, demos=2, eval_episodes=2) if smoke else {}))
+    cells = {v: read_result(result_path(results, "cpu", task, v, 0)) for v in ("act", "interact")}
+    r = cells["act"]
+    print(f"\nTransfer Cube, {r['demos']} scripted demos, {r['steps']} steps ({r['precision']}), {r['eval_episodes']} "
+          f"rollouts, seed 0: success (%)")
+    print(f"{'':30s}" + "".join(f"{n:>10s}" for n in sim_aloha.SUBTASKS[task]))
     for mode, label in (("ensemble", "temporal ensemble"), ("chunk", "open-loop chunks")):
-        for policy_label, name in (("ACT", "act"), ("InterACT", "interact")) if mode in modes else ():
-            print(f"{policy_label + ', ' + label:30s}" + "".join(f"{results[name][mode]['success'][n]:10.0f}" for n in names))
-    table = {"task": task, "demos": n_demos, "steps": steps, "seed": seed, "bf16": bf16, "results": results,
-             "minutes": round((time.time() - start) / 60, 1)}
-    path = os.path.join(out, "table1_smoke.json" if smoke else "table1.json")
-    write_json(path, table)
-    print(f"\nresults: {path}; checkpoints and rollout frames: {out}/act*/ and {out}/interact*/; "
-          f"{table['minutes']} min in all")
-    return table
+        for policy_label, v in (("ACT", "act"), ("InterACT", "interact")):
+            print(f"{policy_label + ', ' + label:30s}" + "".join(f"{x:10.0f}" for x in cells[v]["success"][mode].values()))
+    minutes = sum(c["train_minutes"] + c["eval_minutes"] for c in cells.values())
+    print(f"\nresult files, tables: {results}/; checkpoints: {out}/experiment{'_smoke' if smoke else ''}/; the two cells "
+          f"took {minutes:.1f} min to train and evaluate (this run {(time.time() - start) / 60:.1f} min)")
+    return cells
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -1,9 +1,9 @@
 """Collect scripted demonstrations, train InterACT or ACT, evaluate them, run the main job (the paper's Table 1 on
-Transfer Cube, reduced to about an hour on a 2-core CPU) and the full experiment (Table 1 on three tasks,
-Table 2's ablations, Figure 2).
+Transfer Cube: the experiment's two seed-0 cells of it, 1-2 hours on a 2-core CPU) and the full experiment (Table
+1 on three tasks, Table 2's ablations, Figure 2).
 
     python train.py                  # main job: Transfer Cube, 50 demos, InterACT vs ACT, both execution modes
-    python train.py --smoke          # the same pipeline, tiny, in about a minute
+    python train.py --smoke          # the same pipeline, tiny, in under a minute
     python train.py collect --task transfer_cube --episodes 50 --out runs/data/tc [--format lerobot]
     python train.py train --data runs/data/tc --variant interact --out runs/interact [--recipe paper]
     python train.py eval --ckpt runs/interact/checkpoint.pt --episodes 50 [--mode chunk]

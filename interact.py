@@ -282,16 +282,16 @@ class ResNet18(nn.Module):
     """ResNet18 up to layer4 (no pooling, no fc): (B, 3, H, W) -> (B, 512, H/32, W/32); with layers=3 up to
     layer3, (B, 256, H/16, W/16) (backbone_layers)."""
 
-    widths = (64, 64, 128, 256, 512)
+    widths = (64, 64, 128, 256, 512)  # the stem's channels, then each stage's
+
     def __init__(self, layers=4):
         super().__init__()
         self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
         self.bn1 = FrozenBatchNorm2d(64)
         self.layers, self.channels = layers, self.widths[layers]
-        widths = self.widths  # the stem's channels, then each stage's
-        for i in range(1, layers + 1):
-            stride = 1 if i == 1 else 2
-            setattr(self, f"layer{i}", nn.Sequential(BasicBlock(widths[i - 1], widths[i], stride),
+        widths = self.widths
+        for i in range(1, layers + 1):  # layer1 keeps the size, each later stage halves it
+            setattr(self, f"layer{i}", nn.Sequential(BasicBlock(widths[i - 1], widths[i], 1 if i == 1 else 2),
                                                      BasicBlock(widths[i], widths[i], 1)))
         for m in self.modules():
             if isinstance(m, nn.Conv2d):

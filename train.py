@@ -625,10 +625,11 @@ def main_job(out="runs", smoke=False, precision="auto", device="auto"):
     r = cells["act"]
     print(f"\nTransfer Cube, {r['demos']} scripted demos, {r['steps']} steps ({r['precision']}), {r['eval_episodes']} "
           f"rollouts, seed 0: success (%)")
-    print(f"{'':30s}" + "".join(f"{n:>10s}" for n in sim_aloha.SUBTASKS[task]))
+    names = sim_aloha.SUBTASKS[task]
+    print(f"{'':30s}" + "".join(f"{n:>10s}" for n in names))
     for mode, label in (("ensemble", "temporal ensemble"), ("chunk", "open-loop chunks")):
         for policy_label, v in (("ACT", "act"), ("InterACT", "interact")):
-            print(f"{policy_label + ', ' + label:30s}" + "".join(f"{x:10.0f}" for x in cells[v]["success"][mode].values()))
+            print(f"{policy_label + ', ' + label:30s}" + "".join(f"{cells[v]['success'][mode][n]:10.0f}" for n in names))
     minutes = sum(c["train_minutes"] + c["eval_minutes"] for c in cells.values())
     print(f"\nresult files, tables: {results}/; checkpoints: {out}/experiment{'_smoke' if smoke else ''}/; the two cells "
           f"took {minutes:.1f} min to train and evaluate (this run {(time.time() - start) / 60:.1f} min)")

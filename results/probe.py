@@ -74,12 +74,10 @@ def own_state_readback(model, qpos, images, episode):
     train, test, j, out = episode % 2 == 0, episode % 2 == 1, model.cfg.arm_dim, {}
     with torch.no_grad():
         visual = model.visual(images)
+        plain = model.encoder(qpos, *visual)
+        hidden = [model.encoder(qpos, *visual, torch.arange(2).expand(len(qpos), 2) == a) for a in range(2)]  # arm a hidden
     for a, (arm, other, own) in enumerate((("arm1", "cls_arm2", slice(0, j)), ("arm2", "cls_arm1", slice(j, 2 * j)))):
-        hidden = torch.zeros(len(qpos), 2, dtype=torch.bool)
-        hidden[:, a] = True
-        for name, h in ((arm, None), (f"{arm} hidden", hidden)):
-            with torch.no_grad():
-                enc = model.encoder(qpos, *visual, h)
+        for name, enc in ((arm, plain), (f"{arm} hidden", hidden[a])):
             x, y = enc[other][0].flatten(1).float().numpy(), qpos[:, own].numpy()
             out[name] = round(ridge_r2(x[train], y[train], x[test], y[test]), 3)
     return out

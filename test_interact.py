@@ -26,9 +26,16 @@ from interact import (ACT, Attention, ChunkExecutor, Dropout, InterACT, InterACT
 from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, LoopTimer, SafetyFilter, normalize_gripper, scripted_policy,
                        unnormalize_gripper)
 
-spec = importlib.util.spec_from_file_location("probe", os.path.join(train_py.HERE, "results", "probe.py"))
-probe_py = importlib.util.module_from_spec(spec)  # results/probe.py, the probes of what a model reads
-spec.loader.exec_module(probe_py)
+
+
+def results_script(name):  # a diagnostic script of results/, imported as a module
+    spec = importlib.util.spec_from_file_location(name, os.path.join(train_py.HERE, "results", f"{name}.py"))
+    spec.loader.exec_module(module := importlib.util.module_from_spec(spec))
+    return module
+
+
+probe_py = results_script("probe")  # the probes of what a model reads
+trace_summary_py = results_script("trace_summary")  # why a rollout fails
 mujoco = sim_aloha.mujoco  # imported by sim_aloha, after it set MUJOCO_GL for headless rendering
 
 torch.set_num_threads(2)
@@ -367,7 +374,7 @@ def make_policy(mode, cfg=None, model_cls=InterACT, **kw):
     return Policy(model_cls(cfg), stats, mode=mode, **kw)
 
 
-def test_policy_unnormalizes_and_executes_chunks():
+def test_policy_unnormalizes_executes_chunks_and_ensembles():
     policy = make_policy("chunk", chunk_steps=3)
     cfg = policy.model.cfg
     qpos = np.linspace(-1, 1, 14)
@@ -382,16 +389,15 @@ def test_policy_unnormalizes_and_executes_chunks():
     np.testing.assert_allclose(np.stack(got[:3]), expected[:3], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(got[3], expected[0], rtol=1e-5, atol=1e-5)  # re-queried after 3 steps
     assert got[0].shape == (14,) and cfg.chunk_size == 8
-
-
-def test_policy_ensemble_first_step_is_first_action_and_std_is_clipped():
-    policy, image = make_policy("ensemble"), np.zeros((64, 64, 3), np.uint8)
-    clipped = Policy(InterACT(tiny_config()), {"qpos_mean": np.zeros(14), "qpos_std": np.zeros(14),
-                                               "action_mean": np.zeros(14), "action_std": np.full(14, 1e-5)})
+    ensemble = make_policy("ensemble")
+    first = ensemble.select_action(qpos, {"top": image})
+    np.testing.assert_allclose(first, expected[0], rtol=1e-5, atol=1e-5)  # the first step: the first action alone
+    ensemble.select_action(qpos, {"top": image})
+    ensemble.reset()
+    np.testing.assert_allclose(ensemble.select_action(qpos, {"top": image}), first, rtol=1e-6)  # reset forgets chunks
+    clipped = Policy(InterACT(cfg), {"qpos_mean": np.zeros(14), "qpos_std": np.zeros(14),
+                                     "action_mean": np.zeros(14), "action_std": np.full(14, 1e-5)})
     assert torch.all(clipped.qpos_std == 1e-2) and torch.all(clipped.action_std == 1e-2)
-    first = policy.select_action(np.zeros(14), {"top": image})
-    policy.reset()
-    assert np.allclose(policy.select_action(np.zeros(14), {"top": image}), first)  # reset forgets chunks
 
 
 # torch's own warning, on importing its compiler
@@ -919,17 +925,15 @@ def test_eval_trace_holds_every_step_of_every_rollout_and_trace_summary_reads_it
                 action = policy(obs)
                 obs, _, _, _, info = env.step(action)
                 f.write(json.dumps(train_py.step_trace(env, seed, t, action, obs, info)) + "\n")
-    out = subprocess.run([sys.executable, os.path.join(train_py.HERE, "results", "trace_summary.py"), str(tmp_path / "peg.jsonl")],
-                         capture_output=True, text=True, check=True).stdout.splitlines()
-    assert [line.split(";")[0] for line in out] == ["left (socket): held 3/3", "right (peg): held 3/3", "inserted: 3/3"]
-    for line in out[:2]:
-        median, slopes = json.loads(line.split("median mm ")[1].split(", max")[0]), json.loads(line.split("slope x, y ")[1])
-        assert max(median) < 5 and all(0.9 < s < 1.1 for s in slopes), line
-    numbers = [float(x) for x in re.findall(r"-?\d+", out[2].split("first touch")[1])]  # y, z, z range, below x2, tools, turned x2
-    tip_y, tip_z, peg_below, socket_below, tools_dz, peg_turned, socket_turned = numbers[:2] + numbers[4:]
-    assert abs(tip_y) <= 5 and abs(tip_z) <= 5, out[2]  # the hole leaves 4 mm; the demonstrations come in 3-5 mm low
-    assert abs(peg_below - 10) <= 2 and abs(socket_below - 15) <= 2 and abs(tools_dz + 5) <= 2, out[2]
-    assert max(peg_turned, socket_turned) < 10, out[2]
+    summary = trace_summary_py.summarize(tmp_path / "peg.jsonl")
+    for arm in summary["arms"].values():
+        assert arm["held"] == 3 and arm["median_mm"].max() < 5 and all(0.9 < s < 1.1 for s in arm["slopes"]), arm
+    assert list(summary["arms"]) == ["left (socket)", "right (peg)"] and len(summary["touched"]["inserted"]) == 3
+    touch = dict(zip(trace_summary_py.TOUCH_FIELDS, np.median(summary["touched"]["inserted"], 0)))
+    assert abs(touch["tip_y"]) <= 5 and abs(touch["tip_z"]) <= 5, touch  # the hole leaves 4 mm; the script comes 3-5 low
+    assert abs(touch["peg_below"] - 10) <= 2 and abs(touch["socket_below"] - 15) <= 2 and abs(touch["tools_dz"] + 5) <= 2
+    assert max(touch["peg_turned"], touch["socket_turned"]) < 10, touch
+    assert trace_summary_py.report(summary)[2].startswith("inserted: 3/3; peg tip off the socket's axis")
 
 
 def test_attention_phases_cut_at_the_subtasks_and_summarize_across_rollouts():

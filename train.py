@@ -652,6 +652,7 @@ VARIANTS = {  # name: (policy, train() switches over the recipe's); Table 1's ro
     # ours: the cpu recipe's own-joint dropout measured against none (results/README.md, section 2)
     "no_joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.0}}),
 }
+TABLE2 = ("interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae", "no_joint_dropout")  # its rows
 VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no CLS tokens)",
                   "no_cross_segment": "InterACT (no CS encoder)", "no_sync": "InterACT (no sync block)",
                   "no_cvae": "InterACT (no CVAE, L1 only)", "no_joint_dropout": "InterACT (no own-joint dropout)"}
@@ -790,6 +791,25 @@ def table_markdown(cells, rows, paper, mode, tasks):
     return "\n".join(lines)
 
 
+def ablation_verdicts(cells, tasks):
+    """The paper's claim for Table 2, checked per ablation and task on the task's last subtask (temporal
+    ensembling): does the ablation fall below the full model by more than the seeds' spread (the larger of
+    the two cells' sample std)? Needs 2 seeds of each."""
+    lines = ["\n### Below the full model by more than the seeds' spread? (last subtask, temporal ensembling)\n"]
+    for variant, task in ((v, t) for v in TABLE2[1:] for t in tasks if cells.get((t, v))):
+        sub = sim_aloha.SUBTASKS[task][-1]
+        full, ablated = ([r["success"]["ensemble"][sub] for r in cells.get((task, v), [])] for v in ("interact", variant))
+        if min(len(full), len(ablated)) < 2:
+            lines.append(f"- {VARIANT_LABELS[variant]}, {task} {sub}: {len(ablated)} seed(s) against {len(full)}: "
+                         "needs 2 seeds of each")
+            continue
+        (m0, s0), (m1, s1) = mean_std(full), mean_std(ablated)
+        spread = max(s0, s1)
+        verdict = "below" if m0 - m1 > spread else "above" if m1 - m0 > spread else "within the spread"
+        lines.append(f"- {VARIANT_LABELS[variant]}, {task} {sub}: {m1:.0f} against {m0:.0f}, spread {spread:.0f}: {verdict}")
+    return lines + [""]
+
+
 def write_tables(results):
     """<results>/table1.md and table2.md (and table1.png with matplotlib) from the result files: a section
     per recipe, Table 1 ACT against InterACT, Table 2 InterACT against its ablations."""
@@ -804,8 +824,7 @@ def write_tables(results):
     paths = {}
     for name, rows, paper, title in (
             ("table1", ("act", "interact"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
-            ("table2", ("interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae", "no_joint_dropout"),
-             PAPER_TABLE2, "Table 2: ablations of InterACT")):
+            ("table2", TABLE2, PAPER_TABLE2, "Table 2: ablations of InterACT")):
         body = [f"# {title} (built by `python train.py experiment` from {shown}/<recipe>/<task>/<variant>/seed*.json)\n",
                 intro]
         for recipe in recipes:
@@ -817,10 +836,14 @@ def write_tables(results):
                         + ", ".join("/".join(map(str, k)) for k in kinds) + ")\n")
             for mode in MODES:
                 body += [f"\n### {MODE_LABELS[mode]}\n", table_markdown(mine, rows, paper, mode, tasks), ""]
+            if name == "table2":
+                body += ablation_verdicts(mine, tasks)
         paths[name] = os.path.join(results, f"{name}.md")
         os.makedirs(results, exist_ok=True)
         atomic_save("\n".join(body).encode(), paths[name], save=_write_bytes)
-    plot_success(cells, tasks, os.path.join(results, "table1.png"))
+    plot_success(cells, tasks, os.path.join(results, "table1.png"), ("act", "interact"), PAPER_TABLE1)
+    plot_success(cells, [t for t in tasks if any(k[0] == "cpu" and k[1] == t and k[2] in TABLE2[1:] for k in cells)],
+                 os.path.join(results, "table2.png"), TABLE2, PAPER_TABLE2)
     figure2 = write_figure2(cells, tasks, results)
     return {**paths, **({"figure2": figure2} if figure2 else {})}
 
@@ -878,35 +901,38 @@ def write_figure2(cells, tasks, results, recipe="cpu"):
     return path
 
 
-def plot_success(cells, tasks, path, recipe="cpu"):
-    """Table 1 as bars: per task and subtask, ACT and InterACT on `recipe` (mean, the seeds' spread as error
-    bars and each seed as a dot), the paper's figures as hatched bars beside them; temporal ensembling."""
+def plot_success(cells, tasks, path, variants, paper, recipe="cpu"):
+    """A table as bars: per task and subtask, each variant on `recipe` (mean, the seeds' spread as error bars
+    and each seed as a dot), the paper's figure as a hatched bar beside it; temporal ensembling."""
     plt = pyplot(f"the tables are written; the plot {path}")
-    if plt is None:
+    variants = [v for v in variants if v in paper or any(key[0] == recipe and key[2] == v for key in cells)]
+    if plt is None or not variants or not tasks:
         return
-    fig, axes = plt.subplots(1, len(tasks), figsize=(4 * len(tasks), 3.2), squeeze=False)
-    colors = {"act": "tab:blue", "interact": "tab:orange"}
+    width = 0.8 / (2 * len(variants))  # ours and the paper's bar, for each variant
+    fig, axes = plt.subplots(1, len(tasks), figsize=((2 + len(variants)) * len(tasks), 3.2), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         subs = np.arange(len(sim_aloha.SUBTASKS[task]))
-        for j, variant in enumerate(("act", "interact")):
-            runs = cells.get((recipe, task, variant), [])
-            x = subs + (2 * j - 1.5) * 0.2
+        for j, variant in enumerate(variants):
+            runs, color = cells.get((recipe, task, variant), []), f"C{j}"
+            x = subs - 0.4 + (2 * j + 0.5) * width
             if runs:
                 values = np.array([[r["success"]["ensemble"][s] for s in sim_aloha.SUBTASKS[task]] for r in runs])
-                ax.bar(x, values.mean(0), 0.2, yerr=values.std(0, ddof=1) if len(runs) > 1 else None,
-                       color=colors[variant], label=f"{VARIANT_LABELS[variant]}, ours (dots: seeds)")
+                ax.bar(x, values.mean(0), width, yerr=values.std(0, ddof=1) if len(runs) > 1 else None,
+                       color=color, label=f"{VARIANT_LABELS[variant]}, ours (dots: seeds)")
                 ax.plot(np.repeat(x[None], len(runs), 0).ravel(), values.ravel(), "k.", markersize=3)
-            ax.bar(x + 0.2, PAPER_TABLE1[variant][task], 0.2, color=colors[variant], alpha=0.35, hatch="//",
-                   label=f"{VARIANT_LABELS[variant]}, paper")
+            if variant in paper:
+                ax.bar(x + width, paper[variant][task], width, color=color, alpha=0.35, hatch="//",
+                       label=f"{VARIANT_LABELS[variant]}, paper")
         ax.set_xticks(subs)
         ax.set_xticklabels(sim_aloha.SUBTASKS[task])
         ax.set_ylim(0, 105)
         ax.set_title(task.replace("_", " "), fontsize=10)
     axes[0][0].set_ylabel("success (%), temporal ensembling")
     legend = {label: handle for ax in axes[0] for handle, label in zip(*ax.get_legend_handles_labels())}
-    fig.legend(legend.values(), legend.keys(), loc="lower center", ncol=4, fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.1, 1, 1))
-    fig.savefig(path, dpi=100)
+    fig.tight_layout()
+    fig.legend(legend.values(), legend.keys(), loc="upper center", bbox_to_anchor=(0.5, 0.02), fontsize=8,
+               ncol=4 if len(variants) < 3 else 2, frameon=False)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -925,20 +951,6 @@ def non_negative_int(text):
     value = int(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text}")
-    return value
-
-
-def non_negative_float(text):
-    value = float(text)
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
-
-
-def positive_float(text):
-    value = float(text)
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
     return value
 
 

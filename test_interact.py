@@ -27,7 +27,6 @@ from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, LoopTimer, SafetyFilter, 
                        unnormalize_gripper)
 
 
-
 def results_script(name):  # a diagnostic script of results/, imported as a module
     spec = importlib.util.spec_from_file_location(name, os.path.join(train_py.HERE, "results", f"{name}.py"))
     spec.loader.exec_module(module := importlib.util.module_from_spec(spec))
@@ -928,6 +927,7 @@ def test_eval_trace_holds_every_step_of_every_rollout_and_trace_summary_reads_it
     summary = trace_summary_py.summarize(tmp_path / "peg.jsonl")
     for arm in summary["arms"].values():
         assert arm["held"] == 3 and arm["median_mm"].max() < 5 and all(0.9 < s < 1.1 for s in arm["slopes"]), arm
+        assert arm["succeeded"] == [True] * 3 and arm["error_mm"].shape == (3, 3)  # per rollout, as it closes
     assert list(summary["arms"]) == ["left (socket)", "right (peg)"] and len(summary["touched"]["inserted"]) == 3
     touch = dict(zip(trace_summary_py.TOUCH_FIELDS, np.median(summary["touched"]["inserted"], 0)))
     assert abs(touch["tip_y"]) <= 5 and abs(touch["tip_z"]) <= 5, touch  # the hole leaves 4 mm; the script comes 3-5 low

@@ -811,8 +811,8 @@ def ablation_verdicts(cells, tasks):
 
 
 def write_tables(results):
-    """<results>/table1.md and table2.md (and table1.png with matplotlib) from the result files: a section
-    per recipe, Table 1 ACT against InterACT, Table 2 InterACT against its ablations."""
+    """<results>/table1.md and table2.md (and table1.png, table2.png with matplotlib) from the result files: a
+    section per recipe, Table 1 ACT against InterACT, Table 2 InterACT against its ablations."""
     cells = load_results(results)
     recipes = [r for r in ("cpu", "paper") if any(key[0] == r for key in cells)]
     tasks = [t for t in sim_aloha.TASKS if any(key[1] == t for key in cells)] or list(sim_aloha.TASKS)

@@ -49,7 +49,7 @@ def summarize(path):
     tool = lambda step, side, grip: iks[side].forward(np.array(step["qpos"][grip - 6:grip]))[0]  # (3,) in the world
     summary = {"episodes": len(episodes), "arms": {}, "touched": {"inserted": [], "not inserted": []}}
     for side, obj, grip, grasp_point in arms:
-        arm = summary["arms"][f"{side} ({obj})"] = {"held": 0, "closes_at": []}
+        arm = summary["arms"][f"{side} ({obj})"] = {"held": 0, "closes_at": [], "succeeded": []}
         tools, targets = [], []
         for steps in episodes.values():
             both_fingers = [sum(f"{side}/finger" in c and obj in c for c in s["contacts"]) == 2 for s in steps]
@@ -59,10 +59,11 @@ def summarize(path):
                 tools.append(tool(closing, side, grip))
                 targets.append(np.array(closing["objects"][obj][:3]) + grasp_point)
                 arm["closes_at"].append(closing["t"])
+                arm["succeeded"].append(sim_aloha.SUBTASKS[task][-1] in steps[-1]["subtasks"])  # the rollout, at its end
         if len(tools) >= 2:
             tools, targets = np.array(tools), np.array(targets)
             err = (tools - targets) * 1000  # (closed episodes, 3) mm
-            arm.update(mean_mm=err.mean(0), median_mm=np.median(np.abs(err), 0), max_mm=np.abs(err).max(0),
+            arm.update(error_mm=err, mean_mm=err.mean(0), median_mm=np.median(np.abs(err), 0), max_mm=np.abs(err).max(0),
                        slopes=[float(np.polyfit(targets[:, i], tools[:, i], 1)[0]) for i in (0, 1)])
     if task == "peg_insertion":
         peg_half_length = env.model.geom_size[sim_aloha.mujoco.mj_name2id(env.model, sim_aloha.mujoco.mjtObj.mjOBJ_GEOM, "peg")][0]

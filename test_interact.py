@@ -57,6 +57,13 @@ def batch(cfg, b=2, seed=0, n_cam=None):
     return qpos, images, actions, is_pad
 
 
+def tiny_model(model_cls=InterACT, b=2, **overrides):
+    """A tiny model (seed 0, in training mode), its config and a batch of b samples for it."""
+    cfg = tiny_config(**overrides)
+    torch.manual_seed(0)
+    return model_cls(cfg), cfg, batch(cfg, b)
+
+
 # ---------------------------------------------------------------------------------------------------
 # interact.py: configuration and shapes
 def test_paper_defaults_are_appendix_c():
@@ -84,17 +91,15 @@ def test_output_shapes(preset, model_cls):
 
 # ---------------------------------------------------------------------------------------------------
 # Information flow between arms (Sec. 3, Table 2 ablations)
-def arm_outputs_change(cfg, change_arm):
+def arm_outputs_change(change_arm, **ablations):
     """Does changing one arm's joints change the OTHER arm's predicted actions?"""
-    torch.manual_seed(0)
-    model = InterACT(cfg).eval()
-    qpos, images, _, _ = batch(cfg)
+    model, cfg, (qpos, images, _, _) = tiny_model(**ablations)
     j = cfg.arm_dim
     own, other = (slice(0, j), slice(j, 2 * j)) if change_arm == 1 else (slice(j, 2 * j), slice(0, j))
     moved = qpos.clone()
     moved[:, own] += 1.0
     with torch.no_grad():
-        change = (model(qpos, images)[0] - model(moved, images)[0]).abs()  # (B, k, A)
+        change = (model.eval()(qpos, images)[0] - model(moved, images)[0]).abs()  # (B, k, A)
     assert change[..., own].max() > 1e-4  # its own arm does react
     return change[..., other].max().item() > 1e-5
 
@@ -102,35 +107,24 @@ def arm_outputs_change(cfg, change_arm):
 ABLATIONS_OFF = dict(cls_to_decoder=False, cross_segment=False, sync_block=False)
 
 
+@pytest.mark.parametrize("only", [None, "cls_to_decoder", "cross_segment", "sync_block"])
 @pytest.mark.parametrize("change_arm", [1, 2])
-def test_arms_independent_with_all_ablations_off(change_arm):
-    assert not arm_outputs_change(tiny_config(**ABLATIONS_OFF), change_arm)
-
-
-@pytest.mark.parametrize("only", ["cls_to_decoder", "cross_segment", "sync_block"])
-@pytest.mark.parametrize("change_arm", [1, 2])
-def test_each_component_alone_connects_the_arms(only, change_arm):
-    assert arm_outputs_change(tiny_config(**{**ABLATIONS_OFF, only: True}), change_arm)
+def test_the_arms_are_independent_with_all_three_off_and_each_alone_connects_them(only, change_arm):
+    assert arm_outputs_change(change_arm, **{**ABLATIONS_OFF, **({only: True} if only else {})}) == (only is not None)
 
 
 @pytest.mark.parametrize("ablations", [ABLATIONS_OFF, {}])
 def test_image_reaches_both_arms(ablations):
-    cfg = tiny_config(**ablations)
-    torch.manual_seed(0)
-    model = InterACT(cfg).eval()
-    qpos, images, _, _ = batch(cfg)
+    model, cfg, (qpos, images, _, _) = tiny_model(**ablations)
     with torch.no_grad():
-        change = (model(qpos, images)[0] - model(qpos, images.flip(-1))[0]).abs()  # (B, k, A)
+        change = (model.eval()(qpos, images)[0] - model(qpos, images.flip(-1))[0]).abs()  # (B, k, A)
     assert change[..., :cfg.arm_dim].max() > 1e-5 and change[..., cfg.arm_dim:].max() > 1e-5
 
 
 def test_segment_wise_layer_does_not_mix_segments():
     """Without cross-segment layers the arm1 segment's encoder output ignores arm2's joints."""
-    cfg = tiny_config(cross_segment=False)
-    torch.manual_seed(0)
-    model = InterACT(cfg).eval()
-    qpos, images, _, _ = batch(cfg)
-    visual, pos = model.visual(images)
+    model, cfg, (qpos, images, _, _) = tiny_model(cross_segment=False)
+    visual, pos = model.eval().visual(images)
     with torch.no_grad():
         e1, e2 = model.encoder(qpos, visual, pos), model.encoder(qpos + (torch.arange(14) >= cfg.arm_dim), visual, pos)
     assert torch.equal(e1["arm1"][0], e2["arm1"][0]) and torch.equal(e1["cls_arm1"][0], e2["cls_arm1"][0])
@@ -142,11 +136,9 @@ def test_segment_wise_layer_does_not_mix_segments():
 @pytest.mark.parametrize("model_cls", [InterACT, ACT])
 @pytest.mark.parametrize("use_cvae, backbone_layers", [(True, 4), (False, 3)])
 def test_every_parameter_gets_gradient(model_cls, use_cvae, backbone_layers):
-    cfg = tiny_config(dropout=0.0, use_cvae=use_cvae, backbone_layers=backbone_layers, act_backbone_layers=backbone_layers)
-    torch.manual_seed(0)
-    model = model_cls(cfg)
-    _, losses = model(*batch(cfg))
-    losses["loss"].backward()
+    model, _, data = tiny_model(model_cls, dropout=0.0, use_cvae=use_cvae, backbone_layers=backbone_layers,
+                                act_backbone_layers=backbone_layers)
+    model(*data)[1]["loss"].backward()
     dead = [n for n, p in model.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
     assert not dead, f"parameters without gradient: {dead}"
     assert any(".layer4." in n for n, _ in model.named_parameters()) == (backbone_layers == 4)
@@ -155,11 +147,8 @@ def test_every_parameter_gets_gradient(model_cls, use_cvae, backbone_layers):
 
 
 def test_without_cvae_the_loss_is_l1_and_z_has_no_token():
-    cfg = tiny_config(dropout=0.0, use_cvae=False)
-    torch.manual_seed(0)
-    model = InterACT(cfg)
+    model, _, (qpos, images, actions, is_pad) = tiny_model(dropout=0.0, use_cvae=False)
     assert model.cvae_encoder is None and not any("latent" in n for n, _ in model.named_parameters())
-    qpos, images, actions, is_pad = batch(cfg)
     a_hat, losses = model(qpos, images, actions, is_pad)
     assert losses["kl"].item() == 0 and torch.equal(losses["loss"], losses["l1"])
     torch.testing.assert_close(model.eval()(qpos, images)[0], model(qpos, images, actions, is_pad)[0])  # no noise
@@ -172,11 +161,8 @@ def test_without_cvae_the_loss_is_l1_and_z_has_no_token():
 ])
 def test_record_attention_groups_sum_to_one_and_change_nothing(ablations, groups):
     from interact import record_attention
-    cfg = tiny_config(dropout=0.0, **ablations)
-    torch.manual_seed(0)
-    model = InterACT(cfg).eval()
-    qpos, images, _, _ = batch(cfg, b=3)
-    plain, _ = model(qpos, images)
+    model, cfg, (qpos, images, _, _) = tiny_model(b=3, dropout=0.0, **ablations)
+    plain, _ = model.eval()(qpos, images)
     with record_attention(model) as rec:
         recorded, _ = model(qpos, images)
     torch.testing.assert_close(recorded, plain, rtol=1e-5, atol=1e-6)  # recording does not change outputs
@@ -191,16 +177,11 @@ def test_record_attention_groups_sum_to_one_and_change_nothing(ablations, groups
             model(qpos, images)
         assert not torch.allclose(rec2["arm1"]["other_cls"], rec["arm1"]["other_cls"])
     assert model.decoder.recording is None  # off after the block
-    with pytest.raises(ValueError, match="needs an InterACT model"):
-        with record_attention(ACT(cfg)):
-            pass
+    pytest.raises(ValueError, record_attention(ACT(cfg)).__enter__).match("needs an InterACT model")
 
 
 def test_own_joint_dropout_cuts_a_hidden_arms_state_off_from_every_output():
-    cfg = tiny_config(dropout=0.0, use_cvae=False, own_joint_dropout=0.5)
-    torch.manual_seed(0)
-    model = InterACT(cfg).train()
-    qpos, images, _, _ = batch(cfg, b=64)
+    model, cfg, (qpos, images, _, _) = tiny_model(b=64, dropout=0.0, use_cvae=False, own_joint_dropout=0.5)
     moved = qpos.clone()
     moved[:, :cfg.arm_dim] += 1.0  # arm1's joints
 
@@ -273,8 +254,7 @@ def test_dropout_keeps_1_minus_p_and_scales_the_kept():
 
 
 def test_kl_closed_form():
-    mu = torch.tensor([[1.0, 2.0]])
-    logvar = torch.tensor([[0.0, math.log(4.0)]])
+    mu, logvar = torch.tensor([[1.0, 2.0]]), torch.tensor([[0.0, math.log(4.0)]])
     # KL = 1/2 sum(sigma^2 + mu^2 - 1 - log sigma^2) = 1/2 [(1 + 1 - 1 - 0) + (4 + 4 - 1 - log 4)]
     expected = 0.5 * ((1 + 1 - 1) + (4 + 4 - 1 - math.log(4.0)))
     assert kl_divergence(mu, logvar).item() == pytest.approx(expected, rel=1e-6)
@@ -282,10 +262,7 @@ def test_kl_closed_form():
 
 
 def test_l1_ignores_padded_steps_and_divides_by_valid_entries():
-    cfg = tiny_config(dropout=0.0)
-    torch.manual_seed(0)
-    model = InterACT(cfg)
-    qpos, images, actions, is_pad = batch(cfg)
+    model, cfg, (qpos, images, actions, is_pad) = tiny_model(dropout=0.0)
     torch.manual_seed(1)
     a_hat, losses = model(qpos, images, actions, is_pad)
     torch.manual_seed(1)
@@ -299,10 +276,7 @@ def test_l1_ignores_padded_steps_and_divides_by_valid_entries():
 
 @pytest.mark.parametrize("model_cls", [InterACT, ACT])
 def test_one_batch_overfits(model_cls):
-    cfg = tiny_config(dropout=0.0, image_size=(32, 32))
-    torch.manual_seed(0)
-    model = model_cls(cfg)
-    data = batch(cfg, b=2)
+    model, _, data = tiny_model(model_cls, dropout=0.0, image_size=(32, 32))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     first = None
     for step in range(300):  # stops as soon as the loss is 10x down
@@ -320,10 +294,8 @@ def test_one_batch_overfits(model_cls):
 # Run time: ensembling, chunk execution, policy, checkpoints
 def test_temporal_ensembling_matches_hand_computation():
     ens = TemporalEnsembler(chunk_size=3, m=0.5)
-    c0 = torch.tensor([[[1.0], [2.0], [3.0]]])  # (B=1, k=3, A=1) predicted at t = 0
-    c1 = torch.tensor([[[10.0], [20.0], [30.0]]])  # at t = 1
-    c2 = torch.tensor([[[100.0], [200.0], [300.0]]])  # at t = 2
-    c3 = torch.tensor([[[1000.0], [2000.0], [3000.0]]])  # at t = 3
+    # chunks (B=1, k=3, A=1) predicted at t = 0..3: c0 = (1, 2, 3), c1 = (10, 20, 30), ..., c3 = (1000, 2000, 3000)
+    c0, c1, c2, c3 = (torch.tensor([1.0, 2.0, 3.0]).view(1, 3, 1) * 10 ** t for t in range(4))
     w0, w1, w2 = 1.0, math.exp(-0.5), math.exp(-1.0)  # i = 0 is the oldest prediction
     step = lambda chunk: ens.add(chunk) or ens.next()  # one query, one action
     assert step(c0).item() == pytest.approx(1.0)
@@ -482,10 +454,8 @@ def test_ridge_r2_known_answers():
 # ---------------------------------------------------------------------------------------------------
 # Bad input
 def test_bad_inputs_raise_naming_the_shape():
-    cfg = tiny_config()
-    model = InterACT(cfg).eval()
-    policy = Policy(model)
-    qpos, images, actions, is_pad = batch(cfg)
+    model, _, (qpos, images, actions, is_pad) = tiny_model()
+    policy = Policy(model.eval())
     frame = np.zeros((64, 64, 3), np.uint8)
     for call, message in [
         (lambda: model(qpos[:, :12], images), r"qpos must be \(B, 14\), got \(2, 12\)"),
@@ -717,7 +687,7 @@ def test_probe_command_on_a_checkpoint(tmp_path, demo_dir, capsys):
     assert report["follow"]["right (cube)"]["n"] <= 1 and "interact: {" in capsys.readouterr().out
 
 
-def test_collect_writes_successful_episodes_in_act_layout(demo_dir):
+def test_collected_episodes_succeed_and_round_trip_as_act_folders_and_as_acts_hdf5(tmp_path, demo_dir):
     files = recordings.episode_files(demo_dir)
     ep = recordings.read_episode(files[0])
     assert len(files) == 2 and set(ep) == {"observations/qpos", "observations/qvel", "observations/images/top", "action", "sim"}
@@ -727,10 +697,6 @@ def test_collect_writes_successful_episodes_in_act_layout(demo_dir):
     env = AlohaEnv("transfer_cube", cameras=())  # replaying the actions from the seed succeeds: only successes are kept
     env.reset(seed=int(os.path.basename(files[0])[8:14]))
     assert [env.step(a) for a in ep["action"]][-1][-1]["success"]
-
-
-def test_episode_files_round_trip_as_folders_and_as_acts_hdf5(tmp_path, demo_dir):
-    ep = recordings.read_episode(recordings.episode_files(demo_dir)[0])
     path = str(tmp_path / "copy")
     recordings.write_episode(path, ep)
     assert os.path.isfile(os.path.join(path, "observations", "images", "top.npy"))  # ACT's tree, as folders
@@ -850,15 +816,13 @@ def test_cosine_schedule_decays_the_learning_rate_and_resumes_where_it_was_kille
     assert not torch.equal(constant["model"]["model.head.weight"], a["model"]["model.head.weight"])  # it did decay
 
 
-def test_eval_reports_every_subtask_and_rejects_bad_checkpoints(tmp_path, demo_dir, capsys):
-    ckpt = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "act"), steps=2, preset="tiny")
-    res = train_py.evaluate(ckpt, episodes=1, mode="chunk", episode_len=20, out=str(tmp_path / "e.json"), quiet=True)
-    assert set(res["success"]) == {"touch", "lift", "transfer"}
-    assert json.load(open(tmp_path / "e.json"))["success"] == res["success"]
-    truncated = tmp_path / "truncated.pt"
-    truncated.write_bytes(open(ckpt, "rb").read()[:1000])
-    for bad in (str(truncated), str(tmp_path / "missing.pt")):
-        with pytest.raises(train_py.CommandError) as exc:  # a library call raises; only main() exits
+def test_eval_refuses_a_missing_truncated_or_foreign_checkpoint_in_one_line(tmp_path, capsys):
+    torch.save({"step": 1}, tmp_path / "foreign.pt")  # a torch file, but not a checkpoint of this project
+    (tmp_path / "truncated.pt").write_bytes((tmp_path / "foreign.pt").read_bytes()[:100])  # as if killed while saving
+    for name, message in (("foreign.pt", "is not a checkpoint of this project"), ("truncated.pt", "cannot read checkpoint"),
+                          ("missing.pt", "does not exist")):
+        bad = str(tmp_path / name)
+        with pytest.raises(train_py.CommandError, match=message) as exc:  # a library call raises; only main() exits
             train_py.evaluate(bad, episodes=1)
         assert "\n" not in str(exc.value) and bad in str(exc.value)
         err = cli_error(["eval", "--ckpt", bad], capsys)
@@ -875,7 +839,9 @@ def test_batched_rollouts_equal_one_at_a_time(tmp_path, demo_dir, mode):
         assert a.shape == (25, 14)
         np.testing.assert_allclose(a, b, atol=1e-4, rtol=0)
     assert not np.allclose(batched["actions"][0], batched["actions"][1])  # different seeds, different episodes
-    detail = json.load(open(tmp_path / "e.json"))["per_episode"]
+    written = json.load(open(tmp_path / "e.json"))
+    assert set(batched["success"]) == {"touch", "lift", "transfer"} and written["success"] == batched["success"]
+    detail = written["per_episode"]
     assert [d["seed"] for d in detail] == [train_py.EVAL_SEED_OFFSET + i for i in range(3)]
     assert all(set(d["subtasks"]) == {"touch", "lift", "transfer"} and d["steps"] == 25 for d in detail)
 
@@ -1083,15 +1049,13 @@ def test_loader_workers_give_the_same_batches(demo_dir):
 
 
 def test_streaming_stats_equal_numpy():
-    rng = np.random.default_rng(0)
-    parts = [rng.normal(3, 2, size=(n, 14)) for n in (5, 40, 17)]
+    parts = [np.random.default_rng(n).normal(3, 2, size=(n, 14)) for n in (5, 40, 17)]
     stats = recordings.RunningStats()
     for p in parts:
         stats.add(p)
     mean, std = stats.mean_std()
-    allx = np.concatenate(parts)
-    np.testing.assert_allclose(mean, allx.mean(0), rtol=1e-6)
-    np.testing.assert_allclose(std, allx.std(0), rtol=1e-5)
+    np.testing.assert_allclose(mean, np.concatenate(parts).mean(0), rtol=1e-6)
+    np.testing.assert_allclose(std, np.concatenate(parts).std(0), rtol=1e-5)
 
 
 def test_resize_images_is_area_averaging():
@@ -1298,20 +1262,15 @@ def test_ddp_two_processes_gloo(tmp_path, demo_dir):
     assert "batch 8 x 2" in proc.stdout  # two ranks
 
 
-def test_readme_python_blocks_run(tmp_path, monkeypatch):
-    here = os.path.dirname(os.path.abspath(__file__))
-    blocks = re.findall(r"```python\n(.*?)```", open(os.path.join(here, "README.md")).read(), re.S)
-    assert blocks, "README.md has no ```python block"
-    monkeypatch.chdir(tmp_path)  # a block that writes files writes them here
-    for i, block in enumerate(blocks):
-        exec(compile(block, f"README.md, python block {i + 1}", "exec"), {})
-
-
-def test_readme_commands_parse_and_the_manual_stays_short():
-    here = os.path.dirname(os.path.abspath(__file__))
-    text = open(os.path.join(here, "README.md")).read()
+def test_readme_python_blocks_run_its_commands_parse_and_the_manual_stays_short(tmp_path, monkeypatch):
+    text = open(os.path.join(train_py.HERE, "README.md")).read()
     assert len(text.splitlines()) <= 300
     blocks = re.findall(r"^```(\w*)\n(.*?)^```$", text, re.S | re.M)  # (language, body), fences paired in order
+    python = [body for language, body in blocks if language == "python"]
+    assert python, "README.md has no ```python block"
+    monkeypatch.chdir(tmp_path)  # a block that writes files writes them here
+    for i, block in enumerate(python):
+        exec(compile(block, f"README.md, python block {i + 1}", "exec"), {})
     lines = [l.split("#")[0].strip() for language, body in blocks if not language for l in body.splitlines()]
     commands = [l for l in lines if l.startswith("python train.py")]
     assert len(commands) >= 8

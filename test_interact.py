@@ -878,14 +878,16 @@ def test_eval_trace_holds_every_step_of_every_rollout_and_trace_summary_reads_it
         assert set(mine[-1]["subtasks"]) == {k for k, v in res["per_episode"][i]["subtasks"].items() if v}
         assert set(mine[0]["objects"]) == {"cube"} and len(mine[0]["objects"]["cube"]) == 7
     assert len({tuple(s["objects"]["cube"][:2]) for s in steps if s["t"] == 1}) == 3  # each episode its seed's cube
-    # results/trace_summary.py on a trace of 3 scripted Peg Insertion demonstrations: each arm holds its object,
-    # closes within a few mm of the grasp point, its reach follows the object (slope 1); every peg goes in, its
-    # tip about level with the socket's axis, each object about where the script grasps it, nothing turned
-    env = envs["peg_insertion"]
+    # results/trace_summary.py on a trace of 3 scripted Peg Insertion demonstrations and one rollout that holds
+    # still: each arm holds its object, closes within a few mm of the grasp point, its reach follows the object
+    # (slope 1); every peg goes in, its tip about level with the socket's axis, each object about where the
+    # script grasps it, nothing turned; the still rollout never closes, its tools above the objects
+    env, still = envs["peg_insertion"], sim_aloha.START_POSE.copy()
+    still[list(sim_aloha.GRIPPER_INDICES)] = 1.0  # grippers open
     with open(tmp_path / "peg.jsonl", "w") as f:
-        for seed in range(3):
+        for seed in range(4):
             obs, _ = env.reset(seed=seed)
-            policy = scripted_policy(env)
+            policy = scripted_policy(env) if seed < 3 else (lambda obs: still)
             for t in range(1, 281):
                 action = policy(obs)
                 obs, _, _, _, info = env.step(action)
@@ -894,12 +896,14 @@ def test_eval_trace_holds_every_step_of_every_rollout_and_trace_summary_reads_it
     for arm in summary["arms"].values():
         assert arm["held"] == 3 and arm["median_mm"].max() < 5 and all(0.9 < s < 1.1 for s in arm["slopes"]), arm
         assert arm["succeeded"] == [True] * 3 and arm["error_mm"].shape == (3, 3)  # per rollout, as it closes
+        (distance, _, _, dz), = arm["never_closed"]
+        assert distance > 50 and dz > 50, arm["never_closed"]
     assert list(summary["arms"]) == ["left (socket)", "right (peg)"] and len(summary["touched"]["inserted"]) == 3
     touch = dict(zip(trace_summary_py.TOUCH_FIELDS, np.median(summary["touched"]["inserted"], 0)))
     assert abs(touch["tip_y"]) <= 5 and abs(touch["tip_z"]) <= 5, touch  # the hole leaves 4 mm; the script comes 3-5 low
     assert abs(touch["peg_below"] - 10) <= 2 and abs(touch["socket_below"] - 15) <= 2 and abs(touch["tools_dz"] + 5) <= 2
     assert max(touch["peg_turned"], touch["socket_turned"]) < 10, touch
-    assert trace_summary_py.report(summary)[2].startswith("inserted: 3/3; peg tip off the socket's axis")
+    assert trace_summary_py.report(summary)[2].startswith("inserted: 3/4; peg tip off the socket's axis")
 
 
 def test_attention_phases_cut_at_the_subtasks_and_summarize_across_rollouts():

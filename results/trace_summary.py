@@ -5,9 +5,10 @@ Peg Insertion entries):
 For each arm that picks an object from the table (peg insertion: both; transfer cube: the right, which
 picks the cube), over the trace's rollouts: in how many its fingers both held its object for 50+ steps; the
 tool's distance from the scripted demonstrations' grasp point at the step its gripper command first closes
-(< 0.5; the arm's pose as that step leaves it): its mean (a bias), median size and that step; and how the
+(< 0.5; the arm's pose as that step leaves it): its mean (a bias), median size and that step; how the
 tool's x and y there follow the object's across the rollouts (least-squares slope: 1 follows the object, 0
-goes to the same place wherever it lies).
+goes to the same place wherever it lies); and, in the rollouts whose gripper never closes, how near the
+grasp point the tool ever came.
 Then, for peg insertion, over the rollouts whose peg touched the socket, apart for those that inserted and
 those that did not: where the peg's tip was at the first touch, from the socket's axis (the hole leaves it
 4 mm either way); how far each object sat below its tool then (the demonstrations' grasp: the peg 10 mm,
@@ -49,7 +50,7 @@ def summarize(path):
     tool = lambda step, side, grip: iks[side].forward(np.array(step["qpos"][grip - 6:grip]))[0]  # (3,) in the world
     summary = {"episodes": len(episodes), "arms": {}, "touched": {"inserted": [], "not inserted": []}}
     for side, obj, grip, grasp_point in arms:
-        arm = summary["arms"][f"{side} ({obj})"] = {"held": 0, "closes_at": [], "succeeded": []}
+        arm = summary["arms"][f"{side} ({obj})"] = {"held": 0, "closes_at": [], "succeeded": [], "never_closed": []}
         tools, targets = [], []
         for steps in episodes.values():
             both_fingers = [sum(f"{side}/finger" in c and obj in c for c in s["contacts"]) == 2 for s in steps]
@@ -60,6 +61,10 @@ def summarize(path):
                 targets.append(np.array(closing["objects"][obj][:3]) + grasp_point)
                 arm["closes_at"].append(closing["t"])
                 arm["succeeded"].append(sim_aloha.SUBTASKS[task][-1] in steps[-1]["subtasks"])  # the rollout, at its end
+            else:  # how near the grasp point its tool ever came: (distance, x, y, z) mm at the nearest step
+                off = [tool(s, side, grip) - np.array(s["objects"][obj][:3]) - grasp_point for s in steps]
+                nearest = 1000 * off[int(np.argmin(np.linalg.norm(off, axis=1)))]
+                arm["never_closed"].append([float(np.linalg.norm(nearest)), *nearest.tolist()])
         if len(tools) >= 2:
             tools, targets = np.array(tools), np.array(targets)
             err = (tools - targets) * 1000  # (closed episodes, 3) mm
@@ -91,6 +96,9 @@ def report(summary):
             line += (f"; x y z error at closing, mean mm {arm['mean_mm'].round(0).tolist()}; |x| |y| |z| error at closing, "
                      f"median mm {arm['median_mm'].round(0).tolist()}, max {arm['max_mm'].round(0).tolist()}; closes at "
                      f"steps {min(arm['closes_at'])}-{max(arm['closes_at'])}; slope x, y {np.round(arm['slopes'], 2).tolist()}")
+        if arm["never_closed"]:
+            line += (f"; never closed in {len(arm['never_closed'])}, its tool at its nearest to the grasp point "
+                     f"(mm: distance; x, y, z): {np.round(arm['never_closed']).astype(int).tolist()}")
         lines.append(line)
     for group, rows in summary["touched"].items():
         if rows:

@@ -1251,7 +1251,8 @@ def test_every_variant_trains_the_model_its_name_says(tmp_path, monkeypatch):
         assert kw["policy_name"] == policy and kw["recipe"] == "cpu", variant
         assert {k: kw.get(k, False) for k in switches_named} == {k: switches.get(k, False) for k in switches_named}
         assert kw.get("overrides", {}) == switches.get("overrides", {})
-    assert built[next(k for k in built if os.sep + "no_joint_dropout" + os.sep in k)]["overrides"] == {"own_joint_dropout": 0.0}
+    overrides = {v: built[next(k for k in built if os.sep + v + os.sep in k)]["overrides"] for v in ("no_joint_dropout", "stride_32")}
+    assert overrides == {"no_joint_dropout": {"own_joint_dropout": 0.0}, "stride_32": {"backbone_layers": 4}}
 
 
 def test_ddp_two_processes_gloo(tmp_path, demo_dir):

@@ -1120,7 +1120,7 @@ def table_row(text, label):  # the cells of the Markdown row that starts with la
     return [c.strip() for c in line.strip().strip("|").split("|")]
 
 
-def test_tables_are_built_from_result_files(tmp_path):
+def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     write_result(tmp_path, "transfer_cube", "act", 0, (80, 60, 40))
     write_result(tmp_path, "transfer_cube", "act", 1, (90, 70, 60), precision="bf16")
     write_result(tmp_path, "transfer_cube", "act", 2, (100, 80, 50), chunk=(10, 10, 10))
@@ -1129,9 +1129,21 @@ def test_tables_are_built_from_result_files(tmp_path):
     write_result(tmp_path, "transfer_cube", "no_sync", 1, (70, 40, 30))
     write_result(tmp_path, "peg_insertion", "no_cls", 0, (80, 60, 20))
     write_result(tmp_path, "transfer_cube", "act", 0, (10, 10, 10), recipe="paper")
-    for seed, other_cls in ((0, 0.2), (1, 0.4)):  # Figure 2's across-episode phases
+    for seed, other_cls in ((0, 0.2), (1, 0.4)):  # Figure 2's across-episode phases, the arms' groups in two orders
+        groups = {"other_cls": [other_cls, 0.1, 50], "visual_cls": [0.1, 0.1, 50], "visual": [0.7, 0.1, 50]}
         write_result(tmp_path, "transfer_cube", "interact", seed, (90, 80, 60 + 10 * seed), attention_phases={"to touch": {
-            arm: {"other_cls": [other_cls, 0.1, 50], "visual_cls": [0.1, 0.1, 50], "visual": [0.7, 0.1, 50]} for arm in ("arm1", "arm2")}})
+            "arm1": groups, "arm2": dict(reversed(groups.items()))}})
+    colours = {}  # each group's line colour in every panel of figure2.png
+    if importlib.util.find_spec("matplotlib"):
+        import matplotlib.axes
+        real_errorbar = matplotlib.axes.Axes.errorbar
+
+        def errorbar(ax, *args, **kw):  # (bar plots' error bars come through here too, without a line or label)
+            lines = real_errorbar(ax, *args, **kw)
+            if lines.lines[0] is not None:
+                colours.setdefault(kw["label"], set()).add(lines.lines[0].get_color())
+            return lines
+        monkeypatch.setattr(matplotlib.axes.Axes, "errorbar", errorbar)
     os.makedirs(tmp_path / "archive" / "transfer_cube" / "act")  # not a recipe: not read
     json.dump({"task": "transfer_cube"}, open(tmp_path / "archive" / "transfer_cube" / "act" / "seed0.json", "w"))
     paths = train_py.write_tables(str(tmp_path))
@@ -1155,6 +1167,8 @@ def test_tables_are_built_from_result_files(tmp_path):
     assert os.path.exists(tmp_path / "table2.png") == (importlib.util.find_spec("matplotlib") is not None)  # its plot
     figure2 = open(paths["figure2"]).read()  # other_cls (0.2 + 0.4) / 2, CLS tokens in all 0.3 + 0.1
     assert "| transfer_cube | to touch | 0.40 ± 0.14 | 0.40 ± 0.14 | 2 / 100 |" in figure2
+    assert all(len(c) == 1 for c in colours.values()), colours  # a group is one colour in both arms' panels
+    assert len(colours) == 3 or not importlib.util.find_spec("matplotlib")
 
 
 def test_experiment_resumes_after_a_kill_and_refuses_a_result_of_other_settings(tmp_path, monkeypatch):

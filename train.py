@@ -887,10 +887,12 @@ def write_figure2(cells, tasks, results, recipe="cpu"):
         fig, axes = plt.subplots(len(figure), 2, figsize=(9, 2.8 * len(figure)), squeeze=False)
         for (task, (runs, phases)), row in zip(figure.items(), axes):
             for ax, arm in zip(row, ("arm1", "arm2")):
-                for group in runs[0]["attention_phases"][phases[0]][arm]:
+                for colour, group in enumerate(("latent", "own_joints", "other_cls", "visual_cls", "visual")):
+                    if group not in runs[0]["attention_phases"][phases[0]][arm]:
+                        continue  # the group's colour is the same in every panel, whatever the dicts' order
                     values = [[r["attention_phases"][p][arm][group] for r in runs if p in r["attention_phases"]]
                               for p in phases]  # per phase: [mean, std, n] of each seed
-                    ax.errorbar(range(len(phases)), [np.mean([v[0] for v in vs]) for vs in values],
+                    ax.errorbar(range(len(phases)), [np.mean([v[0] for v in vs]) for vs in values], color=f"C{colour}",
                                 yerr=[np.mean([v[1] for v in vs]) for vs in values], marker="o", capsize=3, label=group)
                 ax.set_xticks(range(len(phases)))
                 ax.set_xticklabels(phases, fontsize=8)

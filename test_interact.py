@@ -107,10 +107,10 @@ def arm_outputs_change(change_arm, **ablations):
 ABLATIONS_OFF = dict(cls_to_decoder=False, cross_segment=False, sync_block=False)
 
 
-@pytest.mark.parametrize("only", [None, "cls_to_decoder", "cross_segment", "sync_block"])
+@pytest.mark.parametrize("on", [(), ("cls_to_decoder",), ("cross_segment",), ("sync_block",)])
 @pytest.mark.parametrize("change_arm", [1, 2])
-def test_the_arms_are_independent_with_all_three_off_and_each_alone_connects_them(only, change_arm):
-    assert arm_outputs_change(change_arm, **{**ABLATIONS_OFF, **({only: True} if only else {})}) == (only is not None)
+def test_the_arms_are_independent_with_all_three_off_and_each_alone_connects_them(on, change_arm):
+    assert arm_outputs_change(change_arm, **{**ABLATIONS_OFF, **dict.fromkeys(on, True)}) == bool(on)
 
 
 @pytest.mark.parametrize("ablations", [ABLATIONS_OFF, {}])
@@ -177,7 +177,9 @@ def test_record_attention_groups_sum_to_one_and_change_nothing(ablations, groups
             model(qpos, images)
         assert not torch.allclose(rec2["arm1"]["other_cls"], rec["arm1"]["other_cls"])
     assert model.decoder.recording is None  # off after the block
-    pytest.raises(ValueError, record_attention(ACT(cfg)).__enter__).match("needs an InterACT model")
+    with pytest.raises(ValueError, match="needs an InterACT model"):
+        with record_attention(ACT(cfg)):
+            pass
 
 
 def test_own_joint_dropout_cuts_a_hidden_arms_state_off_from_every_output():
@@ -1053,13 +1055,15 @@ def test_loader_workers_give_the_same_batches(demo_dir):
 
 
 def test_streaming_stats_equal_numpy():
-    parts = [np.random.default_rng(n).normal(3, 2, size=(n, 14)) for n in (5, 40, 17)]
+    rng = np.random.default_rng(0)
+    parts = [rng.normal(3, 2, size=(n, 14)) for n in (5, 40, 17)]
     stats = recordings.RunningStats()
     for p in parts:
         stats.add(p)
     mean, std = stats.mean_std()
-    np.testing.assert_allclose(mean, np.concatenate(parts).mean(0), rtol=1e-6)
-    np.testing.assert_allclose(std, np.concatenate(parts).std(0), rtol=1e-5)
+    allx = np.concatenate(parts)
+    np.testing.assert_allclose(mean, allx.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(std, allx.std(0), rtol=1e-5)
 
 
 def test_resize_images_is_area_averaging():
@@ -1259,14 +1263,14 @@ def test_every_variant_trains_the_model_its_name_says(tmp_path, monkeypatch):
     monkeypatch.setattr(train_py, "load_checkpoint", lambda path: {"step": 0, "config": {}, "training": {}})
     train_py.experiment(tasks=("slot_insertion",), variants=tuple(train_py.VARIANTS), steps=1, results=str(tmp_path / "r"),
                         out=str(tmp_path), demos=2, eval_episodes=1, smoke=True)
-    switches_named = ("no_cls", "no_cross_segment", "no_sync")
+    switches_named, trained = ("no_cls", "no_cross_segment", "no_sync"), {}
     for variant, (policy, switches) in train_py.VARIANTS.items():
-        kw = next(v for k, v in built.items() if os.sep + variant + os.sep in k)
+        kw = trained[variant] = next(v for k, v in built.items() if os.sep + variant + os.sep in k)
         assert kw["policy_name"] == policy and kw["recipe"] == "cpu", variant
         assert {k: kw.get(k, False) for k in switches_named} == {k: switches.get(k, False) for k in switches_named}
         assert kw.get("overrides", {}) == switches.get("overrides", {})
-    overrides = {v: built[next(k for k in built if os.sep + v + os.sep in k)]["overrides"] for v in ("no_joint_dropout", "stride_32")}
-    assert overrides == {"no_joint_dropout": {"own_joint_dropout": 0.0}, "stride_32": {"backbone_layers": 4}}
+    assert trained["no_joint_dropout"]["overrides"] == {"own_joint_dropout": 0.0}  # known answers, not the table's
+    assert trained["stride_32"]["overrides"] == {"backbone_layers": 4}
 
 
 def test_ddp_two_processes_gloo(tmp_path, demo_dir):

@@ -31,7 +31,7 @@ import recordings
 import sim_aloha
 from recordings import (DatasetError, EpisodeData, batches, episode_files, first_line, open_episode, step_seed,
                       write_episode)
-from interact import (MODELS, InterACT, InterACTConfig, Policy, atomic_save,
+from interact import (MODELS, InterACT, InterACTConfig, MultiArmDecoder, Policy, atomic_save,
                       load_policy, load_torchvision_resnet18, record_attention)
 
 HERE = os.path.dirname(os.path.abspath(__file__))  # the repository's top: results/ is beside train.py
@@ -887,9 +887,10 @@ def write_figure2(cells, tasks, results, recipe="cpu"):
         fig, axes = plt.subplots(len(figure), 2, figsize=(9, 2.8 * len(figure)), squeeze=False)
         for (task, (runs, phases)), row in zip(figure.items(), axes):
             for ax, arm in zip(row, ("arm1", "arm2")):
-                for colour, group in enumerate(("latent", "own_joints", "other_cls", "visual_cls", "visual")):
+                # the groups in arm1's memory order, each its colour in every panel, whatever order a dict has
+                for colour, group in enumerate(("latent", *MultiArmDecoder.ARM_MEMORY["arm1"].values())):
                     if group not in runs[0]["attention_phases"][phases[0]][arm]:
-                        continue  # the group's colour is the same in every panel, whatever the dicts' order
+                        continue
                     values = [[r["attention_phases"][p][arm][group] for r in runs if p in r["attention_phases"]]
                               for p in phases]  # per phase: [mean, std, n] of each seed
                     ax.errorbar(range(len(phases)), [np.mean([v[0] for v in vs]) for vs in values], color=f"C{colour}",

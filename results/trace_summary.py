@@ -48,6 +48,7 @@ def summarize(path):
             for side, obj, point in sim_aloha.PICKS[task]]
     iks = {side: sim_aloha.ArmIK(env, side) for side, *_ in arms}
     tool = lambda step, side, grip: iks[side].forward(np.array(step["qpos"][grip - 6:grip]))[0]  # (3,) in the world
+    target = lambda step, obj, point: np.array(step["objects"][obj][:3]) + point  # (3,): the grasp point, in the world
     summary = {"episodes": len(episodes), "arms": {}, "touched": {"inserted": [], "not inserted": []}}
     for side, obj, grip, grasp_point in arms:
         arm = summary["arms"][f"{side} ({obj})"] = {"held": 0, "closes_at": [], "succeeded": [], "never_closed": []}
@@ -58,11 +59,11 @@ def summarize(path):
             closing = next((s for s in steps if s["action"][grip] < 0.5), None)
             if closing is not None:  # (a gripper that never closes has no reach to measure)
                 tools.append(tool(closing, side, grip))
-                targets.append(np.array(closing["objects"][obj][:3]) + grasp_point)
+                targets.append(target(closing, obj, grasp_point))
                 arm["closes_at"].append(closing["t"])
                 arm["succeeded"].append(sim_aloha.SUBTASKS[task][-1] in steps[-1]["subtasks"])  # the rollout, at its end
             else:  # how near the grasp point its tool ever came: (distance, x, y, z) mm at the nearest step
-                off = [tool(s, side, grip) - np.array(s["objects"][obj][:3]) - grasp_point for s in steps]
+                off = [tool(s, side, grip) - target(s, obj, grasp_point) for s in steps]
                 nearest = 1000 * off[int(np.argmin(np.linalg.norm(off, axis=1)))]
                 arm["never_closed"].append([float(np.linalg.norm(nearest)), *nearest.tolist()])
         if len(tools) >= 2:

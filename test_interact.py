@@ -45,23 +45,18 @@ def tiny_config(**overrides):
     return InterACTConfig.preset("tiny", **overrides)
 
 
-def batch(cfg, b=2, seed=0, n_cam=None):
-    g = torch.Generator().manual_seed(seed)
-    n_cam = len(cfg.cameras) if n_cam is None else n_cam
-    h, w = cfg.image_size
+def tiny_model(model_cls=InterACT, b=2, **overrides):
+    """A tiny model (seed 0, in training mode), its config and a batch of b samples for it: qpos, images,
+    actions, is_pad (the first sample's second half padding)."""
+    cfg = tiny_config(**overrides)
+    g = torch.Generator().manual_seed(0)
     qpos = torch.randn(b, cfg.state_dim, generator=g)
-    images = torch.rand(b, n_cam, 3, h, w, generator=g)
+    images = torch.rand(b, len(cfg.cameras), 3, *cfg.image_size, generator=g)
     actions = torch.randn(b, cfg.chunk_size, cfg.state_dim, generator=g)
     is_pad = torch.zeros(b, cfg.chunk_size, dtype=torch.bool)
     is_pad[0, cfg.chunk_size // 2:] = True
-    return qpos, images, actions, is_pad
-
-
-def tiny_model(model_cls=InterACT, b=2, **overrides):
-    """A tiny model (seed 0, in training mode), its config and a batch of b samples for it."""
-    cfg = tiny_config(**overrides)
     torch.manual_seed(0)
-    return model_cls(cfg), cfg, batch(cfg, b)
+    return model_cls(cfg), cfg, (qpos, images, actions, is_pad)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -248,8 +243,7 @@ def test_dropout_keeps_1_minus_p_and_scales_the_kept():
     torch.testing.assert_close(y[kept], torch.full_like(y[kept], 1 / 0.9))
     y.sum().backward()
     torch.testing.assert_close(x.grad, kept.float() / 0.9)  # the gradient goes through the kept elements only
-    a, b = Dropout(0.1)(torch.ones(1000)), Dropout(0.1)(torch.ones(1000))
-    assert not torch.equal(a, b)  # a new mask every call
+    assert not torch.equal(Dropout(0.1)(torch.ones(1000)), Dropout(0.1)(torch.ones(1000)))  # a new mask every call
     drop.eval()
     assert drop(x) is x  # the identity at inference
     assert Dropout(0.5)(torch.ones(100_000)).eq(0).float().mean().item() == pytest.approx(0.5, abs=0.01)
@@ -373,11 +367,7 @@ def test_policy_unnormalizes_executes_chunks_and_ensembles():
     assert torch.all(clipped.qpos_std == 1e-2) and torch.all(clipped.action_std == 1e-2)
 
 
-# torch's own warning, on importing its compiler
-ignore_inductor_import_warning = pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated")
-
-
-@ignore_inductor_import_warning
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated")  # torch's own, on importing its compiler
 def test_compiled_policy_gives_the_eager_actions_after_episodes_end():
     torch.manual_seed(0)
     model = ACT(tiny_config()).eval()
@@ -497,7 +487,7 @@ def run_episode(env, make_policy, seed, action_hook=None):
     return info, reward
 
 
-def test_reset_is_deterministic_and_randomises_within_ranges():
+def test_reset_is_deterministic_randomises_within_ranges_and_starts_at_acts_pose():
     env = AlohaEnv("peg_insertion", cameras=("top",), image_size=(48, 64))
     runs = [(env.reset(seed=3)[0], env.step(sim_aloha.START_POSE)[0]) for _ in range(2)]  # reset, one step; twice
     for a, b in zip(*runs):
@@ -513,10 +503,7 @@ def test_reset_is_deterministic_and_randomises_within_ranges():
         poses.add(tuple(np.round(peg, 6)))
     assert len(poses) == 10
     env.close()
-
-
-def test_observation_layout_and_no_cameras():
-    env = AlohaEnv("transfer_cube", cameras=())
+    env = AlohaEnv("transfer_cube", cameras=())  # without cameras
     obs, info = env.reset(seed=0)
     assert obs["images"] == {} and obs["qpos"].shape == (14,) and obs["qvel"].shape == (14,)
     np.testing.assert_allclose(obs["qpos"], sim_aloha.START_POSE, atol=1e-9)  # grippers nearly closed, 0.10
@@ -524,7 +511,7 @@ def test_observation_layout_and_no_cameras():
 
 
 @pytest.mark.parametrize("task", TASKS)
-def test_scripted_policy_succeeds_on_10_seeds_and_passes_the_safety_filter_unchanged(envs, task):
+def test_scripted_policy_succeeds_on_10_seeds_unchanged_by_the_safety_filter_and_holding_still_does_not(envs, task):
     env, successes, safety, previous = envs[task], 0, SafetyFilter(), [sim_aloha.START_POSE]  # 0.1 rad a 20 ms step
 
     def unchanged_by_the_filter(t, action, info):
@@ -539,11 +526,7 @@ def test_scripted_policy_succeeds_on_10_seeds_and_passes_the_safety_filter_uncha
         successes += info["success"]
         assert not info["success"] or (all(info["subtasks"].values()) and reward == env.max_reward)
     assert successes >= 9, f"{task}: {successes}/10"
-
-
-@pytest.mark.parametrize("task", TASKS)
-def test_holding_still_reaches_no_subtask(envs, task):
-    info, reward = run_episode(envs[task], lambda env: (lambda obs: sim_aloha.START_POSE), seed=0)
+    info, reward = run_episode(env, lambda env: (lambda obs: sim_aloha.START_POSE), seed=0)  # holding still
     assert not any(info["subtasks"].values()) and reward == 0
 
 
@@ -562,15 +545,6 @@ def test_slot_beam_is_too_heavy_for_one_arm_to_lift_level(envs):
     info, _ = run_episode(env, scripted_policy, seed=0, action_hook=left_arm_lets_go)
     assert tilts and min(tilts) > 0.1  # raised, but never level
     assert not info["subtasks"]["lift"] and not info["subtasks"]["insert"]
-
-
-def test_gripper_conversion_hand_computed():
-    # ALOHA: open 0.0580, closed 0.01844 -> (x - 0.01844) / 0.03956
-    assert normalize_gripper(0.0580) == pytest.approx(1.0)
-    assert normalize_gripper(0.01844) == pytest.approx(0.0)
-    assert normalize_gripper(0.03822) == pytest.approx(0.5)
-    assert unnormalize_gripper(0.25) == pytest.approx(0.01844 + 0.25 * 0.03956)
-    np.testing.assert_allclose(normalize_gripper(unnormalize_gripper(np.linspace(0, 1, 5))), np.linspace(0, 1, 5))
 
 
 def test_safety_filter_hand_computed():
@@ -643,6 +617,10 @@ def test_sim_bad_inputs_and_clipping(envs):
 
 
 def test_sim_gripper_reads_as_aloha(envs):
+    # ALOHA: open 0.0580, closed 0.01844 -> (x - 0.01844) / 0.03956
+    assert (normalize_gripper(0.0580), normalize_gripper(0.01844), normalize_gripper(0.03822)) == pytest.approx((1, 0, 0.5))
+    assert unnormalize_gripper(0.25) == pytest.approx(0.01844 + 0.25 * 0.03956)
+    np.testing.assert_allclose(normalize_gripper(unnormalize_gripper(np.linspace(0, 1, 5))), np.linspace(0, 1, 5))
     env = envs["transfer_cube"]
     env.reset(seed=0)
     m, d = env.model, env.data
@@ -943,20 +921,16 @@ def test_bad_command_lines_exit_with_one_line(argv, message, capsys):
 def test_bad_episode_files_are_named(tmp_path, demo_dir, capsys):
     (tmp_path / "corrupt" / "episode_000000").mkdir(parents=True)
     (tmp_path / "corrupt" / "episode_000000" / "action.npy").write_bytes(b"\x93NUMPY not really an array")
-    with pytest.raises(recordings.DatasetError, match=r"cannot read episode .*episode_000000"):
-        recordings.EpisodeData(str(tmp_path / "corrupt"), ("top",))
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "episode_000000.npz").write_bytes(b"PK")
-    with pytest.raises(recordings.DatasetError, match=r"holds .npz episodes, written by an older version of collect"):
-        recordings.EpisodeData(str(tmp_path / "old"), ("top",))
-    (tmp_path / "nan").mkdir()
     ep = recordings.read_episode(recordings.episode_files(demo_dir)[0])
     ep["observations/qpos"][7, 3] = np.nan
     recordings.write_episode(str(tmp_path / "nan" / "episode_000000"), ep)
-    with pytest.raises(recordings.DatasetError, match=r"episode_000000: observations/qpos has NaN or inf at frame 7"):
-        recordings.EpisodeData(str(tmp_path / "nan"), ("top",))
-    with pytest.raises(recordings.DatasetError, match=r"has no images for camera 'angle'; it has \['top'\]"):
-        recordings.EpisodeData(demo_dir, ("angle",))
+    for data, camera, message in ((tmp_path / "corrupt", "top", r"cannot read episode .*episode_000000"),
+                                  (tmp_path / "old", "top", r"holds .npz episodes, written by an older version of collect"),
+                                  (tmp_path / "nan", "top", r"episode_000000: observations/qpos has NaN or inf at frame 7"),
+                                  (demo_dir, "angle", r"has no images for camera 'angle'; it has \['top'\]")):
+        pytest.raises(recordings.DatasetError, recordings.EpisodeData, str(data), (camera,)).match(message)
     err = cli_error(["train", "--data", str(tmp_path / "nan"), "--out", str(tmp_path / "o")], capsys)  # before training
     assert "frame 7" in err and not os.path.exists(tmp_path / "o")
 
@@ -1055,25 +1029,17 @@ def test_loader_workers_give_the_same_batches(demo_dir):
 
 
 def test_streaming_stats_equal_numpy():
-    rng = np.random.default_rng(0)
-    parts = [rng.normal(3, 2, size=(n, 14)) for n in (5, 40, 17)]
+    parts = [np.random.default_rng(n).normal(3, 2, size=(n, 14)) for n in (5, 40, 17)]
     stats = recordings.RunningStats()
     for p in parts:
         stats.add(p)
-    mean, std = stats.mean_std()
-    allx = np.concatenate(parts)
-    np.testing.assert_allclose(mean, allx.mean(0), rtol=1e-6)
-    np.testing.assert_allclose(std, allx.std(0), rtol=1e-5)
+    np.testing.assert_allclose(stats.mean_std(), [np.concatenate(parts).mean(0), np.concatenate(parts).std(0)], rtol=1e-5)
 
 
-def test_resize_images_is_area_averaging():
+def test_resizing_is_area_averaging_and_the_policy_resizes_camera_frames_to_its_checkpoints_size(tmp_path, demo_dir):
     x = torch.arange(16.0).reshape(1, 1, 4, 4).expand(2, 3, 4, 4)  # (B, 3, 4, 4)
-    out = resize_images(x, (2, 2))
-    torch.testing.assert_close(out[0, 0], torch.tensor([[2.5, 4.5], [10.5, 12.5]]))  # the 2x2 block means
+    torch.testing.assert_close(resize_images(x, (2, 2))[0, 0], torch.tensor([[2.5, 4.5], [10.5, 12.5]]))  # block means
     assert resize_images(x, (4, 4)) is x
-
-
-def test_checkpoint_image_size_and_policy_resizes_camera_frames(tmp_path, demo_dir):
     ckpt = train_py.train(demo_dir, policy_name="act", out=str(tmp_path / "o"), steps=1, preset="tiny", image_size=(24, 32))
     assert tuple(torch.load(ckpt, weights_only=True)["config"]["image_size"]) == (24, 32)
     policy = load_policy(ckpt).eval()
@@ -1137,17 +1103,11 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
         groups = {"other_cls": [other_cls, 0.1, 50], "visual_cls": [0.1, 0.1, 50], "visual": [0.7, 0.1, 50]}
         write_result(tmp_path, "transfer_cube", "interact", seed, (90, 80, 60 + 10 * seed), attention_phases={"to touch": {
             "arm1": groups, "arm2": dict(reversed(groups.items()))}})
-    colours = {}  # each group's line colour in every panel of figure2.png
+    figures = {}  # the plots, by file name: kept to be read instead of saved
     if importlib.util.find_spec("matplotlib"):
-        import matplotlib.axes
-        real_errorbar = matplotlib.axes.Axes.errorbar
-
-        def errorbar(ax, *args, **kw):  # (bar plots' error bars come through here too, without a line or label)
-            lines = real_errorbar(ax, *args, **kw)
-            if lines.lines[0] is not None:
-                colours.setdefault(kw["label"], set()).add(lines.lines[0].get_color())
-            return lines
-        monkeypatch.setattr(matplotlib.axes.Axes, "errorbar", errorbar)
+        import matplotlib.figure
+        monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda fig, path, **kw: figures.setdefault(
+            os.path.basename(path), fig))
     os.makedirs(tmp_path / "archive" / "transfer_cube" / "act")  # not a recipe: not read
     json.dump({"task": "transfer_cube"}, open(tmp_path / "archive" / "transfer_cube" / "act" / "seed0.json", "w"))
     paths = train_py.write_tables(str(tmp_path))
@@ -1168,11 +1128,13 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     # the claim checked: no sync 25 ± 7 against the full model's 65 ± 7 is below it by more than the spread
     assert "- InterACT (no sync block), transfer_cube transfer: 25 against 65, spread 7: below" in table2
     assert "- InterACT (no CLS tokens), peg_insertion insert: 1 seed(s) against 1: needs 2 seeds of each" in table2
-    assert os.path.exists(tmp_path / "table2.png") == (importlib.util.find_spec("matplotlib") is not None)  # its plot
+    assert ("table2.png" in figures) == (importlib.util.find_spec("matplotlib") is not None)  # its plot
     figure2 = open(paths["figure2"]).read()  # other_cls (0.2 + 0.4) / 2, CLS tokens in all 0.3 + 0.1
     assert "| transfer_cube | to touch | 0.40 ± 0.14 | 0.40 ± 0.14 | 2 / 100 |" in figure2
-    assert all(len(c) == 1 for c in colours.values()), colours  # a group is one colour in both arms' panels
-    assert len(colours) == 3 or not importlib.util.find_spec("matplotlib")
+    colours = {}  # each group's line colour in every panel of figure2.png
+    for bars in (bars for ax in (figures["figure2.png"].axes if figures else ()) for bars in ax.containers):
+        colours.setdefault(bars.get_label(), set()).add(bars.lines[0].get_color())
+    assert all(len(c) == 1 for c in colours.values()) and len(colours) == (3 if figures else 0), colours
 
 
 def test_experiment_resumes_after_a_kill_and_refuses_a_result_of_other_settings(tmp_path, monkeypatch):

@@ -354,7 +354,7 @@ class LeRobotEpisode:
                 if len(rows) != self.length:
                     raise DatasetError(f"{self.path}: {self.length} frames expected in {path}, it has {len(rows)}")
             self.frames = {STATE: columns[STATE][rows].astype(np.float32), ACTION: columns[ACTION][rows].astype(np.float32),
-                           "timestamp": columns["timestamp"][rows].astype(np.float64)}
+                           "timestamp": columns["timestamp"][rows].astype(np.float64), "row": rows}
         return self.frames
 
     def frame(self, key, t):
@@ -374,15 +374,15 @@ class LeRobotEpisode:
         return nearest_frame(container, stream, offset + float(self.data()["timestamp"][t]), 0.5 / self.fps, path)
 
     def image_frame(self, key, t):
+        """Frame t of an image feature: its PNG bytes read from the one row group of the data file that holds it."""
         _, pq = pyarrow_parquet()
         path = os.path.join(self.root, self.data_file())
-        column = pq.read_table(path, columns=[key, "episode_index", "frame_index"])
-        pa, _ = pyarrow_parquet()
-        rows = column.filter(pa.array((np.asarray(column.column("episode_index")) == self.index)
-                                      & (np.asarray(column.column("frame_index")) == t)))
-        if rows.num_rows != 1:
-            raise DatasetError(f"{self.path}: frame {t} of {key} not found in {path}")
-        return decode_png(rows.column(key)[0].as_py()["bytes"], path)
+        row = int(self.data()["row"][t])  # the frame's row in the file
+        file = pq.ParquetFile(path)
+        ends = np.cumsum([file.metadata.row_group(g).num_rows for g in range(file.num_row_groups)])
+        group = int(np.searchsorted(ends, row, side="right"))  # the row group that holds the row
+        cell = file.read_row_group(group, columns=[key]).column(key)[row - (ends[group - 1] if group else 0)]
+        return decode_png(cell.as_py()["bytes"], path)
 
 
 def nearest_frame(container, stream, time, tolerance, path):

@@ -1343,21 +1343,22 @@ def test_collect_writes_a_lerobot_v3_dataset_that_trains(tmp_path, capsys):
                                         "--format", "lerobot"], capsys)
 
 
-def test_lerobot_image_features_read_back_exactly(tmp_path):
-    episodes = lerobot_episodes(n=1, t=6)
+def test_lerobot_image_features_read_back_exactly_each_from_its_row_group(tmp_path, monkeypatch):
+    episodes = lerobot_episodes(n=2, t=6)
     root = write_lerobot(tmp_path / "ds", episodes)
     import pyarrow as pa
     import pyarrow.parquet as pq
     shutil.rmtree(os.path.join(root, "videos"))  # the frames as PNG bytes in the data file instead
     path = os.path.join(root, "data", "chunk-000", "file-000.parquet")
-    frames = episodes[0]["observations/images/top"]
+    frames = [f for episode in episodes for f in episode["observations/images/top"]]  # 6 + 7 rows
     png = [{"bytes": train_py.png_bytes(f), "path": f"frame_{i:06d}.png"} for i, f in enumerate(frames)]
-    pq.write_table(pq.read_table(path).append_column("observation.images.top", pa.array(png)), path)
+    pq.write_table(pq.read_table(path).append_column("observation.images.top", pa.array(png)), path, row_group_size=4)
     info = json.load(open(os.path.join(root, "meta", "info.json")))
     info["features"]["observation.images.top"] = {"dtype": "image", "shape": [3, 24, 32], "names": ["channels", "height", "width"]}
     json.dump(info, open(os.path.join(root, "meta", "info.json"), "w"))
     data = recordings.EpisodeData(root, ("top",))
-    assert all(np.array_equal(data.frame(0, "top", t), frames[t]) for t in range(6))
+    monkeypatch.setattr(pq, "read_table", None)  # a frame never reads the whole image column
+    assert all(np.array_equal(data.frame(e, "top", t), frames[6 * e + t]) for e in (0, 1) for t in range(6 + e))
     assert data.episodes[0].shape("observations/images/top") == (6, 24, 32, 3)
 
 

@@ -249,15 +249,12 @@ def test_dropout_keeps_1_minus_p_and_scales_the_kept():
     assert Dropout(0.5)(torch.ones(100_000)).eq(0).float().mean().item() == pytest.approx(0.5, abs=0.01)
 
 
-def test_kl_closed_form():
+def test_the_loss_is_l1_over_the_valid_entries_plus_beta_times_the_closed_form_kl():
     mu, logvar = torch.tensor([[1.0, 2.0]]), torch.tensor([[0.0, math.log(4.0)]])
     # KL = 1/2 sum(sigma^2 + mu^2 - 1 - log sigma^2) = 1/2 [(1 + 1 - 1 - 0) + (4 + 4 - 1 - log 4)]
     expected = 0.5 * ((1 + 1 - 1) + (4 + 4 - 1 - math.log(4.0)))
     assert kl_divergence(mu, logvar).item() == pytest.approx(expected, rel=1e-6)
     assert kl_divergence(torch.zeros(3, 5), torch.zeros(3, 5)).item() == 0.0
-
-
-def test_l1_ignores_padded_steps_and_divides_by_valid_entries():
     model, cfg, (qpos, images, actions, is_pad) = tiny_model(dropout=0.0)
     torch.manual_seed(1)
     a_hat, losses = model(qpos, images, actions, is_pad)
@@ -434,15 +431,6 @@ def test_joint_tokens_tell_the_joints_apart():
     assert probe_py.joint_permutation_ratio(ACT(cfg).eval(), qpos, images)["actions"] >= 0.3
 
 
-def test_ridge_r2_known_answers():
-    g = np.random.default_rng(0)
-    x = g.normal(size=(400, 20))
-    y = x[:, :3] @ g.normal(size=(3, 2))  # a linear function of x: R^2 near 1
-    assert probe_py.ridge_r2(x[:200], y[:200], x[200:], y[200:], alpha=1e-4) > 0.99
-    noise = g.normal(size=(400, 2))  # unrelated to x: R^2 near 0 or below
-    assert probe_py.ridge_r2(x[:200], noise[:200], x[200:], noise[200:]) < 0.05
-
-
 # ---------------------------------------------------------------------------------------------------
 # Bad input
 def test_bad_inputs_raise_naming_the_shape():
@@ -560,9 +548,8 @@ def test_safety_filter_hand_computed():
         f(np.array([0, 0, 0, np.nan, 0, 0, 0] + [0] * 7), current)
 
 
-def test_loop_timer_keeps_the_period_with_a_fake_clock():
-    now = [100.0]
-    sleeps = []
+def test_hardware_stub_keeps_the_period_says_what_to_implement_and_filters_commands():
+    now, sleeps = [100.0], []  # the loop timer, on a fake clock
     timer = LoopTimer(hz=50, clock=lambda: now[0], sleep=lambda s: (sleeps.append(s), now.__setitem__(0, now[0] + s)))
     timer.wait()  # first tick: 20 ms after start
     now[0] += 0.005  # 5 ms of work
@@ -571,9 +558,6 @@ def test_loop_timer_keeps_the_period_with_a_fake_clock():
     now[0] += 0.05  # a 50 ms overrun: resync, do not sleep
     timer.wait()
     assert timer.overruns == 1 and len(sleeps) == 2
-
-
-def test_hardware_stub_says_what_to_implement_and_filters_commands():
     pytest.raises(NotImplementedError, AlohaHardware().reset).match("read the 12 arm joint angles")
 
     class FakeRobot(AlohaHardware):
@@ -657,7 +641,13 @@ def cli_error(argv, capsys):
     return err
 
 
-def test_probe_command_on_a_checkpoint(tmp_path, demo_dir, capsys):
+def test_the_probes_readback_regression_has_known_answers_and_the_probe_runs_on_a_checkpoint(tmp_path, demo_dir, capsys):
+    g = np.random.default_rng(0)
+    x = g.normal(size=(400, 20))
+    y = x[:, :3] @ g.normal(size=(3, 2))  # a linear function of x: R^2 near 1
+    assert probe_py.ridge_r2(x[:200], y[:200], x[200:], y[200:], alpha=1e-4) > 0.99
+    noise = g.normal(size=(400, 2))  # unrelated to x: R^2 near 0 or below
+    assert probe_py.ridge_r2(x[:200], noise[:200], x[200:], noise[200:]) < 0.05
     ckpt = train_py.train(demo_dir, policy_name="interact", out=str(tmp_path / "i"), steps=1, preset="tiny", log_every=1)
     probe_py.main(["--ckpt", ckpt, "--data", demo_dir, "--rollouts", "1", "--json", str(tmp_path / "p.json")])
     report = json.load(open(tmp_path / "p.json"))["interact"]
@@ -1005,7 +995,7 @@ def test_aloha_recordings_read_lazily_at_any_size(tmp_path, compress):
         recordings.EpisodeData(str(data), ("top",))
 
 
-def test_training_items_read_only_their_own_frames(demo_dir, monkeypatch):
+def test_training_items_read_only_their_own_frames_and_loader_processes_give_the_same_batches(demo_dir, monkeypatch):
     reads, real_read = [], recordings.NpyEpisode.read
     monkeypatch.setattr(recordings.NpyEpisode, "read", lambda self, name, start=None, stop=None: (
         reads.append((name, start, stop)), real_read(self, name, start, stop))[1])
@@ -1018,10 +1008,7 @@ def test_training_items_read_only_their_own_frames(demo_dir, monkeypatch):
         _, ref_images, ref_actions = eager_item(dataset.files[e], ("top",), t, 50, dataset.image_size)
         torch.testing.assert_close(batch[1][row], ref_images)
         torch.testing.assert_close(batch[2][row], ref_actions)
-
-
-def test_loader_workers_give_the_same_batches(demo_dir):
-    dataset = recordings.EpisodeData(demo_dir, ("top",), chunk_size=20, image_size=(24, 32))
+    dataset = recordings.EpisodeData(demo_dir, ("top",), chunk_size=20, image_size=(24, 32))  # loader processes
     alone, workers = (list(recordings.batches(dataset, 3, seed=5, rank=0, start=2, steps=6, workers=n)) for n in (0, 2))
     assert len(alone) == len(workers) == 4
     assert all(torch.equal(x, y) for a, b in zip(alone, workers) for x, y in zip(a, b))

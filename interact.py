@@ -17,7 +17,7 @@ Imports only torch, numpy and the standard library, so the file can be copied al
 
 Shapes: B batch; k chunk size; D model width; A state/action width, 14 = two arms x J; J values per arm,
 7 (6 joints + gripper); C CLS tokens of a segment; n_cam cameras; H, W image size; h, w feature map
-(H/32, W/32, or H/16, W/16 with backbone_layers=3); N = n_cam * h * w visual tokens; L latent width;
+(H/32, W/32); N = n_cam * h * w visual tokens; L latent width;
 S a token sequence's length.
 """
 import contextlib
@@ -32,6 +32,11 @@ import torch.nn.functional as F
 
 # ----------------------------------------------------------------------------------------------------
 # Configuration (Appendix C)
+# fields of earlier versions, with the one value the code now builds: ResNet18's stages, all four (stride 32;
+# the cpu preset's stride-16 InterACT, measured worse: results/README.md, section 1)
+RETIRED = {"backbone_layers": 4, "act_backbone_layers": 4}
+
+
 @dataclasses.dataclass
 class InterACTConfig:
     # robot: two arms, each 6 joints + 1 gripper; arm1 (left) first, as in ALOHA
@@ -60,15 +65,11 @@ class InterACTConfig:
     # the samples (each arm drawn apart), from its decoder and from its segment's CLS tokens, so that the arm's
     # state must be read from the image. 0 is the paper's; train.py's cpu recipe sets 0.5. ACT ignores it
     own_joint_dropout: float = 0.0
-    # ResNet18 stages InterACT keeps: 4 (stride 32) gives 300 visual tokens at 480x640 but 20 at 120x160;
-    # the cpu preset keeps 3 (stride 16, 80 tokens; results/README.md, section 1)
-    backbone_layers: int = 4
     # ACT baseline (Appendix C, "unique hyperparameters of ACT")
     act_encoder_layers: int = 4
     # ACT's code builds 7 decoder layers but only the first reaches the head, so the paper's ACT had one
     # live decoder layer (LeRobot builds 1). Here the head reads the last layer built
     act_decoder_layers: int = 1
-    act_backbone_layers: int = 4  # ResNet18 stages of ACT's backbone (ACT's: all four, stride 32)
     # CVAE, as in ACT; use_cvae=False trains L1 only with no latent token, as the public InterACT code
     use_cvae: bool = True
     latent_dim: int = 32
@@ -87,9 +88,6 @@ class InterACTConfig:
             raise ValueError("cameras must name at least one camera, got ()")
         if not 0 <= self.own_joint_dropout <= 1:
             raise ValueError(f"own_joint_dropout must be a fraction in [0, 1], got {self.own_joint_dropout}")
-        for name in ("backbone_layers", "act_backbone_layers"):  # ResNet18's stages kept
-            if getattr(self, name) not in (1, 2, 3, 4):
-                raise ValueError(f"{name} must be 1, 2, 3 or 4, got {getattr(self, name)!r}")
 
     @property
     def arm_dim(self):  # J: values per arm (6 joints + gripper)
@@ -103,7 +101,7 @@ class InterACTConfig:
         presets = {
             "paper": {},
             "cpu": dict(image_size=(120, 160), d_model=128, n_heads=4, dim_feedforward=512,
-                        backbone_layers=3, encoder_blocks=2, decoder_layers=2, sync_after=1, act_encoder_layers=2,
+                        encoder_blocks=2, decoder_layers=2, sync_after=1, act_encoder_layers=2,
                         act_decoder_layers=2, cvae_encoder_layers=2),
             # every structural piece at toy sizes: things connect, not learn (tests, `train.py --smoke`)
             "tiny": dict(image_size=(48, 64), d_model=32, n_heads=2, dim_feedforward=64, chunk_size=8,
@@ -119,8 +117,12 @@ class InterACTConfig:
 
     @classmethod
     def from_dict(cls, d):
-        """The inverse of to_dict; fields added since a dict was written take their defaults."""
+        """The inverse of to_dict; fields added since a dict was written take their defaults, and a retired
+        field holding the value every model now has is dropped."""
         fields = {f.name for f in dataclasses.fields(cls)}
+        if built := {k: d[k] for k in RETIRED if k in d and d[k] != RETIRED[k]}:
+            raise ValueError(f"config {built} is a model this version no longer builds (it builds {RETIRED})")
+        d = {k: v for k, v in d.items() if k not in RETIRED}
         if unknown := set(d) - fields:
             raise ValueError(f"unknown config fields {sorted(unknown)}, expected a subset of {sorted(fields)}")
         return cls(**d)
@@ -279,18 +281,17 @@ class BasicBlock(nn.Module):
 
 
 class ResNet18(nn.Module):
-    """ResNet18 up to layer4 (no pooling, no fc): (B, 3, H, W) -> (B, 512, H/32, W/32); with layers=3 up to
-    layer3, (B, 256, H/16, W/16) (backbone_layers)."""
+    """ResNet18 up to layer4 (no pooling, no fc): (B, 3, H, W) -> (B, 512, H/32, W/32)."""
 
     widths = (64, 64, 128, 256, 512)  # the stem's channels, then each stage's
+    channels = 512
 
-    def __init__(self, layers=4):
+    def __init__(self):
         super().__init__()
         self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
         self.bn1 = FrozenBatchNorm2d(64)
-        self.layers, self.channels = layers, self.widths[layers]
         widths = self.widths
-        for i in range(1, layers + 1):  # layer1 keeps the size, each later stage halves it
+        for i in range(1, 5):  # layer1 keeps the size, each later stage halves it
             setattr(self, f"layer{i}", nn.Sequential(BasicBlock(widths[i - 1], widths[i], 1 if i == 1 else 2),
                                                      BasicBlock(widths[i], widths[i], 1)))
         for m in self.modules():
@@ -304,17 +305,16 @@ class ResNet18(nn.Module):
 
     def forward(self, x):  # (B, 3, H, W)
         x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)  # (B, 64, H/4, W/4)
-        for i in range(1, self.layers + 1):
+        for i in range(1, 5):
             x = getattr(self, f"layer{i}")(x)  # layer i halves H and W (but layer1) -> (B, widths[i], ...)
-        return x  # (B, 512, H/32, W/32) with all four stages
+        return x  # (B, 512, H/32, W/32)
 
 
 def load_torchvision_resnet18(backbone, path):
     """A torchvision resnet18 state dict from a local file (e.g. ImageNet weights saved with torch.save) into
-    `backbone`, without fc, the stages it does not keep, and num_batches_tracked."""
+    `backbone`, without fc and num_batches_tracked."""
     state = torch.load(path, map_location="cpu", weights_only=True)
-    kept = ("conv1.", "bn1.", *(f"layer{i}." for i in range(1, backbone.layers + 1)))  # stages the backbone has
-    state = {k: v for k, v in state.items() if k.startswith(kept) and not k.endswith("num_batches_tracked")}
+    state = {k: v for k, v in state.items() if not k.startswith("fc.") and not k.endswith("num_batches_tracked")}
     backbone.load_state_dict(state, strict=True)
 
 
@@ -333,9 +333,9 @@ class VisualTokens(nn.Module):
     """All cameras' images, in [0, 1], -> one sequence of visual tokens with 2-D sinusoidal positions
     (Sec. 3.1: "convert and flatten the images along the spatial dimension"); ImageNet-normalised here."""
 
-    def __init__(self, cfg, backbone_layers):
+    def __init__(self, cfg):
         super().__init__()
-        self.backbone = ResNet18(backbone_layers).to(memory_format=torch.channels_last)  # see forward
+        self.backbone = ResNet18().to(memory_format=torch.channels_last)  # see forward
         self.project = nn.Conv2d(self.backbone.channels, cfg.d_model, 1)  # 1x1 projection to D
         self.camera_embed = nn.Parameter(torch.randn(len(cfg.cameras), cfg.d_model) * 0.02)  # which camera
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), persistent=False)  # ImageNet's
@@ -591,7 +591,7 @@ class InterACT(ActionChunkingModel):
     def __init__(self, cfg=None):
         cfg = cfg or InterACTConfig()
         super().__init__(cfg)
-        self.visual = VisualTokens(cfg, cfg.backbone_layers)
+        self.visual = VisualTokens(cfg)
         self.encoder = HierarchicalAttentionEncoder(cfg)
         self.latent_proj = nn.Linear(cfg.latent_dim, cfg.d_model) if cfg.use_cvae else None
         self.decoder = MultiArmDecoder(cfg)
@@ -619,7 +619,7 @@ class ACT(ActionChunkingModel):
         cfg = cfg or InterACTConfig()
         super().__init__(cfg)
         d = cfg.d_model
-        self.visual = VisualTokens(cfg, cfg.act_backbone_layers)
+        self.visual = VisualTokens(cfg)
         self.latent_proj = nn.Linear(cfg.latent_dim, d) if cfg.use_cvae else None
         self.qpos_proj = nn.Linear(cfg.state_dim, d)
         self.extra_pos = nn.Parameter(torch.randn(1, 1 + cfg.use_cvae, d) * 0.02)  # learned positions of [latent,] qpos

@@ -68,7 +68,7 @@ def test_paper_defaults_are_appendix_c():
     assert (cfg.latent_dim, cfg.kl_weight, cfg.state_dim, cfg.cameras) == (32, 10.0, 14, ("top",))
     assert (train_py.LEARNING_RATES["paper"], train_py.BATCH_SIZE, train_py.WEIGHT_DECAY) == (1e-5, 8, 1e-4)  # and ACT's
     # ACT as published: 4 encoder layers, and one live decoder layer (its code builds 7; only the first reaches the head)
-    assert (cfg.act_encoder_layers, cfg.act_decoder_layers, cfg.backbone_layers, cfg.act_backbone_layers) == (4, 1, 4, 4)
+    assert (cfg.act_encoder_layers, cfg.act_decoder_layers) == (4, 1)
     assert cfg.cls_to_decoder and cfg.cross_segment and cfg.sync_block and InterACTConfig.preset("paper") == cfg
     pytest.raises(ValueError, InterACTConfig.preset, "gpu").match("unknown preset 'gpu'")
 
@@ -129,14 +129,12 @@ def test_segment_wise_layer_does_not_mix_segments():
 # ---------------------------------------------------------------------------------------------------
 # Training signal
 @pytest.mark.parametrize("model_cls", [InterACT, ACT])
-@pytest.mark.parametrize("use_cvae, backbone_layers", [(True, 4), (False, 3)])
-def test_every_parameter_gets_gradient(model_cls, use_cvae, backbone_layers):
-    model, _, data = tiny_model(model_cls, dropout=0.0, use_cvae=use_cvae, backbone_layers=backbone_layers,
-                                act_backbone_layers=backbone_layers)
+@pytest.mark.parametrize("use_cvae", [True, False])
+def test_every_parameter_gets_gradient(model_cls, use_cvae):
+    model, _, data = tiny_model(model_cls, dropout=0.0, use_cvae=use_cvae)
     model(*data)[1]["loss"].backward()
     dead = [n for n, p in model.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
     assert not dead, f"parameters without gradient: {dead}"
-    assert any(".layer4." in n for n, _ in model.named_parameters()) == (backbone_layers == 4)
     if model_cls is InterACT:
         assert {"encoder.cls_tokens.arm1", "encoder.cls_tokens.visual"} <= {n for n, _ in model.named_parameters()}
 
@@ -406,15 +404,11 @@ def test_save_load_roundtrip_weights_only(tmp_path, model_cls):
     assert not list(tmp_path.glob("*.tmp*"))
 
 
-def test_the_cpu_preset_gives_interact_a_stride_16_map_and_act_a_stride_32_map():
-    cfg = InterACTConfig.preset("cpu")  # 120 x 160
-    images = torch.rand(2, 1, 3, *cfg.image_size)
-    for model_cls, (fh, fw), channels in ((InterACT, (8, 10), 256), (ACT, (4, 5), 512)):
-        torch.manual_seed(0)
-        visual = model_cls(cfg).visual
-        tokens, pos = visual(images)
-        assert tokens.shape == pos.shape == (2, fh * fw, 128) and visual.backbone.channels == channels, model_cls
-    pytest.raises(ValueError, tiny_config, act_backbone_layers=5).match("act_backbone_layers must be 1, 2, 3 or 4.*got 5")
+def test_the_cpu_preset_reads_120x160_images_as_a_4x5_map_in_both_models():
+    cfg = InterACTConfig.preset("cpu")
+    for model_cls in (InterACT, ACT):
+        tokens, pos = model_cls(cfg).visual(torch.rand(2, 1, 3, *cfg.image_size))
+        assert tokens.shape == pos.shape == (2, 4 * 5, 128), model_cls
 
 
 def test_joint_tokens_tell_the_joints_apart():
@@ -447,8 +441,10 @@ def test_bad_inputs_raise_naming_the_shape():
         (lambda: policy.select_action(np.zeros(13), {"top": frame}), r"qpos must be \(14,\) or \(B, 14\), got \(13,\)"),
         (lambda: policy.select_action(np.zeros(14), {"left_wrist": frame}), r"images lacks cameras \['top'\]"),
         (lambda: InterACTConfig.from_dict({"d_model": 32, "colour": "red"}), "unknown config fields"),
+        (lambda: InterACTConfig.from_dict({"backbone_layers": 3}), r"config \{'backbone_layers': 3\} is a model this version"),
     ]:
         pytest.raises(ValueError, call).match(message)
+    assert InterACTConfig.from_dict({"backbone_layers": 4}) == InterACTConfig()  # a retired field, at its one value
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -789,8 +785,9 @@ def test_cosine_schedule_decays_the_learning_rate_and_resumes_where_it_was_kille
 def test_eval_refuses_a_missing_truncated_or_foreign_checkpoint_in_one_line(tmp_path, capsys):
     torch.save({"step": 1}, tmp_path / "foreign.pt")  # a torch file, but not a checkpoint of this project
     (tmp_path / "truncated.pt").write_bytes((tmp_path / "foreign.pt").read_bytes()[:100])  # as if killed while saving
+    torch.save({"config": {"backbone_layers": 3}, "policy": "interact", "model": {}}, tmp_path / "stride16.pt")  # retired
     for name, message in (("foreign.pt", "is not a checkpoint of this project"), ("truncated.pt", "cannot read checkpoint"),
-                          ("missing.pt", "does not exist")):
+                          ("missing.pt", "does not exist"), ("stride16.pt", "is a model this version no longer builds")):
         bad = str(tmp_path / name)
         with pytest.raises(train_py.CommandError, match=message) as exc:  # a library call raises; only main() exits
             train_py.evaluate(bad, episodes=1)
@@ -1046,11 +1043,9 @@ def test_backbone_weights_are_loaded_by_torchvision_names_before_training(tmp_pa
     pretrained.update({"fc.weight": torch.zeros(1000, 512), "bn1.num_batches_tracked": torch.tensor(0)})  # dropped
     path = tmp_path / "resnet18.pth"
     torch.save(pretrained, path)
-    for layers in (4, 3):  # the stride-16 backbone takes the same file, without layer4
-        backbone = ResNet18(layers)
-        load_torchvision_resnet18(backbone, path)
-        assert torch.equal(backbone.state_dict()["layer3.1.conv2.weight"], pretrained["layer3.1.conv2.weight"])
-        assert any(k.startswith("layer4.") for k in backbone.state_dict()) == (layers == 4)
+    backbone = ResNet18()
+    load_torchvision_resnet18(backbone, path)
+    assert all(torch.equal(v, pretrained[k]) for k, v in backbone.state_dict().items())
     ckpt = train_py.train(demo_dir, policy_name="act", out=str(tmp_path / "o"), steps=1, preset="tiny",
                           backbone_weights=str(path))
     w = torch.load(ckpt, weights_only=True)["model"]["model.visual.backbone.layer1.0.conv1.weight"]
@@ -1219,7 +1214,6 @@ def test_every_variant_trains_the_model_its_name_says(tmp_path, monkeypatch):
         assert {k: kw.get(k, False) for k in switches_named} == {k: switches.get(k, False) for k in switches_named}
         assert kw.get("overrides", {}) == switches.get("overrides", {})
     assert trained["no_joint_dropout"]["overrides"] == {"own_joint_dropout": 0.0}  # known answers, not the table's
-    assert trained["stride_32"]["overrides"] == {"backbone_layers": 4}
 
 
 def test_ddp_two_processes_gloo(tmp_path, demo_dir):

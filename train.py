@@ -219,6 +219,10 @@ def load_checkpoint(path):
     missing = {"config", "policy", "model"} - set(ckpt) if isinstance(ckpt, dict) else {"a dict"}
     if missing:
         raise CommandError(f"{path!r} is not a checkpoint of this project (missing {sorted(missing)})")
+    try:
+        InterACTConfig.from_dict(ckpt["config"])  # a model this version builds
+    except ValueError as e:
+        raise CommandError(f"{path!r}: {first_line(e)}") from e
     return ckpt
 
 
@@ -642,23 +646,19 @@ def main_job(out="runs", smoke=False, precision="auto", device="auto"):
 # continued on another machine from committed result files, picks up where it stopped.
 
 
-VARIANTS = {  # name: (policy, train() switches over the recipe's); Table 1's rows, Table 2's, InterACT without the CVAE
-    "act": ("act", {}),
-    "interact": ("interact", {}),
+VARIANTS = {  # name: (policy, train() switches over the recipe's): Table 1's rows, Table 2's, InterACT without the CVAE,
+    # and the cpu recipe without its own-joint dropout (results/README.md, section 1)
+    "act": ("act", {}), "interact": ("interact", {}),
     "no_cls": ("interact", {"no_cls": True}),
     "no_cross_segment": ("interact", {"no_cross_segment": True}),
     "no_sync": ("interact", {"no_sync": True}),
     "no_cvae": ("interact", {"overrides": {"use_cvae": False}}),
-    # ours, measured against the cpu preset's choices (results/README.md, sections 1 and 2): no own-joint
-    # dropout; InterACT's backbone to layer4 (a 4x5 map at 120x160, as ACT's) instead of layer3 (8x10)
     "no_joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.0}}),
-    "stride_32": ("interact", {"overrides": {"backbone_layers": 4}}),
 }
-TABLE2 = ("interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae", "no_joint_dropout", "stride_32")  # its rows
+TABLE2 = ("interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae", "no_joint_dropout")  # its rows
 VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no CLS tokens)",
                   "no_cross_segment": "InterACT (no CS encoder)", "no_sync": "InterACT (no sync block)",
-                  "no_cvae": "InterACT (no CVAE, L1 only)", "no_joint_dropout": "InterACT (no own-joint dropout)",
-                  "stride_32": "InterACT (stride 32, 4x5 map)"}
+                  "no_cvae": "InterACT (no CVAE, L1 only)", "no_joint_dropout": "InterACT (no own-joint dropout)"}
 # The paper's figures (human demonstrations, 480x640, GPU; 3 seeds x 50 episodes), for comparison
 PAPER_TABLE1 = {"act": {"transfer_cube": (82, 60, 50), "peg_insertion": (76, 66, 20), "slot_insertion": (96, 88)},
                 "interact": {"transfer_cube": (98, 88, 82), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
@@ -1041,7 +1041,7 @@ def parse_args(argv):
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
     x.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=["act", "interact"],
                    help="act, interact (Table 1, the default); Table 2's ablations no_cls, no_cross_segment, no_sync, "
-                        "no_cvae; no_joint_dropout, stride_32 (the cpu recipe without its dropout, InterACT at stride 32)")
+                        "no_cvae; no_joint_dropout (the cpu recipe without its own-joint dropout)")
     x.add_argument("--recipe", choices=sorted(RECIPES), default="cpu", help="how the cells are trained (default cpu)")
     x.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (the paper: 3)")
     x.add_argument("--steps", type=positive_int, help=f"training steps per cell (default {CPU_STEPS}, the committed "

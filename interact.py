@@ -32,9 +32,9 @@ import torch.nn.functional as F
 
 # ----------------------------------------------------------------------------------------------------
 # Configuration (Appendix C)
-# fields of earlier versions, with the one value the code now builds: ResNet18's stages, all four (stride 32;
-# the cpu preset's stride-16 InterACT, measured worse: results/README.md, section 1)
-RETIRED = {"backbone_layers": 4, "act_backbone_layers": 4}
+# fields of earlier versions: the model that read one, and the one value the code now builds. ResNet18's
+# stages, all four (stride 32; the cpu preset's stride-16 InterACT, measured worse: results/README.md, 1)
+RETIRED = {"backbone_layers": ("interact", 4), "act_backbone_layers": ("act", 4)}
 
 
 @dataclasses.dataclass
@@ -116,12 +116,13 @@ class InterACTConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d):
-        """The inverse of to_dict; fields added since a dict was written take their defaults, and a retired
-        field holding the value every model now has is dropped."""
+    def from_dict(cls, d, policy="interact"):
+        """The inverse of to_dict; fields added since a dict was written take their defaults; a retired field is
+        dropped where `policy`'s model ("interact", "act") did not read it, or read the value built now."""
         fields = {f.name for f in dataclasses.fields(cls)}
-        if built := {k: d[k] for k in RETIRED if k in d and d[k] != RETIRED[k]}:
-            raise ValueError(f"config {built} is a model this version no longer builds (it builds {RETIRED})")
+        now = {k: value for k, (model, value) in RETIRED.items() if model == policy}
+        if built := {k: d[k] for k in now if k in d and d[k] != now[k]}:
+            raise ValueError(f"{policy} config {built}: a model this version no longer builds (it builds {now})")
         d = {k: v for k, v in d.items() if k not in RETIRED}
         if unknown := set(d) - fields:
             raise ValueError(f"unknown config fields {sorted(unknown)}, expected a subset of {sorted(fields)}")
@@ -284,7 +285,6 @@ class ResNet18(nn.Module):
     """ResNet18 up to layer4 (no pooling, no fc): (B, 3, H, W) -> (B, 512, H/32, W/32)."""
 
     widths = (64, 64, 128, 256, 512)  # the stem's channels, then each stage's
-    channels = 512
 
     def __init__(self):
         super().__init__()
@@ -336,7 +336,7 @@ class VisualTokens(nn.Module):
     def __init__(self, cfg):
         super().__init__()
         self.backbone = ResNet18().to(memory_format=torch.channels_last)  # see forward
-        self.project = nn.Conv2d(self.backbone.channels, cfg.d_model, 1)  # 1x1 projection to D
+        self.project = nn.Conv2d(ResNet18.widths[-1], cfg.d_model, 1)  # 1x1 projection of layer4's 512 to D
         self.camera_embed = nn.Parameter(torch.randn(len(cfg.cameras), cfg.d_model) * 0.02)  # which camera
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), persistent=False)  # ImageNet's
         self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), persistent=False)
@@ -894,7 +894,7 @@ def save_policy(path, policy):
 def load_policy(path, mode="ensemble", m=0.01, chunk_steps=None, map_location="cpu", compile=False):
     """A Policy from save_policy's file or train.py's checkpoint (same keys), or from such a dict, loaded."""
     ckpt = path if isinstance(path, dict) else torch.load(path, map_location=map_location, weights_only=True)
-    model = MODELS[ckpt["policy"]](InterACTConfig.from_dict(ckpt["config"]))
+    model = MODELS[ckpt["policy"]](InterACTConfig.from_dict(ckpt["config"], ckpt["policy"]))
     policy = Policy(model, mode=mode, m=m, chunk_steps=chunk_steps, compile=compile)
     policy.load_state_dict(ckpt["model"])
     return policy.eval()

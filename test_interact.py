@@ -441,10 +441,11 @@ def test_bad_inputs_raise_naming_the_shape():
         (lambda: policy.select_action(np.zeros(13), {"top": frame}), r"qpos must be \(14,\) or \(B, 14\), got \(13,\)"),
         (lambda: policy.select_action(np.zeros(14), {"left_wrist": frame}), r"images lacks cameras \['top'\]"),
         (lambda: InterACTConfig.from_dict({"d_model": 32, "colour": "red"}), "unknown config fields"),
-        (lambda: InterACTConfig.from_dict({"backbone_layers": 3}), r"config \{'backbone_layers': 3\} is a model this version"),
+        (lambda: InterACTConfig.from_dict({"backbone_layers": 3}), r"interact config \{'backbone_layers': 3\}: a model this version no"),
     ]:
         pytest.raises(ValueError, call).match(message)
-    assert InterACTConfig.from_dict({"backbone_layers": 4}) == InterACTConfig()  # a retired field, at its one value
+    # a retired field at its one value, or one the model never read (ACT's cpu-preset checkpoints had layer3 there)
+    assert InterACTConfig.from_dict({"backbone_layers": 4}) == InterACTConfig.from_dict({"backbone_layers": 3}, "act")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -787,7 +788,7 @@ def test_eval_refuses_a_missing_truncated_or_foreign_checkpoint_in_one_line(tmp_
     (tmp_path / "truncated.pt").write_bytes((tmp_path / "foreign.pt").read_bytes()[:100])  # as if killed while saving
     torch.save({"config": {"backbone_layers": 3}, "policy": "interact", "model": {}}, tmp_path / "stride16.pt")  # retired
     for name, message in (("foreign.pt", "is not a checkpoint of this project"), ("truncated.pt", "cannot read checkpoint"),
-                          ("missing.pt", "does not exist"), ("stride16.pt", "is a model this version no longer builds")):
+                          ("missing.pt", "does not exist"), ("stride16.pt", "a model this version no longer builds")):
         bad = str(tmp_path / name)
         with pytest.raises(train_py.CommandError, match=message) as exc:  # a library call raises; only main() exits
             train_py.evaluate(bad, episodes=1)

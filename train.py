@@ -220,7 +220,7 @@ def load_checkpoint(path):
     if missing:
         raise CommandError(f"{path!r} is not a checkpoint of this project (missing {sorted(missing)})")
     try:
-        InterACTConfig.from_dict(ckpt["config"])  # a model this version builds
+        InterACTConfig.from_dict(ckpt["config"], ckpt["policy"])  # a model this version builds
     except ValueError as e:
         raise CommandError(f"{path!r}: {first_line(e)}") from e
     return ckpt
@@ -295,7 +295,7 @@ def train(data, *, policy_name="interact", out="runs/train", steps=CPU_STEPS, pr
     start = 0
     if resume and os.path.exists(ckpt_path):
         ckpt = load_checkpoint(ckpt_path)
-        trained_with = InterACTConfig.from_dict(ckpt["config"]).to_dict()  # fields added since take their defaults
+        trained_with = InterACTConfig.from_dict(ckpt["config"], ckpt["policy"]).to_dict()  # fields added since take their defaults
         if trained_with != cfg.to_dict() or ckpt["policy"] != policy_name or ckpt.get("training") != training:
             raise CommandError(f"{ckpt_path} was trained with another configuration; use another --out or drop --resume")
         policy.load_state_dict(ckpt["model"])

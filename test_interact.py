@@ -82,6 +82,8 @@ def test_output_shapes(preset, model_cls):
         with torch.no_grad():  # images of any size the backbone accepts
             a_hat, losses = model(torch.randn(b, 14), torch.rand(b, len(cameras), 3, 64, 96))
         assert a_hat.shape == (b, model.cfg.chunk_size, 14) and losses == {}
+    tokens, pos = model.visual(torch.rand(2, 2, 3, 120, 160))  # the cpu preset's images: a 4x5 map a camera
+    assert tokens.shape == pos.shape == (2, 2 * 4 * 5, model.cfg.d_model)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -402,13 +404,6 @@ def test_save_load_roundtrip_weights_only(tmp_path, model_cls):
     images = {"top": np.full((64, 64, 3), 7, np.uint8), "angle": np.full((64, 64, 3), 200, np.uint8)}
     np.testing.assert_array_equal(policy.select_action(qpos, images), loaded.select_action(qpos, images))
     assert not list(tmp_path.glob("*.tmp*"))
-
-
-def test_the_cpu_preset_reads_120x160_images_as_a_4x5_map_in_both_models():
-    cfg = InterACTConfig.preset("cpu")
-    for model_cls in (InterACT, ACT):
-        tokens, pos = model_cls(cfg).visual(torch.rand(2, 1, 3, *cfg.image_size))
-        assert tokens.shape == pos.shape == (2, 4 * 5, 128), model_cls
 
 
 def test_joint_tokens_tell_the_joints_apart():

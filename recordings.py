@@ -333,7 +333,8 @@ class LeRobotEpisode:
         return self.info["data_path"].format(episode_chunk=self.index // CHUNKS_SIZE, episode_index=self.index)
 
     def data(self):
-        """{column: array} of this episode's rows: state and action (T, 14) float32, timestamp (T,)."""
+        """{column: array} of this episode's rows: state and action (T, 14) float32, timestamp (T,), and "row"
+        (T,), each frame's row in the data file."""
         if self.frames is None:
             path = os.path.join(self.root, self.data_file())
             if path not in self.cache:

@@ -241,14 +241,14 @@ def open_episodes(root):
         if not files:
             raise DatasetError(f"{root}: no meta/episodes/*/*.parquet, the episode metadata of a v3.0 dataset")
         rows = [r for path in files for r in pq.read_table(path).to_pylist()]
-    cache, videos = {}, VideoFiles()  # shared by the episodes: a data file's columns, read once; open videos
-    return [LeRobotEpisode(root, info, row, cache, videos) for row in sorted(rows, key=lambda r: r["episode_index"])]
+    cache, files = {}, OpenFiles()  # shared by the episodes: a data file's columns, read once; open files
+    return [LeRobotEpisode(root, info, row, cache, files) for row in sorted(rows, key=lambda r: r["episode_index"])]
 
 
-class VideoFiles:
-    """The open video files of a dataset, at most `limit` at a time (the least recently used is closed): a
-    decoder holds several frames' buffers, so one per episode would make memory grow with the dataset. Per
-    process: a loader worker opens its own."""
+class OpenFiles:
+    """The open files of a dataset (videos, parquet data files), at most `limit` at a time (the least recently
+    used is closed): a video decoder holds several frames' buffers, so one per episode would make memory grow
+    with the dataset. Per process: a loader worker opens its own."""
 
     def __init__(self, limit=4):
         self.limit, self.open, self.pid = limit, {}, os.getpid()
@@ -256,20 +256,31 @@ class VideoFiles:
     def __getstate__(self):
         return {"limit": self.limit, "open": {}, "pid": None}
 
-    def get(self, path):
-        """(container, its video stream) of the mp4 at `path`."""
+    def get(self, path, opener):
+        """opener(path), made once while the file stays open: a tuple whose first item is the open file."""
         if self.pid != os.getpid():
             self.open, self.pid = {}, os.getpid()
         if path in self.open:
             self.open[path] = self.open.pop(path)  # now the most recently used
         else:
             if not os.path.isfile(path):
-                raise DatasetError(f"video {path} does not exist")
-            container = pyav().open(path)
-            self.open[path] = (container, container.streams.video[0])
+                raise DatasetError(f"{path} does not exist")
+            self.open[path] = opener(path)
         while len(self.open) > self.limit:  # close the least recently used
             self.open.pop(next(iter(self.open)))[0].close()
         return self.open[path]
+
+
+def open_video(path):
+    """(PyAV container, its video stream) of the mp4 at `path`."""
+    container = pyav().open(path)
+    return container, container.streams.video[0]
+
+
+def open_parquet(path):
+    """(ParquetFile, the end row of each of its row groups) of the parquet file at `path`."""
+    file = pyarrow_parquet()[1].ParquetFile(path)
+    return file, np.cumsum([file.metadata.row_group(g).num_rows for g in range(file.num_row_groups)])
 
 
 def read_stats(root):
@@ -288,8 +299,8 @@ def read_stats(root):
 class LeRobotEpisode:
     """One episode of a LeRobot dataset, with the interface of the episode files above."""
 
-    def __init__(self, root, info, row, cache, videos):
-        self.root, self.info, self.index, self.cache, self.videos = root, info, int(row["episode_index"]), cache, videos
+    def __init__(self, root, info, row, cache, files):
+        self.root, self.info, self.index, self.cache, self.files = root, info, int(row["episode_index"]), cache, files
         self.path = f"{root} (episode {self.index})"
         self.length, self.fps = int(row["length"]), float(info["fps"])
         self.v3 = info["codebase_version"] == "v3.0"
@@ -371,16 +382,14 @@ class LeRobotEpisode:
                                                  episode_index=self.index)
             offset = 0.0
         path = os.path.join(self.root, rel)
-        container, stream = self.videos.get(path)
+        container, stream = self.files.get(path, open_video)
         return nearest_frame(container, stream, offset + float(self.data()["timestamp"][t]), 0.5 / self.fps, path)
 
     def image_frame(self, key, t):
         """Frame t of an image feature: its PNG bytes read from the one row group of the data file that holds it."""
-        _, pq = pyarrow_parquet()
         path = os.path.join(self.root, self.data_file())
         row = int(self.data()["row"][t])  # the frame's row in the file
-        file = pq.ParquetFile(path)
-        ends = np.cumsum([file.metadata.row_group(g).num_rows for g in range(file.num_row_groups)])
+        file, ends = self.files.get(path, open_parquet)
         group = int(np.searchsorted(ends, row, side="right"))  # the row group that holds the row
         cell = file.read_row_group(group, columns=[key]).column(key)[row - (ends[group - 1] if group else 0)]
         return decode_png(cell.as_py()["bytes"], path)

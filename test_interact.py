@@ -1279,11 +1279,11 @@ def test_lerobot_round_trip_reads_back_and_trains(tmp_path, version):
         for t in (0, 7, len(episode["action"]) - 1):  # each frame within the codec's error, and not its neighbour's
             error = np.abs(data.frame(e, "top", t).astype(int) - episode["observations/images/top"][t]).mean()
             assert error < 3, (e, t, error)
-    videos = data.episodes[0].videos  # shared by the episodes, at most `limit` files open
-    videos.limit = 1
+    files = data.episodes[0].files  # shared by the episodes, at most `limit` files open
+    files.limit = 1
     for e in (0, 1, 0):
         assert np.abs(data.frame(e, "top", 3).astype(int) - episodes[e]["observations/images/top"][3]).mean() < 3
-        assert len(videos.open) == 1
+        assert len(files.open) == 1
     every = np.concatenate([ep["observations/qpos"] for ep in episodes])
     np.testing.assert_allclose(data.stats["qpos_mean"], every.mean(0), atol=1e-5)  # the dataset's stats.json
     camera = json.load(open(os.path.join(root, "meta", "stats.json")))["observation.images.top"]
@@ -1336,6 +1336,7 @@ def test_lerobot_image_features_read_back_exactly_each_from_its_row_group(tmp_pa
     data = recordings.EpisodeData(root, ("top",))
     monkeypatch.setattr(pq, "read_table", None)  # a frame never reads the whole image column
     assert all(np.array_equal(data.frame(e, "top", t), frames[6 * e + t]) for e in (0, 1) for t in range(6 + e))
+    assert list(data.episodes[1].files.open) == [path]  # the data file opened once, for both episodes
     assert data.episodes[0].shape("observations/images/top") == (6, 24, 32, 3)
 
 

@@ -209,7 +209,8 @@ def set_learning_rate(optimizer, lr, schedule, step, steps):
 
 
 def load_checkpoint(path):
-    """torch.load(weights_only=True) with a one-line error for a missing, corrupt or foreign file."""
+    """torch.load(weights_only=True) with a one-line error for a missing, corrupt or foreign file; its "config"
+    read as this version's (fields added since take their defaults)."""
     if not os.path.isfile(path):
         raise CommandError(f"checkpoint {path!r} does not exist")
     try:
@@ -220,7 +221,7 @@ def load_checkpoint(path):
     if missing:
         raise CommandError(f"{path!r} is not a checkpoint of this project (missing {sorted(missing)})")
     try:
-        InterACTConfig.from_dict(ckpt["config"], ckpt["policy"])  # a model this version builds
+        ckpt["config"] = InterACTConfig.from_dict(ckpt["config"], ckpt["policy"]).to_dict()  # a model this version builds
     except ValueError as e:
         raise CommandError(f"{path!r}: {first_line(e)}") from e
     return ckpt
@@ -295,8 +296,7 @@ def train(data, *, policy_name="interact", out="runs/train", steps=CPU_STEPS, pr
     start = 0
     if resume and os.path.exists(ckpt_path):
         ckpt = load_checkpoint(ckpt_path)
-        trained_with = InterACTConfig.from_dict(ckpt["config"], ckpt["policy"]).to_dict()  # fields added since take their defaults
-        if trained_with != cfg.to_dict() or ckpt["policy"] != policy_name or ckpt.get("training") != training:
+        if ckpt["config"] != cfg.to_dict() or ckpt["policy"] != policy_name or ckpt.get("training") != training:
             raise CommandError(f"{ckpt_path} was trained with another configuration; use another --out or drop --resume")
         policy.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])

@@ -40,15 +40,11 @@ mujoco = sim_aloha.mujoco  # imported by sim_aloha, after it set MUJOCO_GL for h
 torch.set_num_threads(2)
 
 
-def tiny_config(**overrides):
-    """The smallest config that keeps every structural feature (several blocks, sync in the middle)."""
-    return InterACTConfig.preset("tiny", **overrides)
-
-
 def tiny_model(model_cls=InterACT, b=2, **overrides):
     """A tiny model (seed 0, in training mode), its config and a batch of b samples for it: qpos, images,
-    actions, is_pad (the first sample's second half padding)."""
-    cfg = tiny_config(**overrides)
+    actions, is_pad (the first sample's second half padding). The tiny preset is the smallest config that keeps
+    every structural feature (several blocks, sync in the middle)."""
+    cfg = InterACTConfig.preset("tiny", **overrides)
     g = torch.Generator().manual_seed(0)
     qpos = torch.randn(b, cfg.state_dim, generator=g)
     images = torch.rand(b, len(cfg.cameras), 3, *cfg.image_size, generator=g)
@@ -89,7 +85,7 @@ def test_output_shapes(preset, model_cls):
 # ---------------------------------------------------------------------------------------------------
 # Information flow between arms (Sec. 3, Table 2 ablations)
 def arm_outputs_change(change_arm, **ablations):
-    """Does changing one arm's joints change the OTHER arm's predicted actions?"""
+    """Does changing one arm's joints change the OTHER arm's predicted actions? (The image reaches both.)"""
     model, cfg, (qpos, images, _, _) = tiny_model(**ablations)
     j = cfg.arm_dim
     own, other = (slice(0, j), slice(j, 2 * j)) if change_arm == 1 else (slice(j, 2 * j), slice(0, j))
@@ -97,25 +93,19 @@ def arm_outputs_change(change_arm, **ablations):
     moved[:, own] += 1.0
     with torch.no_grad():
         change = (model.eval()(qpos, images)[0] - model(moved, images)[0]).abs()  # (B, k, A)
+        flipped = (model(qpos, images)[0] - model(qpos, images.flip(-1))[0]).abs()  # (B, k, A)
     assert change[..., own].max() > 1e-4  # its own arm does react
+    assert flipped[..., own].max() > 1e-5 and flipped[..., other].max() > 1e-5  # the image reaches both arms
     return change[..., other].max().item() > 1e-5
 
 
 ABLATIONS_OFF = dict(cls_to_decoder=False, cross_segment=False, sync_block=False)
 
 
-@pytest.mark.parametrize("on", [(), ("cls_to_decoder",), ("cross_segment",), ("sync_block",)])
+@pytest.mark.parametrize("on", [(), ("cls_to_decoder",), ("cross_segment",), ("sync_block",), tuple(ABLATIONS_OFF)])
 @pytest.mark.parametrize("change_arm", [1, 2])
-def test_the_arms_are_independent_with_all_three_off_and_each_alone_connects_them(on, change_arm):
+def test_each_switch_alone_connects_the_arms_none_leaves_them_apart_and_both_see_the_image(on, change_arm):
     assert arm_outputs_change(change_arm, **{**ABLATIONS_OFF, **dict.fromkeys(on, True)}) == bool(on)
-
-
-@pytest.mark.parametrize("ablations", [ABLATIONS_OFF, {}])
-def test_image_reaches_both_arms(ablations):
-    model, cfg, (qpos, images, _, _) = tiny_model(**ablations)
-    with torch.no_grad():
-        change = (model.eval()(qpos, images)[0] - model(qpos, images.flip(-1))[0]).abs()  # (B, k, A)
-    assert change[..., :cfg.arm_dim].max() > 1e-5 and change[..., cfg.arm_dim:].max() > 1e-5
 
 
 def test_segment_wise_layer_does_not_mix_segments():
@@ -141,14 +131,6 @@ def test_every_parameter_gets_gradient(model_cls, use_cvae):
         assert {"encoder.cls_tokens.arm1", "encoder.cls_tokens.visual"} <= {n for n, _ in model.named_parameters()}
 
 
-def test_without_cvae_the_loss_is_l1_and_z_has_no_token():
-    model, _, (qpos, images, actions, is_pad) = tiny_model(dropout=0.0, use_cvae=False)
-    assert model.cvae_encoder is None and not any("latent" in n for n, _ in model.named_parameters())
-    a_hat, losses = model(qpos, images, actions, is_pad)
-    assert losses["kl"].item() == 0 and torch.equal(losses["loss"], losses["l1"])
-    torch.testing.assert_close(model.eval()(qpos, images)[0], model(qpos, images, actions, is_pad)[0])  # no noise
-
-
 @pytest.mark.parametrize("ablations, groups", [
     ({}, {"latent", "own_joints", "other_cls", "visual_cls", "visual"}),
     ({"cls_to_decoder": False}, {"latent", "own_joints", "visual"}),
@@ -172,9 +154,7 @@ def test_record_attention_groups_sum_to_one_and_change_nothing(ablations, groups
             model(qpos, images)
         assert not torch.allclose(rec2["arm1"]["other_cls"], rec["arm1"]["other_cls"])
     assert model.decoder.recording is None  # off after the block
-    with pytest.raises(ValueError, match="needs an InterACT model"):
-        with record_attention(ACT(cfg)):
-            pass
+    pytest.raises(ValueError, record_attention(ACT(cfg)).__enter__).match("needs an InterACT model")
 
 
 def test_own_joint_dropout_cuts_a_hidden_arms_state_off_from_every_output():
@@ -199,19 +179,16 @@ def test_own_joint_dropout_cuts_a_hidden_arms_state_off_from_every_output():
     assert torch.equal(outputs(qpos, p=1.0), outputs(torch.zeros_like(qpos), p=1.0))  # p = 1: no joint reaches
     assert torch.equal(outputs(qpos, p=0.0), outputs(qpos, training=False))  # p = 0: as at inference
     with pytest.raises(ValueError, match=r"own_joint_dropout must be a fraction in \[0, 1\], got 1.5"):
-        tiny_config(own_joint_dropout=1.5)
+        InterACTConfig.preset("tiny", own_joint_dropout=1.5)
 
 
 def test_sinusoid_2d_tells_every_position_apart():
     from interact import sinusoid_2d
     pos = sinusoid_2d(4, 5, 8).view(4, 5, 8)  # channels: row (sin f0, cos f0, sin f1, cos f1), then column
-    f1 = 10000.0 ** (-2 / 4)
-    for i in range(4):
-        for j in range(5):
-            y, x = i / 3 * 2 * math.pi * 10, j / 4 * 2 * math.pi * 10  # linspace(0, 2 pi, n), x10
-            want = [math.sin(y), math.cos(y), math.sin(y * f1), math.cos(y * f1),
-                    math.sin(x), math.cos(x), math.sin(x * f1), math.cos(x * f1)]
-            np.testing.assert_allclose(pos[i, j].numpy(), want, atol=1e-4)
+    f1, (i, j) = 10000.0 ** (-2 / 4), np.ogrid[0:4, 0:5]
+    y, x = np.broadcast_arrays(i / 3 * 2 * math.pi * 10, j / 4 * 2 * math.pi * 10)  # linspace(0, 2 pi, n), x10
+    want = [np.sin(y), np.cos(y), np.sin(y * f1), np.cos(y * f1), np.sin(x), np.cos(x), np.sin(x * f1), np.cos(x * f1)]
+    np.testing.assert_allclose(pos.numpy(), np.stack(want, -1), atol=1e-4)
     flat = sinusoid_2d(4, 5, 128)  # the cpu preset's map and width
     distances = torch.cdist(flat, flat) + torch.eye(20) * 99
     assert distances.min() > 0.5  # no two of the 20 positions share an encoding
@@ -244,12 +221,11 @@ def test_dropout_keeps_1_minus_p_and_scales_the_kept():
     y.sum().backward()
     torch.testing.assert_close(x.grad, kept.float() / 0.9)  # the gradient goes through the kept elements only
     assert not torch.equal(Dropout(0.1)(torch.ones(1000)), Dropout(0.1)(torch.ones(1000)))  # a new mask every call
-    drop.eval()
-    assert drop(x) is x  # the identity at inference
+    assert drop.eval()(x) is x  # the identity at inference
     assert Dropout(0.5)(torch.ones(100_000)).eq(0).float().mean().item() == pytest.approx(0.5, abs=0.01)
 
 
-def test_the_loss_is_l1_over_the_valid_entries_plus_beta_times_the_closed_form_kl():
+def test_the_loss_is_masked_l1_plus_beta_times_the_closed_form_kl_or_l1_alone_without_cvae():
     mu, logvar = torch.tensor([[1.0, 2.0]]), torch.tensor([[0.0, math.log(4.0)]])
     # KL = 1/2 sum(sigma^2 + mu^2 - 1 - log sigma^2) = 1/2 [(1 + 1 - 1 - 0) + (4 + 4 - 1 - log 4)]
     expected = 0.5 * ((1 + 1 - 1) + (4 + 4 - 1 - math.log(4.0)))
@@ -265,6 +241,11 @@ def test_the_loss_is_l1_over_the_valid_entries_plus_beta_times_the_closed_form_k
     by_hand = (a_hat - actions).abs()[~is_pad].mean()  # mean over valid (step, dim) entries only
     assert losses["l1"].item() == pytest.approx(by_hand.item(), rel=1e-5)
     assert losses["loss"].item() == pytest.approx(losses["l1"].item() + cfg.kl_weight * losses["kl"].item(), rel=1e-5)
+    model, _, (qpos, images, actions, is_pad) = tiny_model(dropout=0.0, use_cvae=False)
+    assert model.cvae_encoder is None and not any("latent" in n for n, _ in model.named_parameters())
+    a_hat, losses = model(qpos, images, actions, is_pad)
+    assert losses["kl"].item() == 0 and torch.equal(losses["loss"], losses["l1"])
+    torch.testing.assert_close(model.eval()(qpos, images)[0], model(qpos, images, actions, is_pad)[0])  # no noise
 
 
 @pytest.mark.parametrize("model_cls", [InterACT, ACT])
@@ -285,7 +266,7 @@ def test_one_batch_overfits(model_cls):
 
 # ---------------------------------------------------------------------------------------------------
 # Run time: ensembling, chunk execution, policy, checkpoints
-def test_temporal_ensembling_matches_hand_computation():
+def test_temporal_ensembling_matches_hand_computation_and_a_step_without_a_chunk_is_refused():
     ens = TemporalEnsembler(chunk_size=3, m=0.5)
     # chunks (B=1, k=3, A=1) predicted at t = 0..3: c0 = (1, 2, 3), c1 = (10, 20, 30), ..., c3 = (1000, 2000, 3000)
     c0, c1, c2, c3 = (torch.tensor([1.0, 2.0, 3.0]).view(1, 3, 1) * 10 ** t for t in range(4))
@@ -298,6 +279,13 @@ def test_temporal_ensembling_matches_hand_computation():
     assert step(c3).item() == pytest.approx((w0 * 30 + w1 * 200 + w2 * 1000) / (w0 + w1 + w2))
     ens.reset()
     assert step(c3).item() == pytest.approx(1000.0)
+    pytest.raises(RuntimeError, TemporalEnsembler(4).next).match("add one first")
+    ex = ChunkExecutor(4, steps=1)
+    ex.add(torch.zeros(1, 4, 2))
+    ex.next()
+    pytest.raises(RuntimeError, ex.next).match("add a new one first")
+    pytest.raises(ValueError, ex.add, torch.zeros(1, 3, 2)).match(r"chunk must be \(n=1, k=4, A\), got \(1, 3, 2\)")
+    pytest.raises(ValueError, ChunkExecutor, 4, 5).match("steps must be in 1..chunk_size=4, got 5")
 
 
 @pytest.mark.parametrize("executor", [lambda: TemporalEnsembler(5, m=0.1), lambda: ChunkExecutor(5, steps=3)])
@@ -320,18 +308,8 @@ def test_executors_per_batch_element_equal_batch_of_one(executor):
                                torch.cat([step(alone[0], chunks[0, :1]), step(alone[2], chunks[0, 2:])]))
 
 
-def test_executors_refuse_a_step_without_a_chunk():
-    pytest.raises(RuntimeError, TemporalEnsembler(4).next).match("add one first")
-    ex = ChunkExecutor(4, steps=1)
-    ex.add(torch.zeros(1, 4, 2))
-    ex.next()
-    pytest.raises(RuntimeError, ex.next).match("add a new one first")
-    pytest.raises(ValueError, ex.add, torch.zeros(1, 3, 2)).match(r"chunk must be \(n=1, k=4, A\), got \(1, 3, 2\)")
-    pytest.raises(ValueError, ChunkExecutor, 4, 5).match("steps must be in 1..chunk_size=4, got 5")
-
-
 def make_policy(mode, cfg=None, model_cls=InterACT, **kw):
-    cfg = cfg or tiny_config()
+    cfg = cfg or InterACTConfig.preset("tiny")
     torch.manual_seed(0)
     stats = {"qpos_mean": np.full(14, 0.5), "qpos_std": np.full(14, 2.0),
              "action_mean": np.arange(14.0), "action_std": np.full(14, 3.0)}
@@ -367,14 +345,13 @@ def test_policy_unnormalizes_executes_chunks_and_ensembles():
 @pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated")  # torch's own, on importing its compiler
 def test_compiled_policy_gives_the_eager_actions_after_episodes_end():
     torch.manual_seed(0)
-    model = ACT(tiny_config()).eval()
+    model = ACT(InterACTConfig.preset("tiny")).eval()
     rng = np.random.default_rng(0)
     steps = [(rng.normal(size=(b, 14)).astype(np.float32), {"top": rng.integers(0, 256, (b, 48, 64, 3), dtype=np.uint8)})
              for b in (3, 3, 3, 2, 2, 2, 2, 2, 2, 2)]  # the middle episode ends after step 3
     eager, compiled = (Policy(model, mode="chunk", chunk_steps=4, compile=c) for c in (False, True))
     assert list(compiled.state_dict()) == list(eager.state_dict())  # the model is not held twice
-    # the Policy's part of the compiled path (padding to one batch size), with the model's forward for the graph:
-    # compiling it takes a minute on a fresh machine (results/benchmark.py times the real one)
+    # the Policy's part of the compiled path (padding to one batch size); compiling takes minutes (benchmark.py's)
     graph, sizes = model.forward, []
     compiled.compiled = lambda qpos, images: sizes.append(len(qpos)) or graph(qpos, images)
     actions = {}
@@ -394,7 +371,7 @@ def test_compiled_policy_gives_the_eager_actions_after_episodes_end():
 @pytest.mark.parametrize("model_cls", [InterACT, ACT])
 def test_save_load_roundtrip_weights_only(tmp_path, model_cls):
     torch.manual_seed(0)
-    policy = make_policy("ensemble", tiny_config(cameras=("top", "angle")), model_cls=model_cls).eval()
+    policy = make_policy("ensemble", InterACTConfig.preset("tiny", cameras=("top", "angle")), model_cls=model_cls).eval()
     save_policy(tmp_path / "policy.pt", policy)
     ckpt = torch.load(tmp_path / "policy.pt", weights_only=True)  # no pickled objects inside
     assert ckpt["config"]["cameras"] == ("top", "angle") and ckpt["policy"] in ("interact", "act")
@@ -407,9 +384,8 @@ def test_save_load_roundtrip_weights_only(tmp_path, model_cls):
 
 
 def test_joint_tokens_tell_the_joints_apart():
-    # permuting arm1's six joint values must move its CLS summary (all that arm2's decoder sees of it) and its
-    # actions by a good part of what other values do: with one shared Linear(1, D) and small joint embeddings
-    # the ratios were 0.02-0.05, the encoder reading the set of values more than which joint holds which
+    # permuting arm1's joint values moves its CLS summary (all arm2's decoder sees of it) and its actions by a good
+    # part of what new values do; with one shared Linear(1, D) and small joint embeddings the ratios were 0.02-0.05
     cfg = InterACTConfig.preset("cpu")
     g = torch.Generator().manual_seed(1)
     qpos, images = torch.randn(16, 14, generator=g), torch.rand(16, 1, 3, *cfg.image_size, generator=g)
@@ -527,19 +503,6 @@ def test_slot_beam_is_too_heavy_for_one_arm_to_lift_level(envs):
     assert not info["subtasks"]["lift"] and not info["subtasks"]["insert"]
 
 
-def test_safety_filter_hand_computed():
-    f = SafetyFilter(max_step=0.1, max_gripper_step=0.5)
-    current = np.zeros(14)
-    target = np.array([0.05, -0.3, 5.0, 0.0, 0.0, 0.0, 1.0, -4.0, 0.0, 0.0, 0.0, 0.0, 0.0, -2.0])
-    expected = np.array([0.05, -0.1, 0.1, 0.0, 0.0, 0.0, 0.5, -0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-    np.testing.assert_allclose(f(target, current), expected)
-    # joint limits first: elbow upper limit 1.61 even when the step limit would allow more
-    current = np.array([0, 0, 1.58, 0, 0, 0, 0.5] * 2)
-    assert f(np.array([0, 0, 3.0, 0, 0, 0, 0.5] * 2), current)[2] == pytest.approx(1.61)
-    with pytest.raises(ValueError, match="NaN or inf at indices \\[3\\]"):
-        f(np.array([0, 0, 0, np.nan, 0, 0, 0] + [0] * 7), current)
-
-
 def test_hardware_stub_keeps_the_period_says_what_to_implement_and_filters_commands():
     now, sleeps = [100.0], []  # the loop timer, on a fake clock
     timer = LoopTimer(hz=50, clock=lambda: now[0], sleep=lambda s: (sleeps.append(s), now.__setitem__(0, now[0] + s)))
@@ -552,25 +515,11 @@ def test_hardware_stub_keeps_the_period_says_what_to_implement_and_filters_comma
     assert timer.overruns == 1 and len(sleeps) == 2
     pytest.raises(NotImplementedError, AlohaHardware().reset).match("read the 12 arm joint angles")
 
-    class FakeRobot(AlohaHardware):
-        def __init__(self):
-            super().__init__(safety=SafetyFilter(max_step=0.5), timer=LoopTimer(clock=lambda: 0.0, sleep=lambda s: None))
-            self.joints, self.fingers, self.sent = np.zeros(12), np.full(2, 0.0580), []
-
-        def read_joints(self):
-            return self.joints, self.fingers
-
-        def read_velocities(self):
-            return np.zeros(14)
-
-        def read_images(self):
-            return {"top": np.zeros((4, 4, 3), np.uint8)}
-
-        def send_command(self, joints, finger_positions):
-            self.sent.append((joints.copy(), finger_positions.copy()))
-            self.joints, self.fingers = joints, finger_positions
-
-    robot = FakeRobot()
+    robot = AlohaHardware(safety=SafetyFilter(max_step=0.5), timer=LoopTimer(clock=lambda: 0.0, sleep=lambda s: None))
+    robot.sent = []  # a fake robot's four calls: its joints are where it was last sent
+    robot.send_command = lambda joints, fingers: robot.sent.append((joints.copy(), fingers.copy()))
+    robot.read_joints = lambda: robot.sent[-1] if robot.sent else (np.zeros(12), np.full(2, 0.0580))
+    robot.read_velocities, robot.read_images = lambda: np.zeros(14), lambda: {"top": np.zeros((4, 4, 3), np.uint8)}
     np.testing.assert_allclose(robot.reset()[0]["qpos"], sim_aloha.START_POSE)  # moved there in steps of <= 0.5 rad
     assert len(robot.sent) == 3  # the elbow's 1.16 rad takes three steps
     robot.step(np.array([0.0, -0.96, 1.16, 0, -0.3, 0, 0.0] * 2))  # close both grippers
@@ -578,7 +527,7 @@ def test_hardware_stub_keeps_the_period_says_what_to_implement_and_filters_comma
     pytest.raises(ValueError, robot.step, np.zeros(13)).match("action must have shape")
 
 
-def test_sim_bad_inputs_and_clipping(envs):
+def test_sim_bad_inputs_clipping_and_the_safety_filter(envs):
     env = envs["transfer_cube"]
     env.reset(seed=0)
     pytest.raises(ValueError, env.step, np.zeros(12)).match(r"action must have shape \(14,\), got \(12,\)")
@@ -590,6 +539,16 @@ def test_sim_bad_inputs_and_clipping(envs):
     env.step(action)
     assert env.data.ctrl[env.arm_ctrl[1]] == pytest.approx(1.26)
     assert env.data.ctrl[env.finger_ctrl[0, 0]] == pytest.approx(sim_aloha.ALOHA_FINGER_CLOSED)
+    f = SafetyFilter(max_step=0.1, max_gripper_step=0.5)
+    current = np.zeros(14)
+    target = np.array([0.05, -0.3, 5.0, 0.0, 0.0, 0.0, 1.0, -4.0, 0.0, 0.0, 0.0, 0.0, 0.0, -2.0])
+    expected = np.array([0.05, -0.1, 0.1, 0.0, 0.0, 0.0, 0.5, -0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(f(target, current), expected)
+    # joint limits first: elbow upper limit 1.61 even when the step limit would allow more
+    current = np.array([0, 0, 1.58, 0, 0, 0, 0.5] * 2)
+    assert f(np.array([0, 0, 3.0, 0, 0, 0, 0.5] * 2), current)[2] == pytest.approx(1.61)
+    with pytest.raises(ValueError, match="NaN or inf at indices \\[3\\]"):
+        f(np.array([0, 0, 0, np.nan, 0, 0, 0] + [0] * 7), current)
 
 
 def test_sim_gripper_reads_as_aloha(envs):
@@ -675,7 +634,7 @@ def test_collected_episodes_succeed_and_round_trip_as_act_folders_and_as_acts_hd
     assert set(back) == set(ep) and all(np.array_equal(back[k], ep[k]) for k in ep)
 
 
-def test_train_cli_recipe_and_a_checkpoint_in_out_is_never_silently_replaced(tmp_path, demo_dir, capsys):
+def test_train_cli_recipe_and_neither_train_nor_collect_silently_replaces_what_out_holds(tmp_path, demo_dir, capsys):
     out = str(tmp_path / "o")
     common = ["train", "--data", demo_dir, "--preset", "tiny", "--steps", "1", "--out", out]
     train_py.main(common + ["--recipe", "cpu", "--variant", "act"])
@@ -690,10 +649,7 @@ def test_train_cli_recipe_and_a_checkpoint_in_out_is_never_silently_replaced(tmp
     replaced = train_py.load_checkpoint(ckpt)
     assert replaced["policy"] == "interact" and replaced["training"]["lr_schedule"] == "constant"
     assert len(open(os.path.join(out, "log.jsonl")).readlines()) == 1  # the log is the new run's alone
-
-
-def test_collect_refuses_a_directory_of_another_task_or_size(tmp_path, capsys):
-    out = str(tmp_path / "d")
+    out = str(tmp_path / "d")  # collect: another task or size
     train_py.collect("transfer_cube", 1, out, image_size=(24, 32), episode_len=300, quiet=True)
     for argv, field in ((["--task", "peg_insertion"], "'task': 'transfer_cube'"),
                         (["--task", "transfer_cube", "--image-size", "48", "64"], "'image_size': [24, 32]")):
@@ -703,16 +659,6 @@ def test_collect_refuses_a_directory_of_another_task_or_size(tmp_path, capsys):
     os.remove(os.path.join(out, "collect.json"))  # an older collect's directory: its episodes' arrays are checked
     with pytest.raises(train_py.CommandError, match=r"'episode_len': 300\}, this call asks for \{'episode_len': 400"):
         train_py.collect("transfer_cube", 1, out, image_size=(24, 32), episode_len=400, quiet=True)
-
-
-@pytest.mark.parametrize("module, call, message", [
-    ("h5py", lambda: recordings.read_episode("episode_0.hdf5"), r"needs h5py \(pip install h5py\)"),
-    ("cv2", lambda: recordings.decode_frame(np.zeros(100, np.uint8), "rec.hdf5"),
-     r"rec.hdf5 holds JPEG-compressed frames; .*pip install opencv-python-headless"),
-])
-def test_an_optional_package_missing_says_which(monkeypatch, module, call, message):
-    monkeypatch.setitem(sys.modules, module, None)  # importing it now fails
-    pytest.raises(recordings.DatasetError, call).match(message)
 
 
 def test_no_partial_file_after_a_crash(tmp_path, monkeypatch):
@@ -748,7 +694,7 @@ def test_no_partial_file_after_a_crash(tmp_path, monkeypatch):
 
 
 def test_cosine_schedule_decays_the_learning_rate_and_resumes_where_it_was_killed(tmp_path, demo_dir, monkeypatch):
-    optimizer = train_py.make_optimizer(InterACT(tiny_config()), 1e-3)
+    optimizer = train_py.make_optimizer(InterACT(InterACTConfig.preset("tiny")), 1e-3)
     for schedule, step, factor in (("cosine", 0, 1.0), ("cosine", 5, 0.5), ("cosine", 10, 0.0), ("constant", 5, 1.0)):
         train_py.set_learning_rate(optimizer, 1e-3, schedule, step, 10)
         assert [g["lr"] for g in optimizer.param_groups] == pytest.approx([1e-3 * factor], abs=1e-12)
@@ -778,7 +724,7 @@ def test_cosine_schedule_decays_the_learning_rate_and_resumes_where_it_was_kille
     assert not torch.equal(constant["model"]["model.head.weight"], a["model"]["model.head.weight"])  # it did decay
 
 
-def test_eval_refuses_a_missing_truncated_or_foreign_checkpoint_in_one_line(tmp_path, capsys):
+def test_bad_command_lines_and_a_missing_truncated_or_foreign_checkpoint_exit_in_one_line(tmp_path, capsys):
     torch.save({"step": 1}, tmp_path / "foreign.pt")  # a torch file, but not a checkpoint of this project
     (tmp_path / "truncated.pt").write_bytes((tmp_path / "foreign.pt").read_bytes()[:100])  # as if killed while saving
     torch.save({"config": {"backbone_layers": 3}, "policy": "interact", "model": {}}, tmp_path / "stride16.pt")  # retired
@@ -790,6 +736,20 @@ def test_eval_refuses_a_missing_truncated_or_foreign_checkpoint_in_one_line(tmp_
         assert "\n" not in str(exc.value) and bad in str(exc.value)
         err = cli_error(["eval", "--ckpt", bad], capsys)
         assert err.startswith("error:") and bad in err
+    for argv, message in [
+        (["collect", "--task", "fold_laundry", "--episodes", "1", "--out", "x"], "unknown task 'fold_laundry'"),
+        (["train", "--data", "/nonexistent/demos", "--steps", "1"], "no episodes"),
+        (["eval", "--ckpt", "/nonexistent/checkpoint.pt"], "does not exist"),
+        (["train", "--data", "d", "--steps", "-1"], "--steps: must be a whole number >= 1, got -1"),
+        (["train", "--data", "d", "--batch-size", "0"], "--batch-size: must be a whole number >= 1, got 0"),
+        (["eval", "--ckpt", "c.pt", "--mode", "open"], "invalid choice: 'open'"),
+        (["train", "--data", "d", "--recipe", "fast"], "invalid choice: 'fast'"),
+        (["collect", "--task", "transfer_cube", "--out", "x", "--image-size", "0", "0"], "--image-size: must be a whole"),
+        (["collect", "--task", "transfer_cube", "--out", "x", "--cameras", "nosuchcam"], "invalid choice: 'nosuchcam'"),
+        (["--out", "o", "train", "--data", "d"], "--out before the command"),  # the main job's flags
+        (["--smoke", "collect", "--task", "transfer_cube", "--out", "x"], "--smoke before the command"),
+    ]:
+        assert message in cli_error(argv, capsys)
 
 
 @pytest.mark.parametrize("mode", ["ensemble", "chunk"])
@@ -809,7 +769,7 @@ def test_batched_rollouts_equal_one_at_a_time(tmp_path, demo_dir, mode):
     assert all(set(d["subtasks"]) == {"touch", "lift", "transfer"} and d["steps"] == 25 for d in detail)
 
 
-def test_eval_records_figure2_attention_for_one_rollout(tmp_path, demo_dir):
+def test_eval_records_figure2_attention_and_its_phases_cut_at_the_subtasks(tmp_path, demo_dir):
     ckpt = train_py.train(data=demo_dir, policy_name="interact", out=str(tmp_path / "m"), steps=1, preset="tiny")
     path = str(tmp_path / "attention.json")
     train_py.evaluate(ckpt, episodes=2, mode="ensemble", episode_len=12, attention=path, quiet=True)
@@ -825,6 +785,18 @@ def test_eval_records_figure2_attention_for_one_rollout(tmp_path, demo_dir):
     act = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "a"), steps=1, preset="tiny")
     with pytest.raises(train_py.CommandError, match="needs an InterACT checkpoint"):
         train_py.evaluate(act, episodes=1, episode_len=5, attention=path, quiet=True)
+    def steps(values):  # one arm-group value a step; the other groups take the rest
+        return [{"t": t, **{arm: {"visual": v, "other_cls": 1 - v} for arm in ("arm1", "arm2")}} for t, v in enumerate(values)]
+    subtasks = ("touch", "lift", "transfer")
+    # touched after step 1 (reached_at 2), lifted after step 3: steps 0-1, 2-3, 4-5
+    one = train_py.attention_phases(steps([0.1, 0.3, 0.5, 0.7, 0.9, 0.9]), {"reached_at": {"touch": 2, "lift": 4}}, subtasks)
+    assert list(one) == ["to touch", "to lift", "to transfer"]
+    assert [one[p]["arm1"]["visual"] for p in one] == pytest.approx([0.2, 0.6, 0.9])
+    never = train_py.attention_phases(steps([0.4, 0.6]), {"reached_at": {}}, subtasks)  # no subtask: one phase
+    assert list(never) == ["to touch"] and never["to touch"]["arm2"]["visual"] == pytest.approx(0.5)
+    summary = train_py.summarize_phases([one, never])
+    assert summary["to touch"]["arm1"]["visual"] == pytest.approx([0.35, np.std([0.2, 0.5], ddof=1), 2], abs=1e-4)
+    assert summary["to transfer"]["arm1"]["visual"] == pytest.approx([0.9, 0.0, 1])  # only one rollout got there
 
 
 def test_eval_trace_holds_every_step_of_every_rollout_and_trace_summary_reads_it(tmp_path, demo_dir, envs):
@@ -841,10 +813,9 @@ def test_eval_trace_holds_every_step_of_every_rollout_and_trace_summary_reads_it
         assert set(mine[-1]["subtasks"]) == {k for k, v in res["per_episode"][i]["subtasks"].items() if v}
         assert set(mine[0]["objects"]) == {"cube"} and len(mine[0]["objects"]["cube"]) == 7
     assert len({tuple(s["objects"]["cube"][:2]) for s in steps if s["t"] == 1}) == 3  # each episode its seed's cube
-    # results/trace_summary.py on a trace of 3 scripted Peg Insertion demonstrations and one rollout that holds
-    # still: each arm holds its object, closes within a few mm of the grasp point, its reach follows the object
-    # (slope 1); every peg goes in, its tip about level with the socket's axis, each object about where the
-    # script grasps it, nothing turned; the still rollout never closes, its tools above the objects
+    # results/trace_summary.py on 3 scripted Peg Insertion demonstrations and one rollout that holds still: each
+    # arm closes within mm of the grasp point, its reach follows the object (slope 1); every peg goes in, its tip
+    # level with the socket's axis, nothing turned; the still rollout never closes, its tools above the objects
     env, still = envs["peg_insertion"], sim_aloha.START_POSE.copy()
     still[list(sim_aloha.GRIPPER_INDICES)] = 1.0  # grippers open
     with open(tmp_path / "peg.jsonl", "w") as f:
@@ -869,39 +840,7 @@ def test_eval_trace_holds_every_step_of_every_rollout_and_trace_summary_reads_it
     assert trace_summary_py.report(summary)[2].startswith("inserted: 3/4; peg tip off the socket's axis")
 
 
-def test_attention_phases_cut_at_the_subtasks_and_summarize_across_rollouts():
-    def steps(values):  # one arm-group value a step; the other groups take the rest
-        return [{"t": t, **{arm: {"visual": v, "other_cls": 1 - v} for arm in ("arm1", "arm2")}} for t, v in enumerate(values)]
-    subtasks = ("touch", "lift", "transfer")
-    # touched after step 1 (reached_at 2), lifted after step 3: steps 0-1, 2-3, 4-5
-    one = train_py.attention_phases(steps([0.1, 0.3, 0.5, 0.7, 0.9, 0.9]), {"reached_at": {"touch": 2, "lift": 4}}, subtasks)
-    assert list(one) == ["to touch", "to lift", "to transfer"]
-    assert [one[p]["arm1"]["visual"] for p in one] == pytest.approx([0.2, 0.6, 0.9])
-    never = train_py.attention_phases(steps([0.4, 0.6]), {"reached_at": {}}, subtasks)  # no subtask: one phase
-    assert list(never) == ["to touch"] and never["to touch"]["arm2"]["visual"] == pytest.approx(0.5)
-    summary = train_py.summarize_phases([one, never])
-    assert summary["to touch"]["arm1"]["visual"] == pytest.approx([0.35, np.std([0.2, 0.5], ddof=1), 2], abs=1e-4)
-    assert summary["to transfer"]["arm1"]["visual"] == pytest.approx([0.9, 0.0, 1])  # only one rollout got there
-
-
-@pytest.mark.parametrize("argv, message", [
-    (["collect", "--task", "fold_laundry", "--episodes", "1", "--out", "x"], "unknown task 'fold_laundry'"),
-    (["train", "--data", "/nonexistent/demos", "--steps", "1"], "no episodes"),
-    (["eval", "--ckpt", "/nonexistent/checkpoint.pt"], "does not exist"),
-    (["train", "--data", "d", "--steps", "-1"], "--steps: must be a whole number >= 1, got -1"),
-    (["train", "--data", "d", "--batch-size", "0"], "--batch-size: must be a whole number >= 1, got 0"),
-    (["eval", "--ckpt", "c.pt", "--mode", "open"], "invalid choice: 'open'"),
-    (["train", "--data", "d", "--recipe", "fast"], "invalid choice: 'fast'"),
-    (["collect", "--task", "transfer_cube", "--out", "x", "--image-size", "0", "0"], "--image-size: must be a whole"),
-    (["collect", "--task", "transfer_cube", "--out", "x", "--cameras", "nosuchcam"], "invalid choice: 'nosuchcam'"),
-    (["--out", "o", "train", "--data", "d"], "--out before the command"),  # the main job's flags
-    (["--smoke", "collect", "--task", "transfer_cube", "--out", "x"], "--smoke before the command"),
-])
-def test_bad_command_lines_exit_with_one_line(argv, message, capsys):
-    assert message in cli_error(argv, capsys)
-
-
-def test_bad_episode_files_are_named(tmp_path, demo_dir, capsys):
+def test_bad_episode_files_and_a_missing_optional_package_are_named(tmp_path, demo_dir, capsys, monkeypatch):
     (tmp_path / "corrupt" / "episode_000000").mkdir(parents=True)
     (tmp_path / "corrupt" / "episode_000000" / "action.npy").write_bytes(b"\x93NUMPY not really an array")
     (tmp_path / "old").mkdir()
@@ -916,6 +855,12 @@ def test_bad_episode_files_are_named(tmp_path, demo_dir, capsys):
         pytest.raises(recordings.DatasetError, recordings.EpisodeData, str(data), (camera,)).match(message)
     err = cli_error(["train", "--data", str(tmp_path / "nan"), "--out", str(tmp_path / "o")], capsys)  # before training
     assert "frame 7" in err and not os.path.exists(tmp_path / "o")
+    for module, call, message in (
+            ("h5py", lambda: recordings.read_episode("episode_0.hdf5"), r"needs h5py \(pip install h5py\)"),
+            ("cv2", lambda: recordings.decode_frame(np.zeros(100, np.uint8), "rec.hdf5"),
+             r"rec.hdf5 holds JPEG-compressed frames; .*pip install opencv-python-headless")):
+        monkeypatch.setitem(sys.modules, module, None)  # importing it now fails
+        pytest.raises(recordings.DatasetError, call).match(message)
 
 
 ALOHA_CAMERAS = ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")
@@ -988,7 +933,7 @@ def test_aloha_recordings_read_lazily_at_any_size(tmp_path, compress):
         recordings.EpisodeData(str(data), ("top",))
 
 
-def test_training_items_read_only_their_own_frames_and_loader_processes_give_the_same_batches(demo_dir, monkeypatch):
+def test_training_items_read_only_their_frames_in_any_loader_process_and_stats_stream(demo_dir, monkeypatch):
     reads, real_read = [], recordings.NpyEpisode.read
     monkeypatch.setattr(recordings.NpyEpisode, "read", lambda self, name, start=None, stop=None: (
         reads.append((name, start, stop)), real_read(self, name, start, stop))[1])
@@ -1006,12 +951,8 @@ def test_training_items_read_only_their_own_frames_and_loader_processes_give_the
     assert len(alone) == len(workers) == 4
     assert all(torch.equal(x, y) for a, b in zip(alone, workers) for x, y in zip(a, b))
     assert not torch.equal(alone[0][0], alone[1][0])  # each step its own batch
-
-
-def test_streaming_stats_equal_numpy():
-    parts = [np.random.default_rng(n).normal(3, 2, size=(n, 14)) for n in (5, 40, 17)]
-    stats = recordings.RunningStats()
-    for p in parts:
+    parts, stats = [np.random.default_rng(n).normal(3, 2, size=(n, 14)) for n in (5, 40, 17)], recordings.RunningStats()
+    for p in parts:  # the normalisation statistics, streamed over episodes of different lengths
         stats.add(p)
     np.testing.assert_allclose(stats.mean_std(), [np.concatenate(parts).mean(0), np.concatenate(parts).std(0)], rtol=1e-5)
 
@@ -1091,8 +1032,7 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     paths = train_py.write_tables(str(tmp_path))
     cpu, paper = open(paths["table1"]).read().split("## Recipe `paper`")
     ensemble, chunk = cpu.split("### open-loop chunks")
-    # mean and sample std of (80, 90, 100) = 90 ± 10; (60, 70, 80) = 70 ± 10; (40, 60, 50) = 50 ± 10; 3 seeds,
-    # of two precisions
+    # mean, sample std of (80, 90, 100) = 90 ± 10; (60, 70, 80) = 70 ± 10; (40, 60, 50) = 50 ± 10; 3 seeds, 2 precisions
     assert table_row(ensemble, "ACT, ours")[1:4] == ["90 ± 10 (3, bf16/fp32)", "70 ± 10 (3, bf16/fp32)", "50 ± 10 (3, bf16/fp32)"]
     assert table_row(ensemble, "ACT, ours")[4:7] == ["–", "–", "–"]  # no ACT peg cell yet
     assert table_row(ensemble, "ACT, paper")[1:4] == ["82", "60", "50"]
@@ -1161,14 +1101,28 @@ def test_experiment_resumes_after_a_kill_and_refuses_a_result_of_other_settings(
         train_py.experiment(variants=("act",), steps=2, recipe="fast", **common)
 
 
-def test_a_plain_experiment_writes_under_runs_and_the_committed_cells_are_finished(monkeypatch):
+def test_each_variant_trains_its_model_a_plain_experiment_writes_under_runs_and_the_committed_cells_hold(
+        tmp_path, monkeypatch):
+    built = {}
+    monkeypatch.setattr(train_py, "train", lambda data, **kw: built.setdefault(kw["out"], kw) and "ckpt")
+    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: {"seeds": [0], "success": {"lift": 0, "insert": 0},
+                                                                 "per_episode": []})
+    monkeypatch.setattr(train_py, "load_checkpoint", lambda path: {"step": 0, "config": {}, "training": {}})
+    train_py.experiment(tasks=("slot_insertion",), variants=tuple(train_py.VARIANTS), steps=1, results=str(tmp_path / "r"),
+                        out=str(tmp_path), demos=2, eval_episodes=1, smoke=True)
+    switches_named, trained = ("no_cls", "no_cross_segment", "no_sync"), {}
+    for variant, (policy, switches) in train_py.VARIANTS.items():
+        kw = trained[variant] = next(v for k, v in built.items() if os.sep + variant + os.sep in k)
+        assert kw["policy_name"] == policy and kw["recipe"] == "cpu", variant
+        assert {k: kw.get(k, False) for k in switches_named} == {k: switches.get(k, False) for k in switches_named}
+        assert kw.get("overrides", {}) == switches.get("overrides", {})
+    assert trained["no_joint_dropout"]["overrides"] == {"own_joint_dropout": 0.0}  # known answers, not the table's
     asked = []
     monkeypatch.setattr(train_py, "experiment", lambda *a: asked.append(a) or {})
     train_py.main(["experiment"])
     tasks, variants, seeds, steps, recipe, results, out, demos, eval_episodes, smoke = asked[0][:10]
     assert results == os.path.join("runs", "results") and (recipe, smoke) == ("cpu", False)
-    # `experiment --results results` continues the committed cells: each is finished for the defaults, and a
-    # task's cells are compared in one precision
+    # `experiment --results results` continues the committed cells: each finished for the defaults, one precision a task
     committed = sorted(glob.glob(os.path.join(train_py.HERE, "results", "*", "*", "*", "seed*.json")))
     committed = [p for p in committed if p.split(os.sep)[-4] in train_py.RECIPES]
     assert len(committed) >= 4
@@ -1193,23 +1147,6 @@ def test_smoke_run_end_to_end(tmp_path):
         assert set(r["success"]["chunk"]) == {"touch", "lift", "transfer"} and r["preset"] == "tiny"
         assert os.path.exists(tmp_path / "experiment_smoke" / "cpu" / train_py.task_dir("transfer_cube") / name / "seed0" / "checkpoint.pt")
     assert "InterACT, temporal ensemble" in proc.stdout and "transfer" in proc.stdout
-
-
-def test_every_variant_trains_the_model_its_name_says(tmp_path, monkeypatch):
-    built = {}
-    monkeypatch.setattr(train_py, "train", lambda data, **kw: built.setdefault(kw["out"], kw) and "ckpt")
-    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: {"seeds": [0], "success": {"lift": 0, "insert": 0},
-                                                                 "per_episode": []})
-    monkeypatch.setattr(train_py, "load_checkpoint", lambda path: {"step": 0, "config": {}, "training": {}})
-    train_py.experiment(tasks=("slot_insertion",), variants=tuple(train_py.VARIANTS), steps=1, results=str(tmp_path / "r"),
-                        out=str(tmp_path), demos=2, eval_episodes=1, smoke=True)
-    switches_named, trained = ("no_cls", "no_cross_segment", "no_sync"), {}
-    for variant, (policy, switches) in train_py.VARIANTS.items():
-        kw = trained[variant] = next(v for k, v in built.items() if os.sep + variant + os.sep in k)
-        assert kw["policy_name"] == policy and kw["recipe"] == "cpu", variant
-        assert {k: kw.get(k, False) for k in switches_named} == {k: switches.get(k, False) for k in switches_named}
-        assert kw.get("overrides", {}) == switches.get("overrides", {})
-    assert trained["no_joint_dropout"]["overrides"] == {"own_joint_dropout": 0.0}  # known answers, not the table's
 
 
 def test_ddp_two_processes_gloo(tmp_path, demo_dir):

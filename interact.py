@@ -377,10 +377,8 @@ class HierarchicalAttentionEncoder(nn.Module):
         # an arm's joints moved its CLS outputs by 0.02 of what new values do; 0.9-1.0 here (results/README.md, 1)
         self.joint_weight = nn.Parameter(torch.empty(2 * j, d).uniform_(-1, 1))  # (2J, D)
         self.joint_bias = nn.Parameter(torch.empty(2 * j, d).uniform_(-1, 1))  # (2J, D)
-        self.cls_tokens = nn.ParameterDict({
-            "arm1": nn.Parameter(torch.randn(cfg.n_cls_arm, d) * 0.02),
-            "arm2": nn.Parameter(torch.randn(cfg.n_cls_arm, d) * 0.02),
-            "visual": nn.Parameter(torch.randn(cfg.n_cls_visual, d) * 0.02)})
+        self.cls_tokens = nn.ParameterDict({name: nn.Parameter(torch.randn(n, d) * 0.02) for name, n in (
+            ("arm1", cfg.n_cls_arm), ("arm2", cfg.n_cls_arm), ("visual", cfg.n_cls_visual))})  # (n, D) each
         # positions inside a segment (Algorithm 1 line 7); image tokens bring 2-D sinusoids instead
         self.arm_pos = nn.Parameter(torch.randn(cfg.n_cls_arm + j, d) * 0.02)
         self.visual_cls_pos = nn.Parameter(torch.randn(cfg.n_cls_visual, d) * 0.02)
@@ -666,6 +664,7 @@ def record_attention(model):
         yield rec
     finally:
         model.decoder.recording = None
+
 
 # ----------------------------------------------------------------------------------------------------
 # Run time: temporal ensembling (ACT), open-loop chunk execution, and the policy wrapper.

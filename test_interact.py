@@ -770,6 +770,18 @@ def test_batched_rollouts_equal_one_at_a_time(tmp_path, demo_dir, mode):
 
 
 def test_eval_records_figure2_attention_and_its_phases_cut_at_the_subtasks(tmp_path, demo_dir):
+    def steps(values):  # one arm-group value a step; the other groups take the rest
+        return [{"t": t, **{arm: {"visual": v, "other_cls": 1 - v} for arm in ("arm1", "arm2")}} for t, v in enumerate(values)]
+    subtasks = ("touch", "lift", "transfer")
+    # touched after step 1 (reached_at 2), lifted after step 3: steps 0-1, 2-3, 4-5
+    one = train_py.attention_phases(steps([0.1, 0.3, 0.5, 0.7, 0.9, 0.9]), {"reached_at": {"touch": 2, "lift": 4}}, subtasks)
+    assert list(one) == ["to touch", "to lift", "to transfer"]
+    assert [one[p]["arm1"]["visual"] for p in one] == pytest.approx([0.2, 0.6, 0.9])
+    never = train_py.attention_phases(steps([0.4, 0.6]), {"reached_at": {}}, subtasks)  # no subtask: one phase
+    assert list(never) == ["to touch"] and never["to touch"]["arm2"]["visual"] == pytest.approx(0.5)
+    summary = train_py.summarize_phases([one, never])
+    assert summary["to touch"]["arm1"]["visual"] == pytest.approx([0.35, np.std([0.2, 0.5], ddof=1), 2], abs=1e-4)
+    assert summary["to transfer"]["arm1"]["visual"] == pytest.approx([0.9, 0.0, 1])  # only one rollout got there
     ckpt = train_py.train(data=demo_dir, policy_name="interact", out=str(tmp_path / "m"), steps=1, preset="tiny")
     path = str(tmp_path / "attention.json")
     train_py.evaluate(ckpt, episodes=2, mode="ensemble", episode_len=12, attention=path, quiet=True)
@@ -785,18 +797,6 @@ def test_eval_records_figure2_attention_and_its_phases_cut_at_the_subtasks(tmp_p
     act = train_py.train(data=demo_dir, policy_name="act", out=str(tmp_path / "a"), steps=1, preset="tiny")
     with pytest.raises(train_py.CommandError, match="needs an InterACT checkpoint"):
         train_py.evaluate(act, episodes=1, episode_len=5, attention=path, quiet=True)
-    def steps(values):  # one arm-group value a step; the other groups take the rest
-        return [{"t": t, **{arm: {"visual": v, "other_cls": 1 - v} for arm in ("arm1", "arm2")}} for t, v in enumerate(values)]
-    subtasks = ("touch", "lift", "transfer")
-    # touched after step 1 (reached_at 2), lifted after step 3: steps 0-1, 2-3, 4-5
-    one = train_py.attention_phases(steps([0.1, 0.3, 0.5, 0.7, 0.9, 0.9]), {"reached_at": {"touch": 2, "lift": 4}}, subtasks)
-    assert list(one) == ["to touch", "to lift", "to transfer"]
-    assert [one[p]["arm1"]["visual"] for p in one] == pytest.approx([0.2, 0.6, 0.9])
-    never = train_py.attention_phases(steps([0.4, 0.6]), {"reached_at": {}}, subtasks)  # no subtask: one phase
-    assert list(never) == ["to touch"] and never["to touch"]["arm2"]["visual"] == pytest.approx(0.5)
-    summary = train_py.summarize_phases([one, never])
-    assert summary["to touch"]["arm1"]["visual"] == pytest.approx([0.35, np.std([0.2, 0.5], ddof=1), 2], abs=1e-4)
-    assert summary["to transfer"]["arm1"]["visual"] == pytest.approx([0.9, 0.0, 1])  # only one rollout got there
 
 
 def test_eval_trace_holds_every_step_of_every_rollout_and_trace_summary_reads_it(tmp_path, demo_dir, envs):
@@ -1087,7 +1087,7 @@ def test_experiment_resumes_after_a_kill_and_refuses_a_result_of_other_settings(
         train_py.experiment(variants=("interact",), steps=4, **common)
     monkeypatch.setattr(train_py, "fast_bf16", lambda: True)  # a machine where auto means bf16: another cell
     with pytest.raises(train_py.CommandError, match=r"made with \{'precision': 'fp32'\}, this run asks for "
-                                                     r"\{'precision': 'bf16'\}; --precision fp32 matches"):
+                       r"\{'precision': 'bf16'\}; --precision fp32 matches"):
         train_py.experiment(variants=("interact",), steps=3, **common)
     monkeypatch.setattr(train_py, "fast_bf16", lambda: False)
     assert open(path).read() == kept  # nothing lost
@@ -1105,8 +1105,8 @@ def test_each_variant_trains_its_model_a_plain_experiment_writes_under_runs_and_
         tmp_path, monkeypatch):
     built = {}
     monkeypatch.setattr(train_py, "train", lambda data, **kw: built.setdefault(kw["out"], kw) and "ckpt")
-    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: {"seeds": [0], "success": {"lift": 0, "insert": 0},
-                                                                 "per_episode": []})
+    evaluated = {"seeds": [0], "success": {"lift": 0, "insert": 0}, "per_episode": []}
+    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: evaluated)
     monkeypatch.setattr(train_py, "load_checkpoint", lambda path: {"step": 0, "config": {}, "training": {}})
     train_py.experiment(tasks=("slot_insertion",), variants=tuple(train_py.VARIANTS), steps=1, results=str(tmp_path / "r"),
                         out=str(tmp_path), demos=2, eval_episodes=1, smoke=True)

@@ -30,7 +30,7 @@ import torch
 import recordings
 import sim_aloha
 from recordings import (DatasetError, EpisodeData, batches, episode_files, first_line, open_episode, step_seed,
-                      write_episode)
+                        write_episode)
 from interact import (MODELS, InterACT, InterACTConfig, MultiArmDecoder, Policy, atomic_save,
                       load_policy, load_torchvision_resnet18, record_attention)
 
@@ -45,7 +45,6 @@ class CommandError(Exception):
     """Bad input from the user (a flag, a file, a checkpoint). The message is one line naming the value
     and what was expected; `main` prints it as `error: ...` and exits with status 2, and code that
     imports these functions gets the exception."""
-
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -136,7 +135,6 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
     if not quiet:
         print(f"collect: {have} episodes of {task} in {out} ({failures} failed scripted episodes dropped, "
               f"{time.time() - start:.0f} s)")
-
 
 
 # ----------------------------------------------------------------------------------------------------

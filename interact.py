@@ -291,7 +291,7 @@ class ResNet18(nn.Module):
         self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
         self.bn1 = FrozenBatchNorm2d(64)
         widths = self.widths
-        for i in range(1, 5):  # layer1 keeps the size, each later stage halves it
+        for i in range(1, len(widths)):  # layer1 keeps the size, each later stage halves it
             setattr(self, f"layer{i}", nn.Sequential(BasicBlock(widths[i - 1], widths[i], 1 if i == 1 else 2),
                                                      BasicBlock(widths[i], widths[i], 1)))
         for m in self.modules():
@@ -305,7 +305,7 @@ class ResNet18(nn.Module):
 
     def forward(self, x):  # (B, 3, H, W)
         x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)  # (B, 64, H/4, W/4)
-        for i in range(1, 5):
+        for i in range(1, len(self.widths)):
             x = getattr(self, f"layer{i}")(x)  # layer i halves H and W (but layer1) -> (B, widths[i], ...)
         return x  # (B, 512, H/32, W/32)
 

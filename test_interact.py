@@ -92,8 +92,8 @@ def arm_outputs_change(change_arm, **ablations):
     moved = qpos.clone()
     moved[:, own] += 1.0
     with torch.no_grad():
-        change = (model.eval()(qpos, images)[0] - model(moved, images)[0]).abs()  # (B, k, A)
-        flipped = (model(qpos, images)[0] - model(qpos, images.flip(-1))[0]).abs()  # (B, k, A)
+        base = model.eval()(qpos, images)[0]  # (B, k, A)
+        change, flipped = (base - model(moved, images)[0]).abs(), (base - model(qpos, images.flip(-1))[0]).abs()
     assert change[..., own].max() > 1e-4  # its own arm does react
     assert flipped[..., own].max() > 1e-5 and flipped[..., other].max() > 1e-5  # the image reaches both arms
     return change[..., other].max().item() > 1e-5

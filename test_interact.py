@@ -814,21 +814,23 @@ def test_eval_trace_holds_every_step_of_every_rollout_and_trace_summary_reads_it
         assert set(mine[0]["objects"]) == {"cube"} and len(mine[0]["objects"]["cube"]) == 7
     assert len({tuple(s["objects"]["cube"][:2]) for s in steps if s["t"] == 1}) == 3  # each episode its seed's cube
     # results/trace_summary.py on 3 scripted Peg Insertion demonstrations and one rollout that holds still: each
-    # arm closes within mm of the grasp point, its reach follows the object (slope 1); every peg goes in, its tip
-    # level with the socket's axis, nothing turned; the still rollout never closes, its tools above the objects
+    # arm stands still to close, within mm of the grasp point, its reach follows the object (slope 1); every peg
+    # goes in, its tip level with the socket's axis, nothing turned; the still rollout never closes, its tools
+    # above the objects
+    steps = trace_summary_py.demonstration_trace("peg_insertion", 3, episode_len=280)
     env, still = envs["peg_insertion"], sim_aloha.START_POSE.copy()
     still[list(sim_aloha.GRIPPER_INDICES)] = 1.0  # grippers open
+    obs, _ = env.reset(seed=3)
+    for t in range(1, 121):
+        obs, _, _, _, info = env.step(still)
+        steps.append(train_py.step_trace(env, 3, t, still, obs, info))
     with open(tmp_path / "peg.jsonl", "w") as f:
-        for seed in range(4):
-            obs, _ = env.reset(seed=seed)
-            policy = scripted_policy(env) if seed < 3 else (lambda obs: still)
-            for t in range(1, 281):
-                action = policy(obs)
-                obs, _, _, _, info = env.step(action)
-                f.write(json.dumps(train_py.step_trace(env, seed, t, action, obs, info)) + "\n")
+        f.writelines(json.dumps(step) + "\n" for step in steps)
     summary = trace_summary_py.summarize(tmp_path / "peg.jsonl")
+    assert summary["episodes"] == 4 and sorted({s["seed"] for s in steps if s["t"] == 1}) == [0, 1, 2, 3]
     for arm in summary["arms"].values():
         assert arm["held"] == 3 and arm["median_mm"].max() < 5 and all(0.9 < s < 1.1 for s in arm["slopes"]), arm
+        assert len(arm["descent_mm"]) == 3 and max(map(abs, arm["descent_mm"])) < 0.5, arm["descent_mm"]
         assert arm["succeeded"] == [True] * 3 and arm["error_mm"].shape == (3, 3)  # per rollout, as it closes
         (distance, _, _, dz), = arm["never_closed"]
         assert distance > 50 and dz > 50, arm["never_closed"]

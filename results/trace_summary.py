@@ -2,10 +2,12 @@
 Peg Insertion entries):
     python train.py eval --ckpt CKPT --task peg_insertion --episodes 12 --trace TRACE.jsonl
     python results/trace_summary.py TRACE.jsonl
+    python results/trace_summary.py --demos peg_insertion     # the same of 12 scripted demonstrations
 For each arm that picks an object from the table (peg insertion: both; transfer cube: the right, which
 picks the cube), over the trace's rollouts: in how many its fingers both held its object for 50+ steps; the
 tool's distance from the scripted demonstrations' grasp point at the step its gripper command first closes
-(< 0.5; the arm's pose as that step leaves it): its mean (a bias), median size and that step; how the
+(< 0.5; the arm's pose as that step leaves it): its mean (a bias), median size and that step; how far the tool
+came down over the 5 steps before it (the demonstrations' arm stands still to close); how the
 tool's x and y there follow the object's across the rollouts (least-squares slope: 1 follows the object, 0
 goes to the same place wherever it lies); and, in the rollouts whose gripper never closes, how near the
 grasp point the tool ever came.
@@ -14,6 +16,7 @@ those that did not: where the peg's tip was at the first touch, from the socket'
 4 mm either way); how far each object sat below its tool then (the demonstrations' grasp: the peg 10 mm,
 the socket 15 mm) and how high the right tool was above the left (the script: -5 mm, so that the two
 objects' axes meet); and how far each object's long axis had turned from the table's x axis by the end."""
+import argparse
 import collections
 import json
 import os
@@ -32,15 +35,32 @@ def long_axis(quat):  # an object's body x axis in the world, from its (w, x, y,
     return np.array([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)])
 
 
-def summarize(path):
-    """{"episodes": n, "arms": {"left (socket)": {...}, ...}, "touched": {"inserted": rows, "not inserted": rows}}."""
+def demonstration_trace(task, episodes, episode_len=400):
+    """The scripted demonstrations of `collect` (seeds 0, 1, ...) as a trace: the steps `eval --trace` writes."""
+    import train  # torch, for eval's step_trace
+    env, steps = sim_aloha.AlohaEnv(task, cameras=()), []
+    for seed in range(episodes):
+        obs, _ = env.reset(seed=seed)
+        policy = sim_aloha.scripted_policy(env)
+        for t in range(1, episode_len + 1):
+            action = policy(obs)
+            obs, _, terminated, truncated, info = env.step(action)
+            steps.append(train.step_trace(env, seed, t, action, obs, info))
+            if terminated or truncated:  # as a rollout ends
+                break
+    env.close()
+    return steps
+
+
+def summarize(trace):
+    """{"episodes": n, "arms": {"left (socket)": {...}, ...}, "touched": {"inserted": rows, "not inserted": rows}}
+    of a trace: its file's path, or its steps."""
     episodes = collections.defaultdict(list)
-    for line in open(path):
-        step = json.loads(line)
+    for step in (map(json.loads, open(trace)) if isinstance(trace, (str, os.PathLike)) else trace):
         episodes[step["seed"]].append(step)
     task = next((t for t, obj in (("transfer_cube", "cube"), ("peg_insertion", "peg")) if obj in step["objects"]), None)
     if task is None:
-        raise ValueError(f"{path}: a trace of transfer_cube or peg_insertion expected, its objects are {sorted(step['objects'])}")
+        raise ValueError(f"{trace}: a trace of transfer_cube or peg_insertion expected, its objects are {sorted(step['objects'])}")
     env = sim_aloha.AlohaEnv(task, cameras=())
     # arm, its object, its gripper's index in the action (its six joints precede it in qpos), the demonstrations'
     # grasp point on the object, from its centre
@@ -51,14 +71,18 @@ def summarize(path):
     target = lambda step, obj, point: np.array(step["objects"][obj][:3]) + point  # (3,): the grasp point, in the world
     summary = {"episodes": len(episodes), "arms": {}, "touched": {"inserted": [], "not inserted": []}}
     for side, obj, grip, grasp_point in arms:
-        arm = summary["arms"][f"{side} ({obj})"] = {"held": 0, "closes_at": [], "succeeded": [], "never_closed": []}
+        arm = summary["arms"][f"{side} ({obj})"] = {"held": 0, "closes_at": [], "succeeded": [], "never_closed": [],
+                                                     "descent_mm": []}
         tools, targets = [], []
         for steps in episodes.values():
             both_fingers = [sum(f"{side}/finger" in c and obj in c for c in s["contacts"]) == 2 for s in steps]
             arm["held"] += sum(both_fingers) >= 50
-            closing = next((s for s in steps if s["action"][grip] < 0.5), None)
-            if closing is not None:  # (a gripper that never closes has no reach to measure)
+            at = next((i for i, s in enumerate(steps) if s["action"][grip] < 0.5), None)
+            if at is not None:  # (a gripper that never closes has no reach to measure)
+                closing = steps[at]
                 tools.append(tool(closing, side, grip))
+                if at >= 5:
+                    arm["descent_mm"].append(1000 * (tool(steps[at - 5], side, grip)[2] - tools[-1][2]))
                 targets.append(target(closing, obj, grasp_point))
                 arm["closes_at"].append(closing["t"])
                 arm["succeeded"].append(sim_aloha.SUBTASKS[task][-1] in steps[-1]["subtasks"])  # the rollout, at its end
@@ -96,7 +120,9 @@ def report(summary):
         if "slopes" in arm:
             line += (f"; x y z error at closing, mean mm {arm['mean_mm'].round(0).tolist()}; |x| |y| |z| error at closing, "
                      f"median mm {arm['median_mm'].round(0).tolist()}, max {arm['max_mm'].round(0).tolist()}; closes at "
-                     f"steps {min(arm['closes_at'])}-{max(arm['closes_at'])}; slope x, y {np.round(arm['slopes'], 2).tolist()}")
+                     f"steps {min(arm['closes_at'])}-{max(arm['closes_at'])}, having come down a median "
+                     f"{np.median(arm['descent_mm']):.1f} mm in the 5 steps before; slope x, y "
+                     f"{np.round(arm['slopes'], 2).tolist()}")
         if arm["never_closed"]:
             line += (f"; never closed in {len(arm['never_closed'])}, its tool at its nearest to the grasp point "
                      f"(mm: distance; x, y, z): {np.round(arm['never_closed']).astype(int).tolist()}")
@@ -114,9 +140,17 @@ def report(summary):
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
-        sys.exit("usage: python results/trace_summary.py TRACE.jsonl")
+    parser = argparse.ArgumentParser(description="Why rollouts fail, from a trace (eval --trace) or of the demonstrations.")
+    parser.add_argument("trace", nargs="?", help="a trace file (.jsonl) that eval --trace wrote")
+    parser.add_argument("--demos", choices=("transfer_cube", "peg_insertion"), metavar="TASK",
+                        help="instead, the scripted demonstrations of TASK (transfer_cube or peg_insertion), seeds 0, 1, ...")
+    parser.add_argument("--episodes", type=int, default=12, help="how many demonstrations (default 12)")
+    args = parser.parse_args()
+    if (args.trace is None) == (args.demos is None):
+        parser.error("give a trace file or --demos TASK, one of them")
+    if args.episodes < 1:
+        parser.error(f"--episodes {args.episodes}: at least 1 expected")
     try:
-        print("\n".join(report(summarize(sys.argv[1]))))
+        print("\n".join(report(summarize(args.trace or demonstration_trace(args.demos, args.episodes)))))
     except (OSError, ValueError) as e:
         sys.exit(f"error: {e}")

@@ -55,12 +55,15 @@ def demonstration_trace(task, episodes, episode_len=400):
 def summarize(trace):
     """{"episodes": n, "arms": {"left (socket)": {...}, ...}, "touched": {"inserted": rows, "not inserted": rows}}
     of a trace: its file's path, or its steps."""
+    if isinstance(trace, (str, os.PathLike)):
+        with open(trace) as f:
+            trace = [json.loads(line) for line in f]
     episodes = collections.defaultdict(list)
-    for step in (map(json.loads, open(trace)) if isinstance(trace, (str, os.PathLike)) else trace):
+    for step in trace:
         episodes[step["seed"]].append(step)
     task = next((t for t, obj in (("transfer_cube", "cube"), ("peg_insertion", "peg")) if obj in step["objects"]), None)
     if task is None:
-        raise ValueError(f"{trace}: a trace of transfer_cube or peg_insertion expected, its objects are {sorted(step['objects'])}")
+        raise ValueError(f"a trace of transfer_cube or peg_insertion expected, its objects are {sorted(step['objects'])}")
     env = sim_aloha.AlohaEnv(task, cameras=())
     # arm, its object, its gripper's index in the action (its six joints precede it in qpos), the demonstrations'
     # grasp point on the object, from its centre
@@ -152,5 +155,7 @@ if __name__ == "__main__":
         parser.error(f"--episodes {args.episodes}: at least 1 expected")
     try:
         print("\n".join(report(summarize(args.trace or demonstration_trace(args.demos, args.episodes)))))
-    except (OSError, ValueError) as e:
+    except OSError as e:
         sys.exit(f"error: {e}")
+    except ValueError as e:  # json's, or not a trace of these tasks
+        sys.exit(f"error: {args.trace}: {e}")

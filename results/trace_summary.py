@@ -58,6 +58,8 @@ def summarize(trace):
     if isinstance(trace, (str, os.PathLike)):
         with open(trace) as f:
             trace = [json.loads(line) for line in f]
+    if not trace:
+        raise ValueError("no steps in the trace")
     episodes = collections.defaultdict(list)
     for step in trace:
         episodes[step["seed"]].append(step)

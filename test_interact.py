@@ -1163,7 +1163,7 @@ def test_ddp_two_processes_gloo(tmp_path, demo_dir):
     assert "batch 8 x 2" in proc.stdout  # two ranks
 
 
-def test_readme_python_blocks_run_its_commands_parse_and_the_manual_stays_short(tmp_path, monkeypatch):
+def test_readme_python_blocks_run_commands_parse_file_sizes_hold_and_the_manual_stays_short(tmp_path, monkeypatch):
     text = open(os.path.join(train_py.HERE, "README.md")).read()
     assert len(text.splitlines()) <= 300
     blocks = re.findall(r"^```(\w*)\n(.*?)^```$", text, re.S | re.M)  # (language, body), fences paired in order
@@ -1179,6 +1179,10 @@ def test_readme_python_blocks_run_its_commands_parse_and_the_manual_stays_short(
         words = re.sub(r"[\[\]|]", " ", line).replace("\\", " ").split()[2:]
         words = [w for w in words if w != "..."]
         train_py.parse_args(words)
+    rows = re.findall(r"^\| `(\w+\.py)` \| ([\d,]+) \|", text, re.M)  # the file table: each file's line count
+    assert len(rows) == 5, rows
+    for name, count in rows:
+        assert int(count.replace(",", "")) == len(open(os.path.join(train_py.HERE, name)).read().splitlines()), name
 
 
 # ---------------------------------------------------------------------------------------------------

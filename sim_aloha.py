@@ -690,10 +690,13 @@ def peg_insertion_subtasks(env, c):
 # where each arm's tool closes on its object, from the object's centre (m): the left grasps the socket's
 # back half from above, the right the peg's outer end
 PEG_GRASP_POINTS = {"socket": (-0.025, 0, 0.015), "peg": (0.035, 0, 0.01)}
+# and on the beam, 15 cm either side of its centre
+BEAM_GRASP_POINTS = {"left": (-0.15, 0, 0.012), "right": (0.15, 0, 0.012)}
 # the arms that pick an object from the table in a task's demonstrations: (arm, object, grasp point), for
 # the analysis scripts in results/
 PICKS = {"transfer_cube": (("right", "cube", CUBE_GRASP_POINT),),
-         "peg_insertion": (("left", "socket", PEG_GRASP_POINTS["socket"]), ("right", "peg", PEG_GRASP_POINTS["peg"]))}
+         "peg_insertion": (("left", "socket", PEG_GRASP_POINTS["socket"]), ("right", "peg", PEG_GRASP_POINTS["peg"])),
+         "slot_insertion": tuple((side, "beam", BEAM_GRASP_POINTS[side]) for side in ("left", "right"))}
 
 
 def peg_insertion_waypoints(obj, p, jitter):
@@ -736,8 +739,8 @@ def slot_insertion_waypoints(obj, p, jitter):
     beam, slot = _xyz(obj["beam"], 0.015), _xyz(obj["slot"], 0.015)
     lift_z = 0.15 + jitter()[2]
     plans = {}
-    for side, dx in (("left", -0.15), ("right", 0.15)):
-        grasp, down = beam + [dx, 0, 0.012], p.down[side]
+    for side, (dx, _, _) in BEAM_GRASP_POINTS.items():
+        grasp, down = beam + BEAM_GRASP_POINTS[side], p.down[side]
         over_slot = _xyz(slot[:2] + [dx, 0], lift_z)
         into_slot = slot + [dx, 0, 0.015]
         plans[side] = [p.start[side], _wp(50, grasp + [0, 0, 0.1], down, 1), _wp(90, grasp, down, 1),

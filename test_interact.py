@@ -842,6 +842,26 @@ def test_eval_trace_holds_every_step_of_every_rollout_and_trace_summary_reads_it
     assert trace_summary_py.report(summary)[2].startswith("inserted: 3/4; peg tip off the socket's axis")
 
 
+def test_trace_summary_of_slot_insertion_finds_where_the_beam_comes_down():
+    # 3 scripted demonstrations: both arms close on the beam's grasp points and the beam comes down between the
+    # rails at the slot's centre, following it (slope 1); a fourth, the second's steps with the slot recorded 25 mm
+    # further along y, is read as 25 mm off, which the slope then shows
+    steps = trace_summary_py.demonstration_trace("slot_insertion", 3)
+    moved = [json.loads(json.dumps(s)) for s in steps if s["seed"] == 1]
+    for s in moved:
+        s["seed"] = 3
+        s["objects"]["slot"][1] += 0.025
+    summary = trace_summary_py.summarize(steps + moved)
+    assert list(summary["arms"]) == ["left (beam)", "right (beam)"]
+    for arm in summary["arms"].values():
+        assert arm["held"] == 4 and arm["median_mm"].max() < 5, arm
+    dx, dy, z, *_, inserted = np.array(summary["lowered"]).T
+    assert np.abs(dx).max() < 2 and np.abs(dy[:3]).max() < 2 and abs(dy[3] + 25) < 2, summary["lowered"]
+    assert (z < 20).all() and inserted.all()  # on the table between the rails, not on them (55 mm)
+    line = trace_summary_py.report(summary)[-1]
+    assert line.startswith("lowered after the lift: 4/4, onto the rails in 0, between them in 4"), line
+
+
 def test_bad_episode_files_and_a_missing_optional_package_are_named(tmp_path, demo_dir, capsys, monkeypatch):
     (tmp_path / "corrupt" / "episode_000000").mkdir(parents=True)
     (tmp_path / "corrupt" / "episode_000000" / "action.npy").write_bytes(b"\x93NUMPY not really an array")

@@ -1,10 +1,9 @@
-"""Why a Peg Insertion or Transfer Cube rollout fails, from a trace of its rollouts (results/README.md, the
-Peg Insertion entries):
+"""Why a rollout fails, from a trace of its rollouts (results/README.md, the Peg and Slot Insertion entries):
     python train.py eval --ckpt CKPT --task peg_insertion --episodes 12 --trace TRACE.jsonl
     python results/trace_summary.py TRACE.jsonl
     python results/trace_summary.py --demos peg_insertion     # the same of 12 scripted demonstrations
-For each arm that picks an object from the table (peg insertion: both; transfer cube: the right, which
-picks the cube), over the trace's rollouts: in how many its fingers both held its object for 50+ steps; the
+For each arm that picks an object from the table (peg and slot insertion: both; transfer cube: the right,
+which picks the cube), over the trace's rollouts: in how many its fingers both held its object for 50+ steps; the
 tool's distance from the scripted demonstrations' grasp point at the step its gripper command first closes
 (< 0.5; the arm's pose as that step leaves it): its mean (a bias), median size and that step; how far the tool
 came down over the 5 steps before it (the demonstrations' arm stands still to close); how the
@@ -15,7 +14,10 @@ Then, for peg insertion, over the rollouts whose peg touched the socket, apart f
 those that did not: where the peg's tip was at the first touch, from the socket's axis (the hole leaves it
 4 mm either way); how far each object sat below its tool then (the demonstrations' grasp: the peg 10 mm,
 the socket 15 mm) and how high the right tool was above the left (the script: -5 mm, so that the two
-objects' axes meet); and how far each object's long axis had turned from the table's x axis by the end."""
+objects' axes meet); and how far each object's long axis had turned from the table's x axis by the end.
+For slot insertion, over the rollouts that lifted the beam: where it first came down after the lift (on the
+slot's rails or between them, where the rails leave it 8 mm either way in y) and how its x and y there follow
+the slot's across the rollouts."""
 import argparse
 import collections
 import json
@@ -63,9 +65,10 @@ def summarize(trace):
     episodes = collections.defaultdict(list)
     for step in trace:
         episodes[step["seed"]].append(step)
-    task = next((t for t, obj in (("transfer_cube", "cube"), ("peg_insertion", "peg")) if obj in step["objects"]), None)
+    task = next((t for t, obj in (("transfer_cube", "cube"), ("peg_insertion", "peg"), ("slot_insertion", "beam"))
+                 if obj in step["objects"]), None)
     if task is None:
-        raise ValueError(f"a trace of transfer_cube or peg_insertion expected, its objects are {sorted(step['objects'])}")
+        raise ValueError(f"a trace of {' or '.join(sim_aloha.TASKS)} expected, its objects are {sorted(step['objects'])}")
     env = sim_aloha.AlohaEnv(task, cameras=())
     # arm, its object, its gripper's index in the action (its six joints precede it in qpos), the demonstrations'
     # grasp point on the object, from its centre
@@ -74,7 +77,7 @@ def summarize(trace):
     iks = {side: sim_aloha.ArmIK(env, side) for side, *_ in arms}
     tool = lambda step, side, grip: iks[side].forward(np.array(step["qpos"][grip - 6:grip]))[0]  # (3,) in the world
     target = lambda step, obj, point: np.array(step["objects"][obj][:3]) + point  # (3,): the grasp point, in the world
-    summary = {"episodes": len(episodes), "arms": {}, "touched": {"inserted": [], "not inserted": []}}
+    summary = {"episodes": len(episodes), "arms": {}, "touched": {"inserted": [], "not inserted": []}, "lowered": []}
     for side, obj, grip, grasp_point in arms:
         arm = summary["arms"][f"{side} ({obj})"] = {"held": 0, "closes_at": [], "succeeded": [], "never_closed": [],
                                                      "descent_mm": []}
@@ -113,6 +116,15 @@ def summarize(trace):
             row = [1000 * tip[1], 1000 * tip[2], 1000 * (right[2] - peg[2]), 1000 * (left[2] - socket[2]),
                    1000 * (right[2] - left[2]), *tilts]
             summary["touched"]["inserted" if "insert" in steps[-1]["subtasks"] else "not inserted"].append(row)
+    if task == "slot_insertion":
+        for steps in episodes.values():
+            lifted = next((i for i, s in enumerate(steps) if "lift" in s["subtasks"]), None)
+            down = next((s for s in steps[lifted or 0:] if {"beam | slot", "beam | table"} & set(s["contacts"])), None)
+            if lifted is None or down is None:
+                continue
+            beam, slot = (np.array(down["objects"][name][:3]) for name in ("beam", "slot"))
+            summary["lowered"].append([*(1000 * (beam[:2] - slot[:2])), 1000 * beam[2], *slot[:2], *beam[:2],
+                                       "insert" in steps[-1]["subtasks"]])
     env.close()
     return summary
 
@@ -141,14 +153,23 @@ def report(summary):
                          f"{rows[:, 1].min():.0f} to {rows[:, 1].max():.0f}); below their tools, peg {med['peg_below']:.0f}, "
                          f"socket {med['socket_below']:.0f} mm; right tool above left {med['tools_dz']:.0f} mm; turned at "
                          f"the end, peg {med['peg_turned']:.0f}, socket {med['socket_turned']:.0f} deg")
+    if len(summary["lowered"]) >= 2:
+        rows = np.array(summary["lowered"])
+        on_rails = rows[:, 2] > 40  # the beam's centre: 15 mm on the table, 55 on the rails' tops
+        slopes = [np.polyfit(rows[:, 3 + i], rows[:, 5 + i], 1)[0] for i in (0, 1)]
+        lines.append(f"lowered after the lift: {len(rows)}/{n}, onto the rails in {on_rails.sum()}, between them in "
+                     f"{(~on_rails).sum()} (inserted {int(rows[~on_rails, 7].sum())}); the beam from the slot's centre "
+                     f"there, median |x| |y| {np.median(np.abs(rows[:, 0])):.0f} {np.median(np.abs(rows[:, 1])):.0f} mm "
+                     f"(max {np.abs(rows[:, 0]).max():.0f} {np.abs(rows[:, 1]).max():.0f}; the gap between the rails leaves "
+                     f"8 in y); slope of its x, y on the slot's {np.round(slopes, 2).tolist()}")
     return lines
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description="Why rollouts fail, from a trace (eval --trace) or of the demonstrations.")
     parser.add_argument("trace", nargs="?", help="a trace file (.jsonl) that eval --trace wrote")
-    parser.add_argument("--demos", choices=("transfer_cube", "peg_insertion"), metavar="TASK",
-                        help="instead, the scripted demonstrations of TASK (transfer_cube or peg_insertion), seeds 0, 1, ...")
+    parser.add_argument("--demos", choices=sim_aloha.TASKS, metavar="TASK",
+                        help=f"instead, the scripted demonstrations of TASK ({', '.join(sim_aloha.TASKS)}), seeds 0, 1, ...")
     parser.add_argument("--episodes", type=int, default=12, help="how many demonstrations (default 12)")
     args = parser.parse_args()
     if (args.trace is None) == (args.demos is None):

@@ -739,8 +739,8 @@ def slot_insertion_waypoints(obj, p, jitter):
     beam, slot = _xyz(obj["beam"], 0.015), _xyz(obj["slot"], 0.015)
     lift_z = 0.15 + jitter()[2]
     plans = {}
-    for side, (dx, _, _) in BEAM_GRASP_POINTS.items():
-        grasp, down = beam + BEAM_GRASP_POINTS[side], p.down[side]
+    for side, point in BEAM_GRASP_POINTS.items():
+        dx, grasp, down = point[0], beam + point, p.down[side]
         over_slot = _xyz(slot[:2] + [dx, 0], lift_z)
         into_slot = slot + [dx, 0, 0.015]
         plans[side] = [p.start[side], _wp(50, grasp + [0, 0, 0.1], down, 1), _wp(90, grasp, down, 1),

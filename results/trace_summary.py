@@ -30,6 +30,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sim_aloha  # noqa: E402
 
 TOUCH_FIELDS = ("tip_y", "tip_z", "peg_below", "socket_below", "tools_dz", "peg_turned", "socket_turned")  # mm, deg
+# where the beam first comes down after the lift: from the slot's centre and its height (mm); the slot's and the
+# beam's x, y (m); whether the rollout inserted it
+LOWERED_FIELDS = ("dx", "dy", "z", "slot_x", "slot_y", "beam_x", "beam_y", "inserted")
 
 
 def long_axis(quat):  # an object's body x axis in the world, from its (w, x, y, z) quaternion
@@ -119,8 +122,10 @@ def summarize(trace):
     if task == "slot_insertion":
         for steps in episodes.values():
             lifted = next((i for i, s in enumerate(steps) if "lift" in s["subtasks"]), None)
-            down = next((s for s in steps[lifted or 0:] if {"beam | slot", "beam | table"} & set(s["contacts"])), None)
-            if lifted is None or down is None:
+            if lifted is None:
+                continue
+            down = next((s for s in steps[lifted:] if {"beam | slot", "beam | table"} & set(s["contacts"])), None)
+            if down is None:  # still held at the end
                 continue
             beam, slot = (np.array(down["objects"][name][:3]) for name in ("beam", "slot"))
             summary["lowered"].append([*(1000 * (beam[:2] - slot[:2])), 1000 * beam[2], *slot[:2], *beam[:2],
@@ -154,14 +159,15 @@ def report(summary):
                          f"socket {med['socket_below']:.0f} mm; right tool above left {med['tools_dz']:.0f} mm; turned at "
                          f"the end, peg {med['peg_turned']:.0f}, socket {med['socket_turned']:.0f} deg")
     if len(summary["lowered"]) >= 2:
-        rows = np.array(summary["lowered"])
-        on_rails = rows[:, 2] > 40  # the beam's centre: 15 mm on the table, 55 on the rails' tops
-        slopes = [np.polyfit(rows[:, 3 + i], rows[:, 5 + i], 1)[0] for i in (0, 1)]
-        lines.append(f"lowered after the lift: {len(rows)}/{n}, onto the rails in {on_rails.sum()}, between them in "
-                     f"{(~on_rails).sum()} (inserted {int(rows[~on_rails, 7].sum())}); the beam from the slot's centre "
-                     f"there, median |x| |y| {np.median(np.abs(rows[:, 0])):.0f} {np.median(np.abs(rows[:, 1])):.0f} mm "
-                     f"(max {np.abs(rows[:, 0]).max():.0f} {np.abs(rows[:, 1]).max():.0f}; the gap between the rails leaves "
-                     f"8 in y); slope of its x, y on the slot's {np.round(slopes, 2).tolist()}")
+        col = dict(zip(LOWERED_FIELDS, np.array(summary["lowered"]).T))
+        on_rails = col["z"] > 40  # the beam's centre: 15 mm on the table, 55 on the rails' tops
+        slopes = [np.polyfit(col[f"slot_{a}"], col[f"beam_{a}"], 1)[0] for a in "xy"]
+        dx, dy = np.abs(col["dx"]), np.abs(col["dy"])
+        lines.append(f"lowered after the lift: {len(dx)}/{n}, onto the rails in {on_rails.sum()}, between them in "
+                     f"{(~on_rails).sum()} (inserted {int(col['inserted'][~on_rails].sum())}); the beam from the slot's "
+                     f"centre there, median |x| |y| {np.median(dx):.0f} {np.median(dy):.0f} mm (max {dx.max():.0f} "
+                     f"{dy.max():.0f}; the gap between the rails leaves 8 in y); slope of its x, y on the slot's "
+                     f"{np.round(slopes, 2).tolist()}")
     return lines
 
 

@@ -696,7 +696,7 @@ BEAM_GRASP_POINTS = {"left": (-0.15, 0, 0.012), "right": (0.15, 0, 0.012)}
 # the analysis scripts in results/
 PICKS = {"transfer_cube": (("right", "cube", CUBE_GRASP_POINT),),
          "peg_insertion": (("left", "socket", PEG_GRASP_POINTS["socket"]), ("right", "peg", PEG_GRASP_POINTS["peg"])),
-         "slot_insertion": tuple((side, "beam", BEAM_GRASP_POINTS[side]) for side in ("left", "right"))}
+         "slot_insertion": tuple((side, "beam", point) for side, point in BEAM_GRASP_POINTS.items())}
 
 
 def peg_insertion_waypoints(obj, p, jitter):

@@ -68,8 +68,7 @@ def summarize(trace):
     episodes = collections.defaultdict(list)
     for step in trace:
         episodes[step["seed"]].append(step)
-    task = next((t for t, obj in (("transfer_cube", "cube"), ("peg_insertion", "peg"), ("slot_insertion", "beam"))
-                 if obj in step["objects"]), None)
+    task = next((t for t, picks in sim_aloha.PICKS.items() if picks[0][1] in step["objects"]), None)  # by its objects
     if task is None:
         raise ValueError(f"a trace of {' or '.join(sim_aloha.TASKS)} expected, its objects are {sorted(step['objects'])}")
     env = sim_aloha.AlohaEnv(task, cameras=())
@@ -187,4 +186,6 @@ if __name__ == "__main__":
     except OSError as e:
         sys.exit(f"error: {e}")
     except ValueError as e:  # json's, or not a trace of these tasks
-        sys.exit(f"error: {args.trace}: {e}")
+        sys.exit(f"error: {args.trace or '--demos ' + args.demos}: {e}")
+    except KeyError as e:  # a step without a field that eval --trace writes
+        sys.exit(f"error: {args.trace}: a step without its {e} field, not a trace that eval --trace wrote")

@@ -793,21 +793,23 @@ def table_markdown(cells, rows, paper, mode, tasks):
 
 
 def ablation_verdicts(cells, tasks):
-    """The paper's claim for Table 2, checked per ablation and task on the task's last subtask (temporal
-    ensembling): does the ablation fall below the full model by more than the seeds' spread (the larger of
-    the two cells' sample std)? Needs 2 seeds of each."""
-    lines = ["\n### Below the full model by more than the seeds' spread? (last subtask, temporal ensembling)\n"]
+    """The paper's claim for Table 2, per ablation, task and subtask (temporal ensembling; every subtask, as a
+    last one near 0 cannot show a loss): does the ablation fall below the full model by more than the seeds'
+    spread (the larger of the two cells' sample std)? Needs 2 seeds of each."""
+    lines = ["\n### Below the full model by more than the seeds' spread? (each subtask, temporal ensembling)\n"]
     for variant, task in ((v, t) for v in TABLE2[1:] for t in tasks if cells.get((t, v))):
-        sub = sim_aloha.SUBTASKS[task][-1]
-        full, ablated = ([r["success"]["ensemble"][sub] for r in cells.get((task, v), [])] for v in ("interact", variant))
+        full, ablated = (cells.get((task, v), []) for v in ("interact", variant))
         if min(len(full), len(ablated)) < 2:
-            lines.append(f"- {VARIANT_LABELS[variant]}, {task} {sub}: {len(ablated)} seed(s) against {len(full)}: "
+            lines.append(f"- {VARIANT_LABELS[variant]}, {task}: {len(ablated)} seed(s) against {len(full)}: "
                          "needs 2 seeds of each")
             continue
-        (m0, s0), (m1, s1) = mean_std(full), mean_std(ablated)
-        spread = max(s0, s1)
-        verdict = "below" if m0 - m1 > spread else "above" if m1 - m0 > spread else "within the spread"
-        lines.append(f"- {VARIANT_LABELS[variant]}, {task} {sub}: {m1:.0f} against {m0:.0f}, spread {spread:.0f}: {verdict}")
+        verdicts = []
+        for sub in sim_aloha.SUBTASKS[task]:
+            (m0, s0), (m1, s1) = (mean_std([r["success"]["ensemble"][sub] for r in runs]) for runs in (full, ablated))
+            spread = max(s0, s1)
+            verdict = "below" if m0 - m1 > spread else "above" if m1 - m0 > spread else "within the spread"
+            verdicts.append(f"{sub} {m1:.0f} against {m0:.0f}, spread {spread:.0f}: {verdict}")
+        lines.append(f"- {VARIANT_LABELS[variant]}, {task}: " + "; ".join(verdicts))
     return lines + [""]
 
 

@@ -181,11 +181,12 @@ if __name__ == "__main__":
         parser.error("give a trace file or --demos TASK, one of them")
     if args.episodes < 1:
         parser.error(f"--episodes {args.episodes}: at least 1 expected")
+    source = args.trace or f"--demos {args.demos}"  # what an error names
     try:
         print("\n".join(report(summarize(args.trace or demonstration_trace(args.demos, args.episodes)))))
     except OSError as e:
         sys.exit(f"error: {e}")
     except ValueError as e:  # json's, or not a trace of these tasks
-        sys.exit(f"error: {args.trace or '--demos ' + args.demos}: {e}")
+        sys.exit(f"error: {source}: {e}")
     except KeyError as e:  # a step without a field that eval --trace writes
-        sys.exit(f"error: {args.trace}: a step without its {e} field, not a trace that eval --trace wrote")
+        sys.exit(f"error: {source}: a step without its {e} field, not a trace that eval --trace wrote")

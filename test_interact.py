@@ -1036,8 +1036,10 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     write_result(tmp_path, "transfer_cube", "act", 1, (90, 70, 60), precision="bf16")
     write_result(tmp_path, "transfer_cube", "act", 2, (100, 80, 50), chunk=(10, 10, 10))
     write_result(tmp_path, "peg_insertion", "interact", 0, (88, 70, 30))
-    write_result(tmp_path, "transfer_cube", "no_sync", 0, (92, 50, 60))
+    write_result(tmp_path, "transfer_cube", "no_sync", 0, (98, 50, 60))
     write_result(tmp_path, "transfer_cube", "no_sync", 1, (96, 40, 66))
+    for seed in (0, 1):  # two seeds that agree exactly: a std of 0 over seeds
+        write_result(tmp_path, "transfer_cube", "no_cls", seed, (90, 76, 65))
     write_result(tmp_path, "peg_insertion", "no_cls", 0, (80, 60, 20))
     write_result(tmp_path, "transfer_cube", "act", 0, (10, 10, 10), recipe="paper")
     for seed, other_cls in ((0, 0.2), (1, 0.4)):  # Figure 2's across-episode phases, the arms' groups in two orders
@@ -1062,13 +1064,16 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     assert table_row(chunk, "ACT, ours")[1] == "60 ± 44 (3, bf16/fp32)"  # (80, 90, 10): mean 60, sample std 43.6
     assert table_row(paper, "ACT, ours")[1] == "10 (1, fp32)"  # the other recipe's cells stay apart
     table2 = open(paths["table2"]).read()
-    assert table_row(table2, "InterACT (no sync block), ours")[1:4] == ["94 ± 3 (2, fp32)", "45 ± 7 (2, fp32)", "63 ± 4 (2, fp32)"]
+    assert table_row(table2, "InterACT (no sync block), ours")[1:4] == ["97 ± 1 (2, fp32)", "45 ± 7 (2, fp32)", "63 ± 4 (2, fp32)"]
     assert table_row(table2, "InterACT (no sync block), paper")[1:4] == ["74", "54", "54"]
     assert "Recipe `paper`" not in table2  # no ablation on that recipe
-    # the claim checked per subtask against the full model's 90 ± 0 / 80 ± 0 / 65 ± 7: no sync's touch 94 ± 3 is
-    # above it by more than the spread, its lift 45 ± 7 below, its transfer 63 ± 4 within
-    assert ("- InterACT (no sync block), transfer_cube: touch 94 against 90, spread 3: above; lift 45 against 80, "
+    # the claim checked per subtask against the full model's 90 ± 0 / 80 ± 0 / 65 ± 7: no sync's touch 97 ± 1 is
+    # above it by more than the spread (the binomial std of 50 rollouts at 93.5%: 3.5), its lift 45 ± 7 below,
+    # its transfer 63 ± 4 within; no CLS's lift 76 ± 0 is 4 below 80 ± 0, within the binomial std at 78% (5.9)
+    assert ("- InterACT (no sync block), transfer_cube: touch 97 against 90, spread 3: above; lift 45 against 80, "
             "spread 7: below; transfer 63 against 65, spread 7: within the spread") in table2
+    assert ("- InterACT (no CLS tokens), transfer_cube: touch 90 against 90, spread 4: within the spread; lift 76 "
+            "against 80, spread 6: within the spread; transfer 65 against 65, spread 7: within the spread") in table2
     assert "- InterACT (no CLS tokens), peg_insertion: 1 seed(s) against 1: needs 2 seeds of each" in table2
     assert ("table2.png" in figures) == (importlib.util.find_spec("matplotlib") is not None)  # its plot
     figure2 = open(paths["figure2"]).read()  # other_cls (0.2 + 0.4) / 2, CLS tokens in all 0.3 + 0.1

@@ -647,8 +647,7 @@ def main_job(out="runs", smoke=False, precision="auto", device="auto"):
 VARIANTS = {  # name: (policy, train() switches over the recipe's): Table 1's rows, Table 2's, InterACT without the CVAE,
     # and the cpu recipe without its own-joint dropout (results/README.md, section 1)
     "act": ("act", {}), "interact": ("interact", {}),
-    "no_cls": ("interact", {"no_cls": True}),
-    "no_cross_segment": ("interact", {"no_cross_segment": True}),
+    "no_cls": ("interact", {"no_cls": True}), "no_cross_segment": ("interact", {"no_cross_segment": True}),
     "no_sync": ("interact", {"no_sync": True}),
     "no_cvae": ("interact", {"overrides": {"use_cvae": False}}),
     "no_joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.0}}),
@@ -793,20 +792,21 @@ def table_markdown(cells, rows, paper, mode, tasks):
 
 
 def ablation_verdicts(cells, tasks):
-    """The paper's claim for Table 2, per ablation, task and subtask (temporal ensembling; every subtask, as a
-    last one near 0 cannot show a loss): does the ablation fall below the full model by more than the seeds'
-    spread (the larger of the two cells' sample std)? Needs 2 seeds of each."""
-    lines = ["\n### Below the full model by more than the seeds' spread? (each subtask, temporal ensembling)\n"]
+    """Table 2's claim per ablation, task and subtask (ensembled; every subtask, as a last one near 0 cannot show a
+    loss): below the full model by more than the spread: the larger of the cells' std over seeds (2 of each needed)
+    and one cell's binomial std over n rollouts, 100 sqrt(p (1 - p) / n), as two seeds may agree by chance."""
+    lines = ["\n### Below the full model by more than the seeds' spread? (each subtask, temporal ensembling; spread: "
+             "the larger of the cells' std over seeds and one cell's binomial std over its rollouts)\n"]
     for variant, task in ((v, t) for v in TABLE2[1:] for t in tasks if cells.get((t, v))):
         full, ablated = (cells.get((task, v), []) for v in ("interact", variant))
         if min(len(full), len(ablated)) < 2:
-            lines.append(f"- {VARIANT_LABELS[variant]}, {task}: {len(ablated)} seed(s) against {len(full)}: "
-                         "needs 2 seeds of each")
+            lines.append(f"- {VARIANT_LABELS[variant]}, {task}: {len(ablated)} seed(s) against {len(full)}: needs 2 seeds of each")
             continue
-        verdicts = []
+        verdicts, n = [], min(r["eval_episodes"] for r in full + ablated)
         for sub in sim_aloha.SUBTASKS[task]:
             (m0, s0), (m1, s1) = (mean_std([r["success"]["ensemble"][sub] for r in runs]) for runs in (full, ablated))
-            spread = max(s0, s1)
+            p = (m0 + m1) / 200
+            spread = max(s0, s1, 100 * (p * (1 - p) / n) ** 0.5)
             verdict = "below" if m0 - m1 > spread else "above" if m1 - m0 > spread else "within the spread"
             verdicts.append(f"{sub} {m1:.0f} against {m0:.0f}, spread {spread:.0f}: {verdict}")
         lines.append(f"- {VARIANT_LABELS[variant]}, {task}: " + "; ".join(verdicts))

@@ -795,7 +795,7 @@ def ablation_verdicts(cells, tasks):
     """Table 2's claim per ablation, task and subtask (ensembled; every subtask, as a last one near 0 cannot show a
     loss): below the full model by more than the spread: the larger of the cells' std over seeds (2 of each needed)
     and one cell's binomial std over n rollouts, 100 sqrt(p (1 - p) / n), as two seeds may agree by chance."""
-    lines = ["\n### Below the full model by more than the seeds' spread? (each subtask, temporal ensembling; spread: "
+    lines = ["\n### Below the full model by more than the spread? (each subtask, temporal ensembling; the spread: "
              "the larger of the cells' std over seeds and one cell's binomial std over its rollouts)\n"]
     for variant, task in ((v, t) for v in TABLE2[1:] for t in tasks if cells.get((t, v))):
         full, ablated = (cells.get((task, v), []) for v in ("interact", variant))

@@ -61,10 +61,15 @@ class InterACTConfig:
     cls_to_decoder: bool = True  # CLS tokens of the other arm and of vision join each arm's memory
     cross_segment: bool = True  # cross-segment layers between the segment-wise layers
     sync_block: bool = True  # synchronization block between the arm decoders
-    # ours (results/README.md, section 2): while training, hide an arm's joint values in this fraction of
-    # the samples (each arm drawn apart), from its decoder and from its segment's CLS tokens, so that the arm's
-    # state must be read from the image. 0 is the paper's; train.py's cpu recipe sets 0.5. ACT ignores it
+    # ours (results/README.md): while training, hide an arm's joint values in this fraction of the samples
+    # (each arm drawn apart), so that the arm's state must be read from the image. 0 is the paper's; the cpu
+    # preset's is set there. ACT ignores it. Where an arm is hidden from, own_joint_dropout_scope:
+    #   "everywhere"   its decoder, its segment's CLS tokens (so no other token can pass its joints on) and
+    #                  the CVAE encoder's qpos token (so the latent cannot either)
+    #   "own_decoder"  its own decoder's memory and the CVAE's qpos token only: the other arm's decoder still
+    #                  reads it through the CLS tokens, and so, through the cross-segment layers, does its own
     own_joint_dropout: float = 0.0
+    own_joint_dropout_scope: str = "everywhere"
     # ACT baseline (Appendix C, "unique hyperparameters of ACT")
     act_encoder_layers: int = 4
     # ACT's code builds 7 decoder layers but only the first reaches the head, so the paper's ACT had one
@@ -82,12 +87,18 @@ class InterACTConfig:
             raise ValueError(f"state_dim must be even (two arms), got {self.state_dim}")
         if self.d_model % self.n_heads or self.d_model % 4:
             raise ValueError(f"d_model must be a multiple of n_heads and of 4, got d_model={self.d_model}, n_heads={self.n_heads}")
-        if not 0 <= self.sync_after <= self.decoder_layers:
-            raise ValueError(f"sync_after must be in 0..decoder_layers={self.decoder_layers}, got {self.sync_after}")
+        # after layer 0 the sync block would mix the target tokens alone, which do not depend on the input
+        if not 1 <= self.sync_after <= self.decoder_layers:
+            raise ValueError(f"sync_after must be in 1..decoder_layers={self.decoder_layers}, got {self.sync_after}")
+        if not 0 <= self.dropout < 1:  # p = 1 would scale the kept nothing by 1 / 0
+            raise ValueError(f"dropout must be a fraction in [0, 1), got {self.dropout}")
         if not self.cameras:
             raise ValueError("cameras must name at least one camera, got ()")
         if not 0 <= self.own_joint_dropout <= 1:
             raise ValueError(f"own_joint_dropout must be a fraction in [0, 1], got {self.own_joint_dropout}")
+        if self.own_joint_dropout_scope not in ("everywhere", "own_decoder"):
+            raise ValueError(f"own_joint_dropout_scope must be 'everywhere' or 'own_decoder', "
+                             f"got {self.own_joint_dropout_scope!r}")
 
     @property
     def arm_dim(self):  # J: values per arm (6 joints + gripper)
@@ -359,7 +370,6 @@ class VisualTokens(nn.Module):
 # What the encoder returns, by name: each a (tokens (B, S, D), positions (B, S, D)) pair. The CLS groups are
 # the segments' summaries (Algorithm 1 line 16); the decoder's memories are built from these names.
 CLS_GROUPS = ("cls_arm1", "cls_arm2", "cls_visual")
-ENCODER_OUTPUTS = ("cls_arm1", "arm1", "cls_arm2", "arm2", "cls_visual", "visual")
 
 
 class HierarchicalAttentionEncoder(nn.Module):
@@ -383,16 +393,19 @@ class HierarchicalAttentionEncoder(nn.Module):
         self.arm_pos = nn.Parameter(torch.randn(cfg.n_cls_arm + j, d) * 0.02)
         self.visual_cls_pos = nn.Parameter(torch.randn(cfg.n_cls_visual, d) * 0.02)
         # the CLS tokens' own positions in the cross-segment sequence (Algorithm 1 line 13)
-        self.cross_pos = nn.Parameter(torch.randn(2 * cfg.n_cls_arm + cfg.n_cls_visual, d) * 0.02)
+        self.cross_pos = (nn.Parameter(torch.randn(2 * cfg.n_cls_arm + cfg.n_cls_visual, d) * 0.02)
+                          if cfg.cross_segment else None)
         self.segment_encoder = nn.ModuleList([EncoderLayer(cfg) for _ in range(cfg.encoder_blocks)])
-        self.cross_segment_encoder = nn.ModuleList(
-            [EncoderLayer(cfg) for _ in range(cfg.encoder_blocks if cfg.cross_segment else 0)])
+        # one after each segment-wise layer; without CLS tokens in the decoders' memories (Table 2's no-CLS) the
+        # last block's would write CLS tokens that nothing reads, so it is not built
+        n_cross = (cfg.encoder_blocks - (not cfg.cls_to_decoder)) if cfg.cross_segment else 0
+        self.cross_segment_encoder = nn.ModuleList([EncoderLayer(cfg) for _ in range(n_cross)])
         self.norm = nn.LayerNorm(d)
 
     def forward(self, qpos, visual, visual_pos, hidden=None):
         """qpos (B, A) normalised, arm1's J then arm2's; visual, visual_pos (B, N, D) the visual tokens and their
         positions; hidden (B, 2) bool or None, the arms whose joint tokens are hidden (own-joint dropout).
-        Returns {name: (tokens (B, S, D), positions (B, S, D))} for the names in ENCODER_OUTPUTS."""
+        Returns {name: (tokens (B, S, D), positions (B, S, D))} for cls_arm1, arm1, cls_arm2, arm2, cls_visual, visual."""
         cfg, b = self.cfg, qpos.shape[0]
         c_arm, c_vis, j = cfg.n_cls_arm, cfg.n_cls_visual, cfg.arm_dim
         joints = qpos[..., None] * self.joint_weight + self.joint_bias  # (B, 2J, D): joint i's own linear map
@@ -403,7 +416,6 @@ class HierarchicalAttentionEncoder(nn.Module):
         arm_pos = self.arm_pos.expand(2 * b, -1, -1)  # (2B, C+J, D)
         vis = torch.cat([self.cls_tokens["visual"].expand(b, -1, -1), visual], 1)  # (B, C_vis + N, D)
         vis_pos = torch.cat([self.visual_cls_pos.expand(b, -1, -1), visual_pos], 1)  # (B, C_vis + N, D)
-        cross_pos = self.cross_pos.expand(b, -1, -1)  # (B, 2 C + C_vis, D)
         arm_mask = None if hidden is None else torch.cat([  # (2B, C+J): True = a joint token of a hidden arm
             torch.zeros(2 * b, c_arm, dtype=torch.bool, device=qpos.device), hidden.reshape(2 * b, 1).expand(-1, j)], 1)
 
@@ -411,11 +423,11 @@ class HierarchicalAttentionEncoder(nn.Module):
             # segment-wise: the same weights on each segment on its own (Algorithm 1 line 9)
             arms = segment_layer(arms, arm_pos, arm_mask)  # (2B, C+J, D)
             vis = segment_layer(vis, vis_pos)  # (B, C_vis + N, D)
-            if cfg.cross_segment:
+            if i < len(self.cross_segment_encoder):
                 # cross-segment over all CLS tokens (Algorithm 1 lines 12-15), written back in place
                 arm_cls = arms[:, :c_arm].reshape(b, 2 * c_arm, -1)  # (B, 2C, D): arm1's then arm2's
                 cls = torch.cat([arm_cls, vis[:, :c_vis]], 1)  # (B, 2C + C_vis, D)
-                cls = self.cross_segment_encoder[i](cls, cross_pos)  # (B, 2C + C_vis, D)
+                cls = self.cross_segment_encoder[i](cls, self.cross_pos.expand(b, -1, -1))  # (B, 2C + C_vis, D)
                 arms = torch.cat([cls[:, :2 * c_arm].reshape(2 * b, c_arm, -1), arms[:, c_arm:]], 1)  # (2B, C+J, D)
                 vis = torch.cat([cls[:, 2 * c_arm:], vis[:, c_vis:]], 1)  # (B, C_vis + N, D)
 
@@ -447,7 +459,8 @@ class MultiArmDecoder(nn.Module):
         # the layers of the synchronization block (cfg.sync_block switches it on; Table 2's ablation)
         self.synchronization_block = nn.ModuleList(
             [EncoderLayer(cfg) for _ in range(cfg.sync_layers if cfg.sync_block else 0)])
-        self.arm_embed = nn.Parameter(torch.randn(2, 1, d) * 0.02)  # tells the sync block whose query is whose
+        self.arm_embed = (nn.Parameter(torch.randn(2, 1, d) * 0.02)  # tells the sync block whose query is whose
+                          if cfg.sync_block else None)
         self.target_tokens = nn.Parameter(torch.randn(2, cfg.chunk_size, d) * 0.02)  # T_pos, one set per arm
         self.latent_pos = nn.Parameter(torch.randn(1, 1, d) * 0.02) if cfg.use_cvae else None
         self.norms = nn.ModuleList([nn.LayerNorm(d) for _ in range(2)])
@@ -535,7 +548,7 @@ def kl_divergence(mu, logvar):
 
 
 # ----------------------------------------------------------------------------------------------------
-# Shared by InterACT and ACT: input checks, the CVAE and the loss; subclasses implement predict(qpos, images, z)
+# Shared by InterACT and ACT: input checks, the CVAE and the loss; subclasses implement predict(qpos, images, z, hidden)
 class ActionChunkingModel(nn.Module):
     def __init__(self, cfg):
         super().__init__()
@@ -565,24 +578,30 @@ class ActionChunkingModel(nn.Module):
         (B, k) True past the episode end. Returns a_hat (B, k, A) and the losses ({} without actions)."""
         self.check_inputs(qpos, images, actions, is_pad)
         b = qpos.shape[0]
+        hidden = self.hidden_arms(b, qpos.device)  # (B, 2) or None: own-joint dropout's draw (training, InterACT)
         if actions is None:  # inference: z is the prior's mean (ACT); None without the CVAE
             z = qpos.new_zeros(b, self.cfg.latent_dim) if self.cfg.use_cvae else None  # (B, L)
-            return self.predict(qpos, images, z), {}
+            return self.predict(qpos, images, z, hidden), {}
         is_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=actions.device) if is_pad is None else is_pad
         z = None
         if self.cfg.use_cvae:
-            mu, logvar = self.cvae_encoder(qpos, actions, is_pad)  # (B, L) each
+            # a hidden arm's joints are zeros (the dataset's mean) to the CVAE too, or the latent would carry them
+            seen = qpos if hidden is None else qpos * ~hidden.repeat_interleave(self.cfg.arm_dim, 1)  # (B, A)
+            mu, logvar = self.cvae_encoder(seen, actions, is_pad)  # (B, L) each
             z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)  # reparameterised sample, (B, L)
-        a_hat = self.predict(qpos, images, z)  # (B, k, A)
+        a_hat = self.predict(qpos, images, z, hidden)  # (B, k, A)
         # L1 over the valid (non-padded) steps, divided by their number of entries, not by B * k * A
         valid = (~is_pad)[..., None].to(a_hat.dtype)  # (B, k, 1)
         l1 = ((a_hat - actions).abs() * valid).sum() / (valid.sum() * actions.shape[-1]).clamp(min=1)
         kl = kl_divergence(mu, logvar) if self.cfg.use_cvae else l1.new_zeros(())
         return a_hat, {"loss": l1 + self.cfg.kl_weight * kl, "l1": l1, "kl": kl}
 
+    def hidden_arms(self, b, device):  # own-joint dropout: InterACT's; ACT sees qpos as one token, always
+        return None
+
 
 # ----------------------------------------------------------------------------------------------------
-# The two models: InterACT (Fig. 1) and the ACT baseline. Each implements predict(qpos, images, z).
+# The two models: InterACT (Fig. 1) and the ACT baseline. Each implements predict(qpos, images, z, hidden).
 class InterACT(ActionChunkingModel):
     """Visual tokens -> hierarchical attention encoder -> multi-arm decoder (Fig. 1)."""
 
@@ -594,11 +613,12 @@ class InterACT(ActionChunkingModel):
         self.latent_proj = nn.Linear(cfg.latent_dim, cfg.d_model) if cfg.use_cvae else None
         self.decoder = MultiArmDecoder(cfg)
 
-    def predict(self, qpos, images, z):
-        """qpos (B, A) normalised, images (B, n_cam, 3, H, W) in [0, 1], z (B, L) -> chunk (B, k, A)."""
+    def predict(self, qpos, images, z, hidden=None):
+        """qpos (B, A) normalised, images (B, n_cam, 3, H, W) in [0, 1], z (B, L), hidden (B, 2) bool or None
+        (hidden_arms) -> chunk (B, k, A)."""
         visual, visual_pos = self.visual(images)  # (B, N, D) twice
-        hidden = self.hidden_arms(qpos.shape[0], qpos.device)  # (B, 2) or None
-        enc = self.encoder(qpos, visual, visual_pos, hidden)
+        everywhere = self.cfg.own_joint_dropout_scope == "everywhere"
+        enc = self.encoder(qpos, visual, visual_pos, hidden if everywhere else None)
         latent = self.latent_proj(z)[:, None] if z is not None else None  # (B, 1, D)
         return self.decoder(enc, latent, hidden)  # (B, k, A)
 
@@ -628,7 +648,7 @@ class ACT(ActionChunkingModel):
         self.decoder_norm = nn.LayerNorm(d)
         self.head = nn.Linear(d, cfg.state_dim)
 
-    def predict(self, qpos, images, z):
+    def predict(self, qpos, images, z, hidden=None):
         """qpos (B, A) normalised, images (B, n_cam, 3, H, W) in [0, 1], z (B, L) -> chunk (B, k, A)."""
         b = qpos.shape[0]
         visual, visual_pos = self.visual(images)  # (B, N, D) twice

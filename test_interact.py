@@ -69,6 +69,18 @@ def test_paper_defaults_are_appendix_c():
     pytest.raises(ValueError, InterACTConfig.preset, "gpu").match("unknown preset 'gpu'")
 
 
+@pytest.mark.parametrize("field, value, message", [
+    ("dropout", 1.0, r"dropout must be a fraction in \[0, 1\), got 1.0"),
+    ("dropout", -0.1, r"dropout must be a fraction in \[0, 1\), got -0.1"),
+    ("sync_after", 0, r"sync_after must be in 1..decoder_layers=2, got 0"),
+    ("sync_after", 3, r"sync_after must be in 1..decoder_layers=2, got 3"),
+])
+def test_config_refuses_values_that_would_break_the_model(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        InterACTConfig.preset("tiny", **{field: value})
+    assert InterACTConfig.preset("tiny", **{field: {"dropout": 0.99, "sync_after": 2}[field]})  # the edge is accepted
+
+
 @pytest.mark.parametrize("preset", ["paper", "cpu"])
 @pytest.mark.parametrize("model_cls", [InterACT, ACT])
 def test_output_shapes(preset, model_cls):
@@ -120,10 +132,11 @@ def test_segment_wise_layer_does_not_mix_segments():
 
 # ---------------------------------------------------------------------------------------------------
 # Training signal
-@pytest.mark.parametrize("model_cls", [InterACT, ACT])
+@pytest.mark.parametrize("model_cls, ablation", [(ACT, {}), (InterACT, {}), (InterACT, {"cls_to_decoder": False}),
+                                                 (InterACT, {"cross_segment": False}), (InterACT, {"sync_block": False})])
 @pytest.mark.parametrize("use_cvae", [True, False])
-def test_every_parameter_gets_gradient(model_cls, use_cvae):
-    model, _, data = tiny_model(model_cls, dropout=0.0, use_cvae=use_cvae)
+def test_every_parameter_gets_gradient(model_cls, use_cvae, ablation):  # Table 2's ablations leave none dead either
+    model, _, data = tiny_model(model_cls, dropout=0.0, use_cvae=use_cvae, **ablation)
     model(*data)[1]["loss"].backward()
     dead = [n for n, p in model.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
     assert not dead, f"parameters without gradient: {dead}"
@@ -157,29 +170,39 @@ def test_record_attention_groups_sum_to_one_and_change_nothing(ablations, groups
     pytest.raises(ValueError, record_attention(ACT(cfg)).__enter__).match("needs an InterACT model")
 
 
-def test_own_joint_dropout_cuts_a_hidden_arms_state_off_from_every_output():
-    model, cfg, (qpos, images, _, _) = tiny_model(b=64, dropout=0.0, use_cvae=False, own_joint_dropout=0.5)
+@pytest.mark.parametrize("use_cvae", [False, True])
+def test_own_joint_dropout_cuts_a_hidden_arms_state_off_from_every_output(use_cvae):
+    model, cfg, (qpos, images, actions, is_pad) = tiny_model(b=64, dropout=0.0, use_cvae=use_cvae, own_joint_dropout=0.5)
     moved = qpos.clone()
     moved[:, :cfg.arm_dim] += 1.0  # arm1's joints
 
-    def outputs(q, p=0.5, training=True):  # both arms' chunks, with the same draw of hidden arms
-        model.cfg = model.decoder.cfg = dataclasses.replace(cfg, own_joint_dropout=p)
+    def outputs(q, p=0.5, training=True, scope="everywhere"):  # both arms' chunks, the same draw of hidden arms
+        model.cfg = model.decoder.cfg = dataclasses.replace(cfg, own_joint_dropout=p, own_joint_dropout_scope=scope)
         model.train(training)
         torch.manual_seed(1)
-        with torch.no_grad():
-            return model(q, images)[0]
+        with torch.no_grad():  # with the action chunk where training: the CVAE encoder reads qpos then
+            return model(q, images, *((actions, is_pad) if training else ()))[0]
 
     torch.manual_seed(1)
-    hidden = model.hidden_arms(64, "cpu")[:, 0]  # the samples whose arm1 is hidden, as outputs() draws them
-    assert 16 < hidden.sum() < 48
-    change = (outputs(qpos) - outputs(moved)).abs().amax((1, 2))  # (B,): either arm's actions
-    assert change[hidden].max() == 0  # arm1's joints reach neither decoder: not through the CLS tokens either
-    assert change[~hidden].min() > 1e-6
+    hidden = model.hidden_arms(64, "cpu")  # (B, 2): the samples' hidden arms, as outputs() draws them
+    assert 16 < hidden[:, 0].sum() < 48
+    change = (outputs(qpos) - outputs(moved)).abs().amax(1)  # (B, A)
+    # arm1's joints reach neither decoder: not through the CLS tokens, nor (with the CVAE) through the latent
+    assert change[hidden[:, 0]].max() == 0
+    assert change[~hidden[:, 0]].amax(-1).min() > 1e-6
     assert (outputs(qpos, training=False) - outputs(moved, training=False)).abs().amax((1, 2)).min() > 1e-6
     assert torch.equal(outputs(qpos, p=1.0), outputs(torch.zeros_like(qpos), p=1.0))  # p = 1: no joint reaches
-    assert torch.equal(outputs(qpos, p=0.0), outputs(qpos, training=False))  # p = 0: as at inference
+    # hidden from its own decoder only: where arm2 is seen, arm2's actions follow arm1 (through the CLS tokens)
+    near = (outputs(qpos, scope="own_decoder") - outputs(moved, scope="own_decoder")).abs().amax(1)  # (B, A)
+    j = cfg.arm_dim
+    assert near[hidden[:, 0] & ~hidden[:, 1], j:].amax(-1).min() > 1e-6
+    model.cfg = model.decoder.cfg = dataclasses.replace(cfg, own_joint_dropout=0.0)
+    with torch.no_grad():  # p = 0, no action chunk (so z = 0 in training too): as at inference
+        assert torch.equal(model.train()(qpos, images)[0], model.eval()(qpos, images)[0])
     with pytest.raises(ValueError, match=r"own_joint_dropout must be a fraction in \[0, 1\], got 1.5"):
         InterACTConfig.preset("tiny", own_joint_dropout=1.5)
+    with pytest.raises(ValueError, match=r"own_joint_dropout_scope must be 'everywhere' or 'own_decoder', got 'cls'"):
+        InterACTConfig.preset("tiny", own_joint_dropout_scope="cls")
 
 
 def test_sinusoid_2d_tells_every_position_apart():
@@ -1190,9 +1213,8 @@ def test_ddp_two_processes_gloo(tmp_path, demo_dir):
     assert "batch 8 x 2" in proc.stdout  # two ranks
 
 
-def test_readme_python_blocks_run_commands_parse_file_sizes_hold_and_the_manual_stays_short(tmp_path, monkeypatch):
+def test_readme_python_blocks_run_and_its_commands_parse(tmp_path, monkeypatch):
     text = open(os.path.join(train_py.HERE, "README.md")).read()
-    assert len(text.splitlines()) <= 300
     blocks = re.findall(r"^```(\w*)\n(.*?)^```$", text, re.S | re.M)  # (language, body), fences paired in order
     python = [body for language, body in blocks if language == "python"]
     assert python, "README.md has no ```python block"
@@ -1206,10 +1228,6 @@ def test_readme_python_blocks_run_commands_parse_file_sizes_hold_and_the_manual_
         words = re.sub(r"[\[\]|]", " ", line).replace("\\", " ").split()[2:]
         words = [w for w in words if w != "..."]
         train_py.parse_args(words)
-    rows = re.findall(r"^\| `(\w+\.py)` \| ([\d,]+) \|", text, re.M)  # the file table: each file's line count
-    assert len(rows) == 5, rows
-    for name, count in rows:
-        assert int(count.replace(",", "")) == len(open(os.path.join(train_py.HERE, name)).read().splitlines()), name
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -651,11 +651,20 @@ VARIANTS = {  # name: (policy, train() switches over the recipe's): Table 1's ro
     "no_sync": ("interact", {"no_sync": True}),
     "no_cvae": ("interact", {"overrides": {"use_cvae": False}}),
     "no_joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.0}}),
+    # the own-joint dropout grid on Slot Insertion (results/README.md): a weaker rate, an arm hidden from its own
+    # decoder only, and one CLS token a segment (the official code's) with the recipe's dropout
+    "weak_joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.2}}),
+    "decoder_joint_dropout": ("interact", {"overrides": {"own_joint_dropout_scope": "own_decoder"}}),
+    "one_cls": ("interact", {"overrides": {"n_cls_arm": 1, "n_cls_visual": 1}}),
 }
+GRID = ("interact", "no_joint_dropout", "weak_joint_dropout", "decoder_joint_dropout", "one_cls")  # its rows
 TABLE2 = ("interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae", "no_joint_dropout")  # its rows
 VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no CLS tokens)",
                   "no_cross_segment": "InterACT (no CS encoder)", "no_sync": "InterACT (no sync block)",
-                  "no_cvae": "InterACT (no CVAE, L1 only)", "no_joint_dropout": "InterACT (no own-joint dropout)"}
+                  "no_cvae": "InterACT (no CVAE, L1 only)", "no_joint_dropout": "InterACT (no own-joint dropout)",
+                  "weak_joint_dropout": "InterACT (own-joint dropout 0.2)",
+                  "decoder_joint_dropout": "InterACT (an arm hidden from its own decoder only)",
+                  "one_cls": "InterACT (1 CLS token a segment)"}
 # The paper's figures (human demonstrations, 480x640, GPU; 3 seeds x 50 episodes), for comparison
 PAPER_TABLE1 = {"act": {"transfer_cube": (82, 60, 50), "peg_insertion": (76, 66, 20), "slot_insertion": (96, 88)},
                 "interact": {"transfer_cube": (98, 88, 82), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
@@ -791,13 +800,13 @@ def table_markdown(cells, rows, paper, mode, tasks):
     return "\n".join(lines)
 
 
-def ablation_verdicts(cells, tasks):
+def ablation_verdicts(cells, tasks, rows=TABLE2):
     """Table 2's claim per ablation, task and subtask (ensembled; every subtask, as a last one near 0 cannot show a
     loss): below the full model by more than the spread: the larger of the cells' std over seeds (2 of each needed)
     and one cell's binomial std over n rollouts, 100 sqrt(p (1 - p) / n), as two seeds may agree by chance."""
     lines = ["\n### Below the full model by more than the spread? (each subtask, temporal ensembling; the spread: "
              "the larger of the cells' std over seeds and one cell's binomial std over its rollouts)\n"]
-    for variant, task in ((v, t) for v in TABLE2[1:] for t in tasks if cells.get((t, v))):
+    for variant, task in ((v, t) for v in rows[1:] for t in tasks if cells.get((t, v))):
         full, ablated = (cells.get((task, v), []) for v in ("interact", variant))
         if min(len(full), len(ablated)) < 2:
             lines.append(f"- {VARIANT_LABELS[variant]}, {task}: {len(ablated)} seed(s) against {len(full)}: needs 2 seeds of each")
@@ -827,7 +836,8 @@ def write_tables(results):
     paths = {}
     for name, rows, paper, title in (
             ("table1", ("act", "interact"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
-            ("table2", TABLE2, PAPER_TABLE2, "Table 2: ablations of InterACT")):
+            ("table2", TABLE2, PAPER_TABLE2, "Table 2: ablations of InterACT"),
+            ("grid", GRID, {}, "The own-joint dropout grid: InterACT's recipe against its variants")):
         body = [f"# {title} (built by `python train.py experiment` from {shown}/<recipe>/<task>/<variant>/seed*.json)\n",
                 intro]
         for recipe in recipes:
@@ -839,8 +849,8 @@ def write_tables(results):
                         + ", ".join("/".join(map(str, k)) for k in kinds) + ")\n")
             for mode in MODES:
                 body += [f"\n### {MODE_LABELS[mode]}\n", table_markdown(mine, rows, paper, mode, tasks), ""]
-            if name == "table2":
-                body += ablation_verdicts(mine, tasks)
+            if name != "table1":
+                body += ablation_verdicts(mine, tasks, rows)
         paths[name] = os.path.join(results, f"{name}.md")
         os.makedirs(results, exist_ok=True)
         atomic_save("\n".join(body).encode(), paths[name], save=_write_bytes)
@@ -1041,7 +1051,8 @@ def parse_args(argv):
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
     x.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=["act", "interact"],
                    help="act, interact (Table 1, the default); Table 2's ablations no_cls, no_cross_segment, no_sync, "
-                        "no_cvae; no_joint_dropout (the cpu recipe without its own-joint dropout)")
+                        "no_cvae; the own-joint dropout grid: no_joint_dropout, weak_joint_dropout (0.2), "
+                        "decoder_joint_dropout (from its own decoder only), one_cls (1 CLS token a segment)")
     x.add_argument("--recipe", choices=sorted(RECIPES), default="cpu", help="how the cells are trained (default cpu)")
     x.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (the paper: 3)")
     x.add_argument("--steps", type=positive_int, help=f"training steps per cell (default {CPU_STEPS}, the committed "

@@ -500,6 +500,12 @@ def _quat_from_mat(mat):
     return q
 
 
+def _mat_from_quat(quat):
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(quat, dtype=float))
+    return mat.reshape(3, 3)
+
+
 def _slerp(q0, q1, s):
     d = np.dot(q0, q1)
     if d < 0:
@@ -756,6 +762,275 @@ TASK_SUBTASKS = {"transfer_cube": transfer_cube_subtasks, "peg_insertion": peg_i
                  "slot_insertion": slot_insertion_subtasks}
 TASK_WAYPOINTS = {"transfer_cube": transfer_cube_waypoints, "peg_insertion": peg_insertion_waypoints,
                   "slot_insertion": slot_insertion_waypoints}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Human-like demonstrations: what a person teleoperating ALOHA does that a script on a clock does not.
+# Drawn per episode and arm from the episode's seed: each move's duration scaled (about 0.6x to 1.6x), a start
+# delay, pauses, via-points off the straight line, overshoot-and-correct on some approaches, a slow tremor of a
+# few mm, grasp points varied within what works. And coordination by watching: a move that waits on an event
+# starts once the event is seen in the sim state, after a human reaction delay, never at a clock time.
+
+HUMAN_EPISODE_LEN = 500  # control steps (10 s), as ACT's human insertion demonstrations; fits the slowest draw
+REACTION_STEPS = (5, 25)  # a person's reaction to what they see (0.1-0.5 s)
+PACE = (0.75, 1.3)  # an arm's pace in an episode, times each move's own factor MOVE_PACE: 0.6x to 1.6x in all
+MOVE_PACE = (0.8, 1.25)
+START_DELAY, PAUSE_STEPS, PAUSE_CHANCE, OVERSHOOT_CHANCE = (0, 40), (5, 40), 0.15, 0.3
+
+
+class Move(collections.namedtuple("Move", "name target steps grip free after together track",
+                                  defaults=(True, None, False, False))):
+    """One move of one arm: to `target` (pos, quat), or to what a function of the demonstrator gives when the move
+    starts, over `steps` control steps at 1x pace, the gripper ending at `grip`. `free`: in free space, so a
+    via-point, an overshoot or a pause may be added. `after`: the event (a name of the plan's events) to be seen
+    before the move starts. `together`: both arms make it at once (carrying the beam): both at the episode's
+    shared pace, both starting at the same reaction to the same event. `track`: the target function is read
+    again at every step (the person keeps lining up with what they see)."""
+
+
+Plan = collections.namedtuple("Plan", "left right events")  # each arm's [Move], {event: f(demonstrator) -> bool}
+
+
+def _log_uniform(rng, low_high):
+    return float(np.exp(rng.uniform(*np.log(low_high))))
+
+
+class HumanDemonstrator:
+    """A human-like demonstration of env's current episode (call after env.reset): call it with each observation
+    for the (14,) joint targets, as the scripted policy. `seed` draws every variation: the plan from one stream,
+    each arm's pace, pauses and reactions from its own, so that delaying one arm changes nothing the other draws.
+    After the episode, `events` holds the step each event was first seen at, and per arm `ready` the step it was
+    ready for each named move (its previous one done) and `started` the step the move began at."""
+
+    def __init__(self, env, seed):
+        self.env, self.t, self.obs = env, 0, None
+        r = np.random.default_rng([seed, 0])
+        self.rng = {side: np.random.default_rng([seed, 1 + i]) for i, side in enumerate(ARMS)}
+        self.rng["both"] = np.random.default_rng([seed, 3])  # the draws of moves made together
+        self.ik = {side: ArmIK(env, side) for side in ARMS}
+        start = {"left": ARM_START[:6], "right": ARM_START[6:]}
+        home = {side: self.ik[side].forward(start[side]) for side in ARMS}
+        poses = Poses(start={side: _wp(0, *home[side], 1) for side in ARMS},
+                      down={side: gripper_orientation(side, np.pi / 2) for side in ARMS},
+                      level={side: gripper_orientation(side, 0.0) for side in ARMS})
+        objects = {name: np.array(xy) for name, xy in env.object_poses.items()}
+        self.plan = HUMAN_PLANS[env.task](objects, poses, r)
+        self.events, self.reaction, self.previous = {}, {}, {}
+        self.ready, self.started = {side: {} for side in ARMS}, {side: {} for side in ARMS}
+        self.shared_pace = _log_uniform(r, PACE)
+        self.arm = {side: {"pace": _log_uniform(self.rng[side], PACE), "q": start[side].copy(), "pos": home[side][0],
+                           "quat": home[side][1], "grip": 1.0, "next": 0, "move": None,
+                           "wait": int(self.rng[side].integers(START_DELAY[0], START_DELAY[1] + 1)),
+                           # a slow tremor: per axis two sines of 0.5-1 mm at 0.2-0.8 Hz
+                           "tremor": (r.uniform(0.0005, 0.001, (2, 3)), r.uniform(0.2, 0.8, (2, 3)) * 2 * np.pi * DT,
+                                      r.uniform(0, 2 * np.pi, (2, 3)))} for side in ARMS}
+
+    # -- what the person sees
+    def grip(self, side):  # the observed gripper opening, 0 closed .. 1 open
+        return self.obs["qpos"][GRIPPER_INDICES[ARMS.index(side)]]
+
+    def contacts(self):
+        return Contacts(self.env.contacts())
+
+    def still(self, name):  # the object moved less than 0.5 mm in the last step
+        now = self.env.object_pose(name)[0]
+        return np.linalg.norm(now - self.previous.get(name, now + 1)) < 0.0005
+
+    def done(self, side, move):  # the arm has finished its move `move`
+        arm, plan = self.arm[side], getattr(self.plan, side)
+        names = [m.name for m in plan[:arm["next"]]]
+        return move in names and (arm["move"] is None or arm["move"]["move"].name != move)
+
+    def tool(self, side):  # the tool point in the sim now (3,)
+        return self.env.data.site_xpos[self.ik[side].site].copy()
+
+    # -- moving
+    def start_next(self, side):
+        """Begin the arm's next move: after a pause (sometimes, in free space) or, if it waits on an event, once
+        the event was seen and the reaction delay has passed."""
+        arm, plan = self.arm[side], getattr(self.plan, side)
+        if arm["next"] >= len(plan):
+            return
+        move = plan[arm["next"]]
+        r = self.rng["both" if move.together else side]
+        self.ready[side].setdefault(move.name, self.t)
+        if move.after is not None:
+            if move.after not in self.events:
+                return  # still watching for it
+            if move.after not in self.reaction:  # drawn once: arms that move together react together
+                self.reaction[move.after] = int(r.integers(REACTION_STEPS[0], REACTION_STEPS[1] + 1))
+            delay = self.reaction[move.after]
+            if self.t < self.events[move.after] + delay:
+                return
+        elif move.free and arm["next"] > 0 and arm.get("hesitated") != arm["next"]:
+            arm["hesitated"] = arm["next"]
+            if r.random() < PAUSE_CHANCE:
+                arm["wait"] = int(r.integers(PAUSE_STEPS[0], PAUSE_STEPS[1] + 1))
+                return
+        pos, quat = move.target(self) if callable(move.target) else move.target
+        pos = np.asarray(pos, dtype=float)
+        pace = self.shared_pace if move.together else arm["pace"] * _log_uniform(r, MOVE_PACE)
+        path, bump, goal, then = pos - arm["pos"], np.zeros(3), pos, None
+        if move.free and np.linalg.norm(path) > 0.03:
+            across = np.cross(path, r.normal(size=3))
+            bump = across / np.linalg.norm(across) * r.uniform(0.005, 0.03)  # through a via-point off the line
+            if r.random() < OVERSHOOT_CHANCE:  # 1-2 cm past the target, then back
+                goal, then = pos + path / np.linalg.norm(path) * r.uniform(0.01, 0.02), pos
+        arm["move"] = {"move": move, "from": (arm["pos"], arm["quat"], arm["grip"]), "to": (goal, quat, move.grip),
+                       "steps": max(round(move.steps * pace), 5), "s": 0.0, "bump": bump, "then": then,
+                       "joint_space": arm["next"] == 0, "q0": arm["q"].copy()}
+        if arm["next"] == 0:  # the first move, from the start pose, in joint space (WaypointPolicy says why)
+            arm["move"]["q1"] = self.ik[side].solve(arm["q"], goal, quat, iters=300)
+        self.started[side][move.name] = self.t
+        arm["next"] += 1
+
+    def step_arm(self, side):
+        """The arm's joint targets and gripper for this step (7 values)."""
+        arm = self.arm[side]
+        if arm["wait"] > 0:
+            arm["wait"] -= 1
+        elif arm["move"] is None:
+            self.start_next(side)
+        m = arm["move"]
+        tremor = sum(a * np.sin(w * self.t + p) for a, w, p in zip(*arm["tremor"]))  # (3,)
+        if m is None or arm["wait"] > 0:  # holding still (but for the tremor)
+            q = self.ik[side].solve(arm["q"], arm["pos"] + tremor, arm["quat"])
+        else:
+            if m["move"].track:
+                m["to"] = (np.asarray(m["move"].target(self)[0], dtype=float), *m["to"][1:])
+            ds = 1.0 / m["steps"]
+            for _ in range(6):  # a person slows down rather than jerk a joint past 0.1 rad a step
+                s = min(m["s"] + ds, 1.0)
+                (p0, o0, g0), (p1, o1, g1), e = m["from"], m["to"], minimum_jerk(s)
+                pos, quat = p0 + e * (p1 - p0) + np.sin(np.pi * s) * m["bump"], _slerp(o0, o1, e)
+                if m["joint_space"]:
+                    q = m["q0"] + e * (m["q1"] - m["q0"])
+                    pos, quat = self.ik[side].forward(q)
+                else:
+                    q = self.ik[side].solve(arm["q"], pos + tremor, quat)
+                if np.abs(q - arm["q"]).max() <= 0.09:
+                    break
+                ds /= 2
+            m["s"] = s
+            arm.update(pos=pos, quat=quat, grip=g0 + e * (g1 - g0))
+            if s >= 1.0:
+                arm["move"] = None
+                if m["then"] is not None:  # correct the overshoot: back to the target in 10-20 steps
+                    arm["move"] = {**m, "from": (pos, quat, arm["grip"]), "to": (m["then"], quat, arm["grip"]),
+                                   "steps": int(self.rng[side].integers(10, 21)), "s": 0.0, "bump": np.zeros(3),
+                                   "then": None}
+        arm["q"] = arm["q"] + np.clip(q - arm["q"], -0.1, 0.1)  # an IK jump is never sent (the safety filter's bound)
+        return [*arm["q"], arm["grip"]]
+
+    def __call__(self, obs):
+        self.obs, self.t = obs, self.t + 1
+        for name, happened in self.plan.events.items():
+            if name not in self.events and happened(self):
+                self.events[name] = self.t
+        action = self.step_arm("left") + self.step_arm("right")
+        self.previous = {name: self.env.object_pose(name)[0].copy() for name in self.env.object_qadr}
+        return np.array(action)
+
+
+def _r(rng, half):  # a uniform draw in [-half, half] for each of len(half) values
+    return rng.uniform(-1, 1, len(half)) * np.asarray(half)
+
+
+def transfer_cube_human(obj, p, rng):
+    """The right picks the cube and brings it to a meeting point; the left, waiting beside it, comes in and closes
+    once the cube is there and still; the right opens once the left holds the cube, and moves away."""
+    cube = _xyz(obj["cube"], 0.02)
+    meet = np.array([0.0, 0.5, 0.22]) + _r(rng, (0.03, 0.03, 0.02))
+    grasp = cube + CUBE_GRASP_POINT + _r(rng, (0.004, 0.004, 0.002))
+    down, level = p.down["right"], p.level["left"]
+    right = [Move("above", (grasp + [0, 0, 0.105], down), 50, 1), Move("descend", (grasp, down), 40, 1, free=False),
+             Move("close", (grasp, down), 20, 0, free=False), Move("to_meet", (meet + [0, 0, 0.015], down), 60, 0),
+             Move("open", (meet + [0, 0, 0.015], down), 20, 1, free=False, after="left_closed"),
+             Move("away", (meet + [0, 0, 0.12], down), 65, 1)]
+    side_grasp = np.array([0.012, 0, -0.009]) + _r(rng, (0.004, 0.003, 0.002))  # the left pads under the right's tips
+    left = [Move("beside", (meet + [-0.12, 0, -0.009], level), 80, 1),  # there early, to wait and watch
+            Move("in", lambda d: (d.env.object_pose("cube")[0] + side_grasp, level), 40, 1, free=False,
+                 after="cube_at_meet"),
+            Move("close", lambda d: (d.arm["left"]["pos"], level), 25, 0, free=False),
+            Move("hold", lambda d: (d.arm["left"]["pos"], level), 40, 0, free=False),
+            Move("back", lambda d: (d.arm["left"]["pos"] + [-0.05, 0, 0.03], level), 50, 0)]
+    events = {"cube_at_meet": lambda d: d.done("right", "to_meet") and d.still("cube"),
+              "left_closed": lambda d: d.contacts().held_by("cube", "left") and d.grip("left") < 0.75}
+    return Plan(left, right, events)
+
+
+def peg_insertion_human(obj, p, rng):
+    """Each arm picks its object; the left presents the socket; the right, waiting outside it, lines the peg up
+    with the socket where it sees it, once it is presented and still, and pushes it in."""
+    peg, socket = _xyz(obj["peg"], 0.01), _xyz(obj["socket"], 0.02)
+    present = np.array([-0.10, 0.5, 0.21]) + _r(rng, (0.02, 0.03, 0.01))  # the socket's centre, held up
+    grasp_socket = np.array(PEG_GRASP_POINTS["socket"]) + _r(rng, (0.004, 0.003, 0.002))
+    grasp_peg = np.array(PEG_GRASP_POINTS["peg"]) + _r(rng, (0.008, 0.003, 0.002))
+    down_l, down_r = p.down["left"], p.down["right"]
+    left = [Move("above", (socket + grasp_socket + [0, 0, 0.1], down_l), 50, 1),
+            Move("descend", (socket + grasp_socket, down_l), 40, 1, free=False),
+            Move("close", (socket + grasp_socket, down_l), 20, 0, free=False),
+            Move("present", (present + grasp_socket, down_l), 70, 0)]
+
+    def lined_up(d, depth):
+        """The tool where the peg's centre would be `depth` m out along the socket's axis from its centre, the peg's
+        inner end on that axis: both objects as they hang in their grippers, tilted a little."""
+        (peg_pos, peg_quat), (socket_pos, socket_quat) = d.env.object_pose("peg"), d.env.object_pose("socket")
+        tip = peg_pos + _mat_from_quat(peg_quat) @ [-0.06, 0, 0]  # the peg's inner end (it is 12 cm long)
+        want = socket_pos + _mat_from_quat(socket_quat) @ [depth - 0.06, 0, 0]
+        return d.tool("right") + want - tip, down_r
+
+    right = [Move("above", (peg + grasp_peg + [0, 0, 0.1], down_r), 50, 1),
+             Move("descend", (peg + grasp_peg, down_r), 40, 1, free=False),
+             Move("close", (peg + grasp_peg, down_r), 20, 0, free=False),
+             Move("outside", (present + [0.13, 0, 0] + grasp_peg, down_r), 45, 0),  # to wait for the socket
+             Move("line_up", lambda d: lined_up(d, 0.11), 25, 0, free=False, after="socket_presented", track=True),
+             Move("insert", lambda d: lined_up(d, 0.035), 70, 0, free=False)]
+    events = {"socket_presented": lambda d: d.done("left", "present") and d.still("socket")
+              and not d.contacts().on_table("socket")}
+    return Plan(left, right, events)
+
+
+def slot_insertion_human(obj, p, rng):
+    """Each arm grasps its end of the beam; the lift starts once both hold it; together they carry it over the
+    slot, each end where the slot is; the lowering starts once both are there; then both let go."""
+    beam, slot = _xyz(obj["beam"], 0.015), _xyz(obj["slot"], 0.015)
+    lift_z = 0.15 + rng.uniform(-0.02, 0.02)
+    plans = {}
+    for side, point in BEAM_GRASP_POINTS.items():
+        grasp, down = beam + point + _r(rng, (0.015, 0.003, 0.002)), p.down[side]
+
+        def over_slot(d, side=side):  # this end over the slot: the tool as far from the beam's centre as now
+            offset = d.tool(side) - d.env.object_pose("beam")[0]
+            return _xyz(slot[:2] + offset[:2], lift_z), p.down[side]
+
+        into = lambda d, side=side: (d.arm[side]["pos"] - [0, 0, lift_z - 0.03], p.down[side])
+        plans[side] = [Move("above", (grasp + [0, 0, 0.1], down), 45, 1),
+                       Move("descend", (grasp, down), 35, 1, free=False),
+                       Move("close", (grasp, down), 20, 0, free=False),
+                       Move("lift", (_xyz(grasp[:2], lift_z), down), 40, 0, free=False, after="both_closed", together=True),
+                       Move("carry", over_slot, 50, 0, free=False, together=True),
+                       Move("lower", into, 45, 0, free=False, after="both_over_slot", together=True),
+                       Move("open", lambda d, side=side: (d.arm[side]["pos"], p.down[side]), 20, 1, free=False),
+                       Move("up", lambda d, side=side: (d.arm[side]["pos"] + [0, 0, 0.1], p.down[side]), 30, 1)]
+    events = {"both_closed": lambda d: all(d.contacts().held_by("beam", s) and d.grip(s) < 0.75 for s in ARMS),
+              "both_over_slot": lambda d: all(d.done(s, "carry") for s in ARMS) and d.still("beam")}
+    return Plan(plans["left"], plans["right"], events)
+
+
+HUMAN_PLANS = {"transfer_cube": transfer_cube_human, "peg_insertion": peg_insertion_human,
+               "slot_insertion": slot_insertion_human}
+DEMONSTRATORS = ("scripted", "human")
+
+
+def demonstrator(env, kind="scripted", seed=None):
+    """The demonstration policy for env's current episode: "scripted" (scripted_policy: waypoints on a fixed clock)
+    or "human" (HumanDemonstrator: human-like timing, paths and coordination by watching)."""
+    if kind == "scripted":
+        return scripted_policy(env, seed=seed)
+    if kind == "human":
+        return HumanDemonstrator(env, seed)
+    raise ValueError(f"demonstrator must be one of {DEMONSTRATORS}, got {kind!r}")
 
 
 # ----------------------------------------------------------------------------------------------------

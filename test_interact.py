@@ -23,8 +23,8 @@ import train as train_py
 from interact import (ACT, Attention, ChunkExecutor, Dropout, InterACT, InterACTConfig, Policy, ResNet18,
                       TemporalEnsembler, kl_divergence, load_policy, load_torchvision_resnet18,
                       atomic_save, resize_images, save_policy)
-from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, LoopTimer, SafetyFilter, normalize_gripper, scripted_policy,
-                       unnormalize_gripper)
+from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, HumanDemonstrator, LoopTimer, SafetyFilter, normalize_gripper,
+                       scripted_policy, unnormalize_gripper)
 
 
 def results_script(name):  # a diagnostic script of results/, imported as a module
@@ -507,6 +507,58 @@ def test_scripted_policy_succeeds_on_10_seeds_unchanged_by_the_safety_filter_and
     assert successes >= 9, f"{task}: {successes}/10"
     info, reward = run_episode(env, lambda env: (lambda obs: sim_aloha.START_POSE), seed=0)  # holding still
     assert not any(info["subtasks"].values()) and reward == 0
+
+
+def human_episode(env, seed, hook=None):
+    """A human-like demonstration of HUMAN_EPISODE_LEN steps: its actions (T, 14), last info and demonstrator;
+    hook(t, demonstrator) runs before each step."""
+    obs, info = env.reset(seed=seed)
+    demo, actions = HumanDemonstrator(env, seed), []
+    for t in range(sim_aloha.HUMAN_EPISODE_LEN):
+        if hook:
+            hook(t, demo)
+        actions.append(demo(obs))
+        obs, _, _, _, info = env.step(actions[-1])
+    return np.array(actions), info, demo
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_human_demonstrator_succeeds_fits_its_length_passes_the_safety_filter_and_repeats_per_seed(task):
+    env, safety, successes, starts = AlohaEnv(task, cameras=(), episode_len=sim_aloha.HUMAN_EPISODE_LEN), SafetyFilter(), 0, []
+    for seed in range(10):
+        actions, info, demo = human_episode(env, seed)
+        successes += info["success"]
+        previous = np.vstack([sim_aloha.START_POSE, actions[:-1]])
+        np.testing.assert_allclose([safety(a, p) for a, p in zip(actions, previous)], actions, atol=1e-12)
+        last = max(max(v.values()) for v in demo.started.values())
+        assert last < sim_aloha.HUMAN_EPISODE_LEN - 50, f"{task} seed {seed}: its last move began at step {last}"
+        starts.append(demo.started["left"][demo.plan.left[0].name])
+    assert successes >= 7, f"{task}: {successes}/10"  # collection keeps the successful ones: 70% keeps it cheap
+    assert len(set(starts)) > 5  # each arm's start delay differs from episode to episode
+    again, _, _ = human_episode(env, 9)
+    np.testing.assert_array_equal(again, actions)  # the same seed, the same demonstration
+    assert not np.array_equal(human_episode(env, 8)[0], actions)
+    env.close()
+
+
+def test_human_handover_waits_for_what_it_sees_not_for_the_clock():
+    """Transfer Cube: a pause forced into the giving (right) arm delays the receiving arm's close by that pause
+    (its own reaction delay is the same draw), and the giver opens only after the receiver has closed."""
+    env, pause, shifted = AlohaEnv("transfer_cube", cameras=(), episode_len=sim_aloha.HUMAN_EPISODE_LEN), 40, 0
+    close = lambda actions: int(np.argmax(actions[:, 6] < 0.5))  # the left gripper's action crosses 0.5
+    for seed in range(6):
+        base, _, demo = human_episode(env, seed)
+        late, info, late_demo = human_episode(env, seed, lambda t, d: t == 60 and d.arm["right"].update(
+            wait=d.arm["right"]["wait"] + pause))
+        assert info["success"] and late_demo.events["left_closed"] < np.argmax(
+            (late[:, 13] > 0.5) & (np.arange(len(late)) > late_demo.started["right"]["open"] - 1))
+        if late_demo.ready["left"]["in"] < demo.events["cube_at_meet"]:  # the left was there first, watching
+            assert abs(close(late) - close(base) - pause) <= 3, (seed, close(base), close(late))
+            shifted += 1
+    assert shifted >= 4
+    scripted = [run_episode(env, lambda e: (lambda obs, p=scripted_policy(e): p(obs)), seed=s)[0] for s in range(2)]
+    assert all(info["success"] for info in scripted)
+    env.close()
 
 
 def test_slot_beam_is_too_heavy_for_one_arm_to_lift_level(envs):
@@ -1044,7 +1096,7 @@ def write_result(results, task, variant, seed, ensemble, chunk=None, recipe="cpu
     r = {"task": task, "recipe": recipe, "variant": variant, "seed": seed, "steps": 100, "demos": 50, "precision": "fp32",
          "eval_episodes": 50, "success": {"ensemble": dict(zip(names, ensemble)), "chunk": dict(zip(names, chunk or ensemble))},
          **fields}
-    path = train_py.result_path(str(results), recipe, task, variant, seed)
+    path = train_py.result_path(str(results), recipe, task, variant, seed, fields.get("demonstrator", "scripted"))
     os.makedirs(os.path.dirname(path), exist_ok=True)
     json.dump(r, open(path, "w"))
 
@@ -1151,6 +1203,52 @@ def test_experiment_resumes_after_a_kill_and_refuses_a_result_of_other_settings(
     assert (r["recipe"], r["training"]["lr_schedule"], r["config"]["own_joint_dropout"]) == ("paper", "constant", 0.0)
     with pytest.raises(train_py.CommandError, match="unknown recipe 'fast'"):
         train_py.experiment(variants=("act",), steps=2, recipe="fast", **common)
+
+
+def test_the_two_regimes_train_on_their_own_demonstrations_and_never_take_each_others_cells(tmp_path, monkeypatch):
+    results, out = str(tmp_path / "results"), str(tmp_path / "runs")
+    monkeypatch.setattr(train_py, "fast_bf16", lambda: False)
+    write_result(results, "transfer_cube", "act", 0, (1, 2, 3), steps=3, demos=2, eval_episodes=1, preset="tiny",
+                 sim_version=sim_aloha.TASK_VERSIONS["transfer_cube"])  # a finished scripted cell
+    common = dict(tasks=("transfer_cube",), variants=("act",), seeds=(0,), steps=3, results=results, out=out, demos=2,
+                  eval_episodes=1, smoke=True)
+    rollouts = []
+    real_evaluate = train_py.evaluate
+    monkeypatch.setattr(train_py, "evaluate", lambda *a, **kw: rollouts.append(kw["episode_len"]) or real_evaluate(*a, **kw))
+    train_py.experiment(demonstrator="human", **common)  # the scripted cell is not this regime's: trained here
+    r = json.load(open(train_py.result_path(results, "cpu", "transfer_cube", "act", 0, "human")))
+    assert r["demonstrator"] == "human" and r["success"]["ensemble"] != {"touch": 1, "lift": 2, "transfer": 3}
+    assert rollouts == [60, 60]  # the smoke run's short rollouts, in both modes
+    manifest = json.load(open(os.path.join(out, "data", train_py.task_dir("transfer_cube", True, "human"), "collect.json")))
+    assert (manifest["demonstrator"], manifest["episode_len"]) == ("human", sim_aloha.HUMAN_EPISODE_LEN)
+    train_py.experiment(demonstrator="scripted", **common)  # its own cell exists: nothing trained
+    assert len(rollouts) == 2
+    tables = open(os.path.join(results, "table1.md")).read()
+    scripted, human = tables.split("## Human-like demonstrations")
+    assert "## Scripted demonstrations" in scripted and table_row(scripted, "ACT, ours")[1] == "1 (1, fp32)"
+    assert table_row(human, "ACT, ours")[1] != "1 (1, fp32)"
+    with pytest.raises(train_py.CommandError, match="demonstrator must be one of"):
+        train_py.experiment(demonstrator="teleop", **common)
+    moved = train_py.result_path(results, "cpu", "peg_insertion", "act", 0, "human")  # a scripted cell misplaced
+    os.makedirs(os.path.dirname(moved))
+    shutil.copy(train_py.result_path(results, "cpu", "transfer_cube", "act", 0), moved)
+    with pytest.raises(train_py.CommandError, match="holds a cell of scripted demonstrations, in the human ones' place"):
+        train_py.write_tables(results)
+
+
+def test_demonstration_statistics_tell_the_regimes_apart(tmp_path, monkeypatch):
+    demo_stats = importlib.util.module_from_spec(spec := importlib.util.spec_from_file_location(
+        "demo_stats", os.path.join(train_py.HERE, "tools", "demo_stats.py")))
+    spec.loader.exec_module(demo_stats)
+    monkeypatch.setattr(demo_stats, "fit", lambda x, y, seed, steps=1500, f=demo_stats.fit: f(x, y, seed, 200))
+    assert demo_stats.r_squared([1, 2, 3, 4], [3, 5, 7, 9]) == pytest.approx(1.0) and demo_stats.r_squared([1, 1], [2, 3]) == 0
+    result = demo_stats.main(["--episodes", "6", "--tasks", "transfer_cube", "--out", str(tmp_path / "d.json")])
+    scripted, human = (result["tasks"]["transfer_cube"][k] for k in ("scripted", "human"))
+    assert scripted["gripper_events"]["left"]["close"][1] == 0 and human["gripper_events"]["left"]["close"][1] > 5
+    left_in = human["triggered"]["left in"]
+    assert left_in["trigger"] == "cube_at_meet" and left_in["r2_on_trigger"] > left_in["r2_on_own_clock"]
+    assert all(0 <= v <= 1 for row in (scripted, human) for arm in row["probe"].values() for v in arm.values())
+    assert json.load(open(tmp_path / "d.json"))["tasks"]["transfer_cube"]["human"]["triggered"] == human["triggered"]
 
 
 def test_each_variant_trains_its_model_a_plain_experiment_writes_under_runs_and_the_committed_cells_hold(

@@ -48,14 +48,16 @@ class CommandError(Exception):
 
 
 # ----------------------------------------------------------------------------------------------------
-# collect: scripted demonstrations, successful ones only, each `episode_len` control steps long (ACT's 400)
+# collect: demonstrations, scripted or human-like (sim_aloha.py), successful ones only, each a fixed number of
+# control steps long (ACT's 400 scripted; 500 human-like, as ACT's human insertion demonstrations)
 
 
-def scripted_episode(env, seed, noise):
-    """The scripted policy's episode on `seed`, `env.episode_len` control steps (ACT's fixed length: past success
-    the script holds its final pose), as {name: array} in ACT's layout; None if it did not succeed."""
+def demonstration(env, seed, demonstrator="scripted"):
+    """A demonstration on `seed` by `demonstrator` ("scripted" or "human", sim_aloha.demonstrator),
+    `env.episode_len` control steps (ACT's fixed length: past success the demonstrator holds its final pose), as
+    {name: array} in ACT's layout; None if it did not succeed."""
     obs, _ = env.reset(seed=seed)
-    policy = sim_aloha.scripted_policy(env, noise=noise, seed=seed)
+    policy = sim_aloha.demonstrator(env, demonstrator, seed=seed)
     frames = {"qpos": [], "qvel": [], "action": [], **{c: [] for c in env.cameras}}
     for _ in range(env.episode_len):
         action = policy(obs)
@@ -78,14 +80,21 @@ TASK_DESCRIPTIONS = {"transfer_cube": "Pick up the cube with the right arm and t
                      "slot_insertion": "Lift the beam with both arms and put it into the slot."}
 
 
-def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=0.0, episode_len=400, quiet=False,
-            format="episodes"):
-    """Record `episodes` successful scripted episodes of `task` into `out`, failed ones dropped. "episodes": a
-    directory an episode (write_episode); those already there are kept and counted, if they are what this call
-    would record: `out`/collect.json names the task, and every other setting is checked against it (or, without
-    it, against the first episode's arrays). "lerobot": a LeRobot v3.0 dataset (recordings.py), written whole."""
+EPISODE_LEN = {"scripted": 400, "human": sim_aloha.HUMAN_EPISODE_LEN}  # control steps of a demonstration and a rollout
+
+
+def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), demonstrator="scripted", episode_len=None,
+            quiet=False, format="episodes"):
+    """Record `episodes` successful demonstrations of `task` by `demonstrator` into `out`, failed ones dropped,
+    each `episode_len` steps (default: EPISODE_LEN's). "episodes": a directory an episode (write_episode); those
+    already there are kept and counted, if they are what this call would record: `out`/collect.json names the
+    task, and every other setting is checked against it (or, without it, against the first episode's arrays).
+    "lerobot": a LeRobot v3.0 dataset (recordings.py), written whole."""
     if format not in ("episodes", "lerobot"):
         raise CommandError(f"format must be episodes or lerobot, got {format!r}")
+    if demonstrator not in EPISODE_LEN:
+        raise CommandError(f"demonstrator must be one of {sorted(EPISODE_LEN)}, got {demonstrator!r}")
+    episode_len = episode_len or EPISODE_LEN[demonstrator]
     start, failures = time.time(), 0
     env = sim_aloha.AlohaEnv(task, cameras=cameras, image_size=image_size, episode_len=episode_len)
     if format == "lerobot":
@@ -93,7 +102,7 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
             raise CommandError(f"{out} is not empty; a LeRobot dataset is written whole into a new directory")
         writer, seed = recordings.LeRobotWriter(out, TASK_DESCRIPTIONS[task], list(cameras), image_size), 0
         while len(writer.episodes) < episodes:
-            episode = scripted_episode(env, seed, noise)
+            episode = demonstration(env, seed, demonstrator)
             seed += 1
             if episode is None:
                 failures += 1
@@ -104,12 +113,12 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
     else:
         os.makedirs(out, exist_ok=True)
         settings = {"task": task, "cameras": sorted(cameras), "image_size": list(image_size), "episode_len": episode_len,
-                    "noise": noise}
+                    "demonstrator": demonstrator}
         manifest, cached = os.path.join(out, "collect.json"), episode_files(out)
         recorded = settings
         if os.path.exists(manifest):
-            with open(manifest) as f:
-                recorded = json.load(f)
+            with open(manifest) as f:  # one written before demonstrators had names is the script's
+                recorded = {"demonstrator": "scripted", **json.load(f)}
         elif cached:  # recorded before collect.json was written: what its first episode's arrays tell
             first = open_episode(cached[0])
             images = sorted(n for n in first.names() if n.startswith("observations/images/"))
@@ -124,7 +133,7 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
         while have < episodes:
             path = os.path.join(out, f"episode_{seed:06d}")
             if not os.path.exists(path):
-                episode = scripted_episode(env, seed, noise)
+                episode = demonstration(env, seed, demonstrator)
                 if episode is None:
                     failures += 1
                 else:
@@ -133,7 +142,7 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), noise=
             seed += 1
     env.close()
     if not quiet:
-        print(f"collect: {have} episodes of {task} in {out} ({failures} failed scripted episodes dropped, "
+        print(f"collect: {have} {demonstrator} episodes of {task} in {out} ({failures} failed ones dropped, "
               f"{time.time() - start:.0f} s)")
 
 
@@ -674,21 +683,25 @@ PAPER_TABLE2 = {"no_cls": {"transfer_cube": (98, 84, 84), "peg_insertion": (70, 
                 "interact": {"transfer_cube": (98, 88, 84), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
 
 
-def task_dir(task, smoke=False):
-    """A task's data and run directories are named by the task and its sim version, so that a changed
-    scene or script never trains on, or trains on from, what the old one recorded."""
-    return f"{task}_v{sim_aloha.TASK_VERSIONS[task]}" + ("_smoke" if smoke else "")
+def task_dir(task, smoke=False, demonstrator="scripted"):
+    """A task's data and run directories are named by the task, its sim version and the demonstrator, so that a
+    changed scene or script never trains on, or trains on from, what the old one recorded, nor one regime on
+    the other's demonstrations."""
+    return (f"{task}_v{sim_aloha.TASK_VERSIONS[task]}" + ("_human" if demonstrator == "human" else "")
+            + ("_smoke" if smoke else ""))
 
 
-def result_path(results, recipe, task, variant, seed):
-    return os.path.join(results, recipe, task, variant, f"seed{seed}.json")
+def result_path(results, recipe, task, variant, seed, demonstrator="scripted"):
+    """Scripted cells in <results>/<recipe>/<task>/<variant>/, human-like ones in <results>/<recipe>/human/..."""
+    regime = ("human",) if demonstrator == "human" else ()
+    return os.path.join(results, recipe, *regime, task, variant, f"seed{seed}.json")
 
 
 def read_result(path):
     with open(path) as f:
-        # results written before versions and precision were recorded: sim version 1, trained in fp32 (on CPUs
-        # without AMX; their step times say so)
-        return {"sim_version": 1, "precision": "fp32", **json.load(f)}
+        # results written before versions, precision and demonstrators were recorded: sim version 1, trained in
+        # fp32 (on CPUs without AMX; their step times say so), on scripted demonstrations
+        return {"sim_version": 1, "precision": "fp32", "demonstrator": "scripted", **json.load(f)}
 
 
 def finished(path, wanted, redo=False):
@@ -711,28 +724,33 @@ def finished(path, wanted, redo=False):
 
 def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), steps=CPU_STEPS, recipe="cpu",
                results=os.path.join("runs", "results"), out="runs", demos=50, eval_episodes=50, smoke=False,
-               precision="auto", device="auto", redo=False):
-    """Train and evaluate every missing cell of `recipe`, then write the tables from all result files."""
+               precision="auto", device="auto", redo=False, demonstrator="scripted"):
+    """Train and evaluate every missing cell of `recipe` on `demonstrator`'s demonstrations (the regime), then
+    write the tables from all result files. Rollouts last as long as the regime's demonstrations."""
     unknown = [v for v in variants if v not in VARIANTS] + [t for t in tasks if t not in sim_aloha.TASKS]
     if unknown:
         raise CommandError(f"unknown tasks or variants {unknown}; tasks: {list(sim_aloha.TASKS)}, "
                            f"variants: {list(VARIANTS)}")
     if recipe not in RECIPES:
         raise CommandError(f"unknown recipe {recipe!r}, expected one of {sorted(RECIPES)}")
-    preset, episode_len = ("tiny", 60) if smoke else ("cpu", 400)
+    if demonstrator not in EPISODE_LEN:
+        raise CommandError(f"demonstrator must be one of {sorted(EPISODE_LEN)}, got {demonstrator!r}")
+    preset, episode_len = ("tiny", 60) if smoke else ("cpu", EPISODE_LEN[demonstrator])
     cells = [(t, v, s) for t in tasks for v in variants for s in seeds]
     wanted = {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": preset, "recipe": recipe,
-              "precision": "bf16" if use_bf16(precision) else "fp32"}  # a task's cells in one precision
-    todo = [c for c in cells if not finished(result_path(results, recipe, *c),
+              "precision": "bf16" if use_bf16(precision) else "fp32",  # a task's cells in one precision
+              "demonstrator": demonstrator}
+    todo = [c for c in cells if not finished(result_path(results, recipe, *c, demonstrator),
                                              {**wanted, "sim_version": sim_aloha.TASK_VERSIONS[c[0]]}, redo)]
     print(f"experiment: {len(cells)} cells, {len(cells) - len(todo)} already have a result in {results}/{recipe}/")
     for n, (task, variant, seed) in enumerate(todo):
         start = time.time()
-        data = os.path.join(out, "data", task_dir(task, smoke))
-        collect(task, demos, data, image_size=InterACTConfig.preset(preset).image_size, quiet=True)  # cached
+        data = os.path.join(out, "data", task_dir(task, smoke, demonstrator))
+        collect(task, demos, data, image_size=InterACTConfig.preset(preset).image_size, demonstrator=demonstrator,
+                quiet=True)  # cached
         policy_name, switches = VARIANTS[variant]
-        run_dir = os.path.join(out, "experiment_smoke" if smoke else "experiment", recipe, task_dir(task), variant,
-                               f"seed{seed}")
+        run_dir = os.path.join(out, "experiment_smoke" if smoke else "experiment", recipe,
+                               task_dir(task, demonstrator=demonstrator), variant, f"seed{seed}")
         ckpt = os.path.join(run_dir, "checkpoint.pt")
         begun = load_checkpoint(ckpt)["step"] if os.path.exists(ckpt) else 0  # a killed or shorter run's
         print(f"cell {n + 1}/{len(todo)}: {recipe} {task} {variant} seed {seed}, steps {begun}..{steps}", flush=True)
@@ -742,7 +760,7 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
         evals = {mode: evaluate(ckpt, eval_episodes, task, mode=mode, episode_len=episode_len, device=device,
                                 precision=precision, quiet=True, phases=mode == "ensemble") for mode in MODES}
         result = {"task": task, "sim_version": sim_aloha.TASK_VERSIONS[task], "recipe": recipe, "variant": variant,
-                  "seed": seed, "steps": steps, "trained_from_step": begun,
+                  "seed": seed, "demonstrator": demonstrator, "steps": steps, "trained_from_step": begun,
                   "demos": demos, "preset": preset, "precision": wanted["precision"],
                   "eval_episodes": eval_episodes, "eval_seeds": evals["ensemble"]["seeds"],
                   "success": {mode: evals[mode]["success"] for mode in MODES},
@@ -752,7 +770,7 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
                   "train_minutes": round((trained - start) / 60, 1),  # of steps trained_from_step..steps
                   "eval_minutes": round((time.time() - trained) / 60, 1),
                   "config": made["config"], "training": made["training"]}  # the model, how it was trained
-        path = result_path(results, recipe, task, variant, seed)
+        path = result_path(results, recipe, task, variant, seed, demonstrator)
         os.makedirs(os.path.dirname(path), exist_ok=True)
         write_json(path, result)
         print(f"  {path}: " + "; ".join(f"{mode} " + " ".join(f"{k} {v:.0f}" for k, v in result["success"][mode].items())
@@ -760,12 +778,14 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
     return write_tables(results)
 
 
-def load_results(results):
-    """{(recipe, task, variant): [result, ...]} from every <results>/<recipe>/<task>/<variant>/seed*.json."""
+def load_results(results, demonstrator="scripted"):
+    """{(recipe, task, variant): [result, ...]} from every result file of the regime `demonstrator` (result_path)."""
     cells = {}
-    paths = [p for recipe in RECIPES for p in glob.glob(os.path.join(results, recipe, "*", "*", "seed*.json"))]
+    paths = [p for recipe in RECIPES for p in glob.glob(result_path(results, recipe, "*", "*", "*", demonstrator))]
     for path in sorted(paths):
         r = read_result(path)
+        if r["demonstrator"] != demonstrator:
+            raise CommandError(f"{path} holds a cell of {r['demonstrator']} demonstrations, in the {demonstrator} ones' place")
         cells.setdefault((r["recipe"], r["task"], r["variant"]), []).append(r)
     return cells
 
@@ -822,31 +842,36 @@ def ablation_verdicts(cells, tasks, rows=TABLE2):
     return lines + [""]
 
 
+REGIMES = {"scripted": "scripted demonstrations (sim_aloha.scripted_policy: waypoints on a fixed clock)",
+           "human": "human-like demonstrations (sim_aloha.HumanDemonstrator: coordination by watching)"}
+
+
 def write_tables(results):
-    """<results>/table1.md and table2.md (and table1.png, table2.png with matplotlib) from the result files: a
-    section per recipe, Table 1 ACT against InterACT, Table 2 InterACT against its ablations."""
-    cells = load_results(results)
-    recipes = [r for r in ("cpu", "paper") if any(key[0] == r for key in cells)]
-    tasks = [t for t in sim_aloha.TASKS if any(key[1] == t for key in cells)] or list(sim_aloha.TASKS)
+    """<results>/table1.md, table2.md and grid.md (and table1.png, table2.png with matplotlib; table1_human.png
+    for the human-like regime) from the result files: a section per regime and recipe, Table 1 ACT against
+    InterACT, Table 2 InterACT against its ablations, the grid InterACT against its recipe's variants."""
+    regimes = {d: load_results(results, d) for d in sim_aloha.DEMONSTRATORS}
+    everything = [key for cells in regimes.values() for key in cells]
+    tasks = [t for t in sim_aloha.TASKS if any(key[1] == t for key in everything)] or list(sim_aloha.TASKS)
     shown = os.path.relpath(results, HERE) if os.path.abspath(results).startswith(HERE + os.sep) else results
     intro = ("Success (%) of each subtask: mean ± sample std over training seeds, then (seeds, precision); "
-             "rollouts on unseen seeds. Ours: scripted demonstrations in sim_aloha.py, 120x160 images, a CPU; the "
-             "paper's: human demonstrations, 480x640, 3 seeds x 50 rollouts. Sim versions: "
+             "rollouts on unseen seeds. Ours: demonstrations in sim_aloha.py, scripted or human-like (a section each), "
+             "120x160 images, a CPU; the paper's: human demonstrations, 480x640, 3 seeds x 50 rollouts. Sim versions: "
              + ", ".join(f"{t} v{sim_aloha.TASK_VERSIONS[t]}" for t in tasks) + ".\n")
     paths = {}
     for name, rows, paper, title in (
             ("table1", ("act", "interact"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
             ("table2", TABLE2, PAPER_TABLE2, "Table 2: ablations of InterACT"),
             ("grid", GRID, {}, "The own-joint dropout grid: InterACT's recipe against its variants")):
-        body = [f"# {title} (built by `python train.py experiment` from {shown}/<recipe>/<task>/<variant>/seed*.json)\n",
-                intro]
-        for recipe in recipes:
+        body = [f"# {title} (built by `python train.py experiment` from {shown}/<recipe>/[human/]<task>/<variant>/"
+                "seed*.json)\n", intro]
+        for (demonstrator, cells), recipe in ((c, r) for c in regimes.items() for r in RECIPES):
             mine = {(t, v): runs for (rc, t, v), runs in cells.items() if rc == recipe}
             if not any(v in rows for _, v in mine):
                 continue
             kinds = sorted({(r["steps"], r["demos"], r["eval_episodes"]) for runs in mine.values() for r in runs})
-            body.append(f"\n## Recipe `{recipe}` ({RECIPES[recipe]}; steps, demos, rollouts: "
-                        + ", ".join("/".join(map(str, k)) for k in kinds) + ")\n")
+            body.append(f"\n## {REGIMES[demonstrator].capitalize()}, recipe `{recipe}` ({RECIPES[recipe]}; steps, "
+                        "demos, rollouts: " + ", ".join("/".join(map(str, k)) for k in kinds) + ")\n")
             for mode in MODES:
                 body += [f"\n### {MODE_LABELS[mode]}\n", table_markdown(mine, rows, paper, mode, tasks), ""]
             if name != "table1":
@@ -854,9 +879,12 @@ def write_tables(results):
         paths[name] = os.path.join(results, f"{name}.md")
         os.makedirs(results, exist_ok=True)
         atomic_save("\n".join(body).encode(), paths[name], save=_write_bytes)
+    cells = regimes["scripted"]
     plot_success(cells, tasks, os.path.join(results, "table1.png"), ("act", "interact"), PAPER_TABLE1)
     plot_success(cells, [t for t in tasks if any(k[0] == "cpu" and k[1] == t and k[2] in TABLE2[1:] for k in cells)],
                  os.path.join(results, "table2.png"), TABLE2, PAPER_TABLE2)
+    if regimes["human"]:
+        plot_success(regimes["human"], tasks, os.path.join(results, "table1_human.png"), ("act", "interact"), PAPER_TABLE1)
     figure2 = write_figure2(cells, tasks, results)
     return {**paths, **({"figure2": figure2} if figure2 else {})}
 
@@ -993,9 +1021,13 @@ def parse_args(argv):
                             help="run the main job tiny, in about a minute")
     sub = p.add_subparsers(dest="command")
 
-    c = sub.add_parser("collect", help="scripted demonstrations, successful ones only, 400 control steps each")
+    c = sub.add_parser("collect", help="demonstrations, successful ones only: scripted (400 control steps each) or "
+                                       "human-like (500)")
     c.add_argument("--task", required=True, help=f"one of {', '.join(sim_aloha.TASKS)}")
     c.add_argument("--episodes", type=positive_int, default=50, help="how many successful episodes to keep")
+    c.add_argument("--demonstrator", choices=sim_aloha.DEMONSTRATORS, default="scripted",
+                   help="scripted (default: waypoints on a fixed clock) or human (human-like timing, paths and "
+                        "coordination by watching the other arm)")
     c.add_argument("--out", required=True, help="directory for the episode files")
     c.add_argument("--cameras", nargs="+", default=["top"], choices=sim_aloha.CAMERAS, help="cameras to record")
     c.add_argument("--image-size", nargs=2, type=positive_int, default=list(InterACTConfig.preset("cpu").image_size),
@@ -1054,6 +1086,8 @@ def parse_args(argv):
                         "no_cvae; the own-joint dropout grid: no_joint_dropout, weak_joint_dropout (0.2), "
                         "decoder_joint_dropout (from its own decoder only), one_cls (1 CLS token a segment)")
     x.add_argument("--recipe", choices=sorted(RECIPES), default="cpu", help="how the cells are trained (default cpu)")
+    x.add_argument("--demonstrator", choices=sim_aloha.DEMONSTRATORS, default="scripted",
+                   help="the regime: the cells train on scripted (default) or human-like demonstrations")
     x.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (the paper: 3)")
     x.add_argument("--steps", type=positive_int, help=f"training steps per cell (default {CPU_STEPS}, the committed "
                                                       "results' own, so that a plain run continues them; smoke 4)")
@@ -1079,7 +1113,8 @@ def main(argv=None):
     args = parse_args(argv)
     try:
         if args.command == "collect":
-            collect(args.task, args.episodes, args.out, tuple(args.cameras), tuple(args.image_size), format=args.format)
+            collect(args.task, args.episodes, args.out, tuple(args.cameras), tuple(args.image_size), args.demonstrator,
+                    format=args.format)
         elif args.command == "train":
             policy_name, switches = VARIANTS[args.variant]
             train(args.data, policy_name=policy_name, out=args.out, steps=args.steps, preset=args.preset,
@@ -1098,7 +1133,7 @@ def main(argv=None):
             else:
                 paths = experiment(args.tasks, args.variants, args.seeds, args.steps or (4 if small else CPU_STEPS),
                                    args.recipe, results, args.out, 2 if small else 50, 2 if small else 50, small,
-                                   args.precision, "auto", args.redo)
+                                   args.precision, "auto", args.redo, args.demonstrator)
             print("tables: " + ", ".join(paths.values()))
         else:
             main_job(args.main_out or "runs", bool(args.main_smoke))

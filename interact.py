@@ -63,7 +63,7 @@ class InterACTConfig:
     sync_block: bool = True  # synchronization block between the arm decoders
     # ours (results/README.md): while training, hide an arm's joint values in this fraction of the samples
     # (each arm drawn apart), so that the arm's state must be read from the image. 0 is the paper's; the cpu
-    # preset's is set there. ACT ignores it. Where an arm is hidden from, own_joint_dropout_scope:
+    # preset's is 0.5. ACT ignores it. Where an arm is hidden from, own_joint_dropout_scope:
     #   "everywhere"   its decoder, its segment's CLS tokens (so no other token can pass its joints on) and
     #                  the CVAE encoder's qpos token (so the latent cannot either)
     #   "own_decoder"  its own decoder's memory and the CVAE's qpos token only: the other arm's decoder still
@@ -107,13 +107,15 @@ class InterACTConfig:
     @classmethod
     def preset(cls, name, **overrides):
         """"paper" (Appendix C); "cpu", the reduced one train.py runs on 2 CPU cores (the same structure at
-        smaller sizes and 120x160 images); "tiny", toy sizes for the tests. How a model is trained is
-        train.py's recipe, not the model's config."""
+        smaller sizes and 120x160 images, and own-joint dropout): the model of the committed results, so
+        InterACTConfig.preset("cpu") is the config they trained; "tiny", toy sizes for the tests. How a model
+        is trained (learning rate, schedule) is train.py's recipe, not the model's config."""
         presets = {
             "paper": {},
+            # own-joint dropout 0.5: without it InterACT grasped the peg in 13% of rollouts against 63% (results/)
             "cpu": dict(image_size=(120, 160), d_model=128, n_heads=4, dim_feedforward=512,
                         encoder_blocks=2, decoder_layers=2, sync_after=1, act_encoder_layers=2,
-                        act_decoder_layers=2, cvae_encoder_layers=2),
+                        act_decoder_layers=2, cvae_encoder_layers=2, own_joint_dropout=0.5),
             # every structural piece at toy sizes: things connect, not learn (tests, `train.py --smoke`)
             "tiny": dict(image_size=(48, 64), d_model=32, n_heads=2, dim_feedforward=64, chunk_size=8,
                          encoder_blocks=2, decoder_layers=2, sync_after=1, n_cls_arm=3, n_cls_visual=2,

@@ -62,7 +62,7 @@ def test_paper_defaults_are_appendix_c():
     assert (cfg.d_model, cfg.n_heads, cfg.dim_feedforward, cfg.dropout, cfg.chunk_size) == (512, 8, 3200, 0.1, 50)
     assert (cfg.encoder_blocks, cfg.decoder_layers, cfg.sync_layers, cfg.n_cls_arm, cfg.n_cls_visual) == (3, 4, 1, 7, 5)
     assert (cfg.latent_dim, cfg.kl_weight, cfg.state_dim, cfg.cameras) == (32, 10.0, 14, ("top",))
-    assert (train_py.LEARNING_RATES["paper"], train_py.BATCH_SIZE, train_py.WEIGHT_DECAY) == (1e-5, 8, 1e-4)  # and ACT's
+    assert (train_py.RECIPES["paper"]["lr"], train_py.BATCH_SIZE, train_py.WEIGHT_DECAY) == (1e-5, 8, 1e-4)  # and ACT's
     # ACT as published: 4 encoder layers, and one live decoder layer (its code builds 7; only the first reaches the head)
     assert (cfg.act_encoder_layers, cfg.act_decoder_layers) == (4, 1)
     assert cfg.cls_to_decoder and cfg.cross_segment and cfg.sync_block and InterACTConfig.preset("paper") == cfg
@@ -715,14 +715,16 @@ def test_train_cli_recipe_and_neither_train_nor_collect_silently_replaces_what_o
     train_py.main(common + ["--recipe", "cpu", "--variant", "act"])
     ckpt = os.path.join(out, "checkpoint.pt")
     ckpt_dict = train_py.load_checkpoint(ckpt)
-    assert (ckpt_dict["training"]["lr_schedule"], ckpt_dict["config"]["own_joint_dropout"]) == ("cosine", 0.5)
+    assert (ckpt_dict["training"]["lr"], ckpt_dict["training"]["lr_schedule"]) == (1e-4, "cosine")
+    assert ckpt_dict["config"] == train_py.build_config("tiny", ["top"], (48, 64)).to_dict()  # the preset's, as it is
     kept = open(ckpt, "rb").read()
     err = cli_error(common, capsys)  # another policy into the same directory, without --overwrite
     assert "already holds a checkpoint (1 steps of act); --resume continues it, --overwrite" in err
     assert open(ckpt, "rb").read() == kept
     train_py.main(common + ["--overwrite", "--recipe", "paper"])
     replaced = train_py.load_checkpoint(ckpt)
-    assert replaced["policy"] == "interact" and replaced["training"]["lr_schedule"] == "constant"
+    assert replaced["policy"] == "interact" and (replaced["training"]["lr"], replaced["training"]["lr_schedule"]) == (
+        1e-5, "constant")
     assert len(open(os.path.join(out, "log.jsonl")).readlines()) == 1  # the log is the new run's alone
     out = str(tmp_path / "d")  # collect: another task or size
     train_py.collect("transfer_cube", 1, out, image_size=(24, 32), episode_len=300, quiet=True)
@@ -1285,6 +1287,11 @@ def test_each_variant_trains_its_model_a_plain_experiment_writes_under_runs_and_
                                         "recipe": r["recipe"], "sim_version": sim_aloha.TASK_VERSIONS[r["task"]],
                                         "precision": r["precision"]}), path
         precisions.setdefault((r["recipe"], r["task"]), set()).add(r["precision"])
+        if r["variant"] == "interact" or (r["variant"] == "act" and "config" in r):  # older ACT cells lack it
+            # the model they trained is the cpu preset, one call away
+            preset = InterACTConfig.preset("cpu").to_dict()  # fields added since default to what those cells ran
+            shared = [k for k in r["config"] if k in preset and k not in ("cameras", "image_size")]
+            assert "own_joint_dropout" in shared and {k: r["config"][k] for k in shared} == {k: preset[k] for k in shared}
     assert all(len(p) == 1 for p in precisions.values()), precisions
 
 

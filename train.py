@@ -186,18 +186,14 @@ def build_config(preset, cameras, image_size, no_cls=False, no_cross_segment=Fal
                                  **overrides)
 
 
-# How a model is trained; interact.py's config says what it is. AdamW as ACT (batch 8, weight decay 1e-4) at the
-# preset's learning rate: the paper's 1e-5 is for an ImageNet-pretrained backbone (Appendix C), the cpu and tiny
-# presets train theirs from scratch at 1e-4. A recipe adds the schedule and own-joint dropout: "paper" is the
-# paper's (a constant rate, every joint token seen), "cpu" ours (a cosine decay to 0 at the last step, so the
-# step count is part of the recipe, and own-joint dropout 0.5; both measured in results/README.md, section 2).
-# The experiment's result files live under results/<recipe>/ and say their recipe, so a committed cell keeps
-# its meaning when a recipe changes.
-LEARNING_RATES = {"paper": 1e-5, "cpu": 1e-4, "tiny": 1e-4}
+# How a model is trained (a recipe); interact.py's config (a preset) says what it is, own-joint dropout included.
+# AdamW as ACT (batch 8, weight decay 1e-4) at the recipe's learning rate and schedule, whatever the preset:
+# "cpu" (the default) trains a backbone from scratch at 1e-4 with a cosine decay to 0 at the last step (so the
+# step count is part of the recipe; measured in results/README.md); "paper" is the paper's (Appendix C), a
+# constant 1e-5, which is for an ImageNet-pretrained backbone (--backbone-weights). The experiment's result
+# files live under results/<recipe>/ and say their recipe and config, so a committed cell keeps its meaning.
 BATCH_SIZE, WEIGHT_DECAY = 8, 1e-4
-RECIPES = {"paper": {"lr_schedule": "constant", "own_joint_dropout": 0.0},
-           "cpu": {"lr_schedule": "cosine", "own_joint_dropout": 0.5}}
-DEFAULT_RECIPES = {"cpu": "cpu", "paper": "paper", "tiny": "paper"}  # each preset's own
+RECIPES = {"cpu": {"lr": 1e-4, "lr_schedule": "cosine"}, "paper": {"lr": 1e-5, "lr_schedule": "constant"}}
 
 
 def make_optimizer(model, lr):
@@ -235,12 +231,11 @@ def load_checkpoint(path):
 
 
 def train(data, *, policy_name="interact", out="runs/train", steps=CPU_STEPS, preset="cpu", seed=0, cameras=("top",),
-          batch_size=None, lr=None, recipe=None, no_cls=False, no_cross_segment=False, no_sync=False, resume=False,
+          batch_size=None, lr=None, recipe="cpu", no_cls=False, no_cross_segment=False, no_sync=False, resume=False,
           save_every=500, log_every=100, device="auto", precision="auto", overrides=None, image_size=None, workers=0,
           backbone_weights=None, overwrite=False):
     """Train `policy_name` on the episodes in `data`; writes <out>/checkpoint.pt and <out>/log.jsonl and
-    returns the checkpoint's path. `recipe`: a name of RECIPES (default: the preset's own, DEFAULT_RECIPES);
-    `lr`, `batch_size`: over the preset's; `overrides`: InterACTConfig fields over the preset's. `image_size`
+    returns the checkpoint's path. `recipe`: a name of RECIPES; `lr`, `batch_size`: over the recipe's; `overrides`: InterACTConfig fields over the preset's. `image_size`
     (H, W): frames are resized to it on load (default: as recorded); it is stored in the checkpoint and
     Policy resizes camera frames to it at run time. `workers`: loader processes reading frames ahead.
     `backbone_weights`: a torchvision ResNet18 state-dict file loaded into the backbone before step 0. A
@@ -268,17 +263,13 @@ def train(data, *, policy_name="interact", out="runs/train", steps=CPU_STEPS, pr
         raise CommandError(f"image_size must be (H, W) with H, W >= 1, got {image_size}")
     if backbone_weights is not None and not os.path.isfile(backbone_weights):
         raise CommandError(f"backbone weights {backbone_weights!r} do not exist")
-    if preset not in LEARNING_RATES:
-        raise CommandError(f"unknown preset {preset!r}, expected one of {sorted(LEARNING_RATES)}")
-    recipe = recipe or DEFAULT_RECIPES[preset]
     if recipe not in RECIPES:
         raise CommandError(f"unknown recipe {recipe!r}, expected one of {sorted(RECIPES)}")
-    training = {"recipe": recipe, "lr": lr or LEARNING_RATES[preset], "lr_schedule": RECIPES[recipe]["lr_schedule"],
+    training = {"recipe": recipe, "lr": lr or RECIPES[recipe]["lr"], "lr_schedule": RECIPES[recipe]["lr_schedule"],
                 "batch_size": batch_size or BATCH_SIZE, "weight_decay": WEIGHT_DECAY}
     dataset = EpisodeData(data, tuple(cameras), image_size=image_size)
     try:  # built once, at the training image size
-        cfg = build_config(preset, cameras, dataset.image_size, no_cls, no_cross_segment, no_sync,
-                           **{"own_joint_dropout": RECIPES[recipe]["own_joint_dropout"], **(overrides or {})})
+        cfg = build_config(preset, cameras, dataset.image_size, no_cls, no_cross_segment, no_sync, **(overrides or {}))
     except (ValueError, TypeError) as e:
         raise CommandError(str(e)) from e
     batch_size = training["batch_size"]
@@ -1040,10 +1031,11 @@ def parse_args(argv):
                                                  "files, or a LeRobot dataset (v2.1, v3.0)")
     t.add_argument("--variant", choices=list(VARIANTS), default="interact",
                    help="interact (default), act (the baseline), or an ablation: " + ", ".join(list(VARIANTS)[2:]))
-    t.add_argument("--recipe", choices=sorted(RECIPES),
-                   help="training recipe: cpu (a cosine rate, own-joint dropout 0.5; the cpu preset's own) or paper "
-                        "(a constant rate, no own-joint dropout); default: the preset's own")
-    t.add_argument("--preset", choices=["cpu", "paper", "tiny"], default="cpu", help="model size (interact.py presets)")
+    t.add_argument("--recipe", choices=sorted(RECIPES), default="cpu",
+                   help="how to train: cpu (default: lr 1e-4, cosine decay, for a backbone from scratch) or paper "
+                        "(the paper's constant 1e-5, for an ImageNet backbone given by --backbone-weights)")
+    t.add_argument("--preset", choices=["cpu", "paper", "tiny"], default="cpu",
+                   help="the model (interact.py presets): cpu (default, the committed results' model), paper, tiny")
     t.add_argument("--steps", type=positive_int, default=CPU_STEPS,
                    help=f"total optimiser steps (default {CPU_STEPS}, the main job's; the cosine rate ends at the last)")
     t.add_argument("--seed", type=int, default=0, help="seed of initialisation, batches and noise")

@@ -23,7 +23,7 @@ sys.path.insert(0, REPO)
 import sim_aloha  # noqa: E402
 from interact import MODELS, InterACT, InterACTConfig, Policy  # noqa: E402
 from recordings import EpisodeData, write_episode  # noqa: E402
-from train import (BATCH_SIZE, LEARNING_RATES, MODES, CommandError, collect, evaluate, fast_bf16,  # noqa: E402
+from train import (BATCH_SIZE, RECIPES, MODES, CommandError, collect, evaluate, fast_bf16,  # noqa: E402
                    make_optimizer, write_json)
 
 
@@ -89,7 +89,7 @@ def benchmark_model(precisions, policies=("interact", "act"), overrides=None, la
         cfg = InterACTConfig.preset("cpu", **(overrides or {}))
         torch.manual_seed(0)
         model = Policy(MODELS[name](cfg)).model
-        optimizer = make_optimizer(model, LEARNING_RATES["cpu"])
+        optimizer = make_optimizer(model, RECIPES["cpu"]["lr"])
         r = report[name] = {"parameters_paper_M": round(sum(p.numel() for p in MODELS[name](InterACTConfig()).parameters()) / 1e6, 1),
                             "parameters_cpu_M": round(sum(p.numel() for p in model.parameters()) / 1e6, 2)}
         b, (h, w), k = BATCH_SIZE, cfg.image_size, cfg.chunk_size

@@ -19,7 +19,11 @@ Shapes: B batch; k chunk size; D model width; A state/action width, 14 = two arm
 7 (6 joints + gripper); C CLS tokens of a segment; n_cam cameras; H, W image size; h, w feature map
 (H/32, W/32); N = n_cam * h * w visual tokens; L latent width;
 S a token sequence's length.
+
+Arms: arm1 is the left arm and arm2 the right, as the paper numbers them; qpos and actions hold arm1's J
+values, then arm2's, in ALOHA's order. sim_aloha.py calls the same arms "left" and "right".
 """
+import collections
 import contextlib
 import dataclasses
 import math
@@ -32,9 +36,6 @@ import torch.nn.functional as F
 
 # ----------------------------------------------------------------------------------------------------
 # Configuration (Appendix C)
-# fields of earlier versions: the model that read one, and the one value the code now builds. ResNet18's
-# stages, all four (stride 32; the cpu preset's stride-16 InterACT, measured worse: results/README.md, 1)
-RETIRED = {"backbone_layers": ("interact", 4), "act_backbone_layers": ("act", 4)}
 
 
 @dataclasses.dataclass
@@ -129,16 +130,10 @@ class InterACTConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d, policy="interact"):
-        """The inverse of to_dict; fields added since a dict was written take their defaults; a retired field is
-        dropped where `policy`'s model ("interact", "act") did not read it, or read the value built now."""
-        fields = {f.name for f in dataclasses.fields(cls)}
-        now = {k: value for k, (model, value) in RETIRED.items() if model == policy}
-        if built := {k: d[k] for k in now if k in d and d[k] != now[k]}:
-            raise ValueError(f"{policy} config {built}: a model this version no longer builds (it builds {now})")
-        d = {k: v for k, v in d.items() if k not in RETIRED}
-        if unknown := set(d) - fields:
-            raise ValueError(f"unknown config fields {sorted(unknown)}, expected a subset of {sorted(fields)}")
+    def from_dict(cls, d):
+        """The inverse of to_dict."""
+        if unknown := set(d) - {f.name for f in dataclasses.fields(cls)}:
+            raise ValueError(f"unknown config fields {sorted(unknown)}: a model this version does not build")
         return cls(**d)
 
 
@@ -386,7 +381,7 @@ class HierarchicalAttentionEncoder(nn.Module):
         # Sec. 3.1: "each raw joint position is embedded into a single token through a linear layer". Each joint
         # has its own (a weight and a bias, nn.Linear(1, D)'s init), so a token says which joint it is as strongly
         # as its value: with one shared Linear(1, D) and a small joint embedding (the official code's), permuting
-        # an arm's joints moved its CLS outputs by 0.02 of what new values do; 0.9-1.0 here (results/README.md, 1)
+        # an arm's joints moved its CLS outputs by 0.02 of what new values do; 0.9-1.0 here (results/README.md)
         self.joint_weight = nn.Parameter(torch.empty(2 * j, d).uniform_(-1, 1))  # (2J, D)
         self.joint_bias = nn.Parameter(torch.empty(2 * j, d).uniform_(-1, 1))  # (2J, D)
         self.cls_tokens = nn.ParameterDict({name: nn.Parameter(torch.randn(n, d) * 0.02) for name, n in (
@@ -445,6 +440,8 @@ class HierarchicalAttentionEncoder(nn.Module):
 
 # ----------------------------------------------------------------------------------------------------
 # Sec. 3.2, Algorithm 2: the multi-arm decoder.
+Memory = collections.namedtuple("Memory", "tokens pos mask layout")  # one arm decoder's memory (memories())
+
 class MultiArmDecoder(nn.Module):
     """Two arm decoders run in parallel on their own memories; after `sync_after` layers the synchronization
     block (self-attention over both arms' intermediate queries) shares information between them; then the
@@ -475,8 +472,8 @@ class MultiArmDecoder(nn.Module):
                   "arm2": {"cls_arm1": "other_cls", "arm2": "own_joints", "cls_visual": "visual_cls", "visual": "visual"}}
 
     def memories(self, enc, latent, hidden=None):
-        """Per arm: its memory [latent, its groups] as tokens (B, S, D) and positions (B, S, D); a mask (B, S)
-        hiding its own joint tokens where hidden (B, 2) says so, or None; its layout [(kind, n_tokens)]."""
+        """Per arm, a Memory: its tokens [latent, its groups] (B, S, D) and their positions (B, S, D); a mask
+        (B, S) hiding its own joint tokens where hidden (B, 2) says so, or None; its layout [(kind, n_tokens)]."""
         out = []
         for a, arm in enumerate(("arm1", "arm2")):
             parts = [(kind, *enc[n]) for n, kind in self.ARM_MEMORY[arm].items()
@@ -486,7 +483,7 @@ class MultiArmDecoder(nn.Module):
             layout = [(kind, t.shape[1]) for kind, t, _ in parts]
             mask = None if hidden is None else hidden[:, a:a + 1] & torch.cat(  # (B, S)
                 [torch.full((n,), kind == "own_joints", device=hidden.device) for kind, n in layout])
-            out.append((torch.cat([t for _, t, _ in parts], 1), torch.cat([p for _, _, p in parts], 1), mask, layout))
+            out.append(Memory(torch.cat([t for _, t, _ in parts], 1), torch.cat([p for _, _, p in parts], 1), mask, layout))
         return out
 
     def forward(self, enc, latent, hidden=None):
@@ -500,14 +497,14 @@ class MultiArmDecoder(nn.Module):
         for i in range(self.cfg.decoder_layers):
             if i == self.cfg.sync_after and self.cfg.sync_block:
                 x = self.synchronize(x, query_pos)
-            x = [self.arm_decoders[a][i](x[a], query_pos[a], *memories[a][:3], attention[a])
-                 for a in range(2)]  # 2 x (B, k, D)
+            x = [self.arm_decoders[a][i](x[a], query_pos[a], memories[a].tokens, memories[a].pos, memories[a].mask,
+                                         attention[a]) for a in range(2)]  # 2 x (B, k, D)
         if self.cfg.sync_after == self.cfg.decoder_layers and self.cfg.sync_block:
             x = self.synchronize(x, query_pos)
         if self.recording is not None:  # Figure 2: {arm: {kind: (B, layers, k) attention mass on its tokens}}
             for a, arm in enumerate(("arm1", "arm2")):
                 weights = torch.stack(attention[a], 1).detach().float()  # (B, layers, k, S)
-                layout = memories[a][3]
+                layout = memories[a].layout
                 masses = weights.split([n for _, n in layout], dim=-1)  # per kind (B, layers, k, n)
                 self.recording[arm] = {kind: m.sum(-1) for (kind, _), m in zip(layout, masses)}
         return torch.cat([self.heads[a](self.norms[a](x[a])) for a in range(2)], -1)  # (B, k, 2J): arm1, arm2
@@ -571,8 +568,8 @@ class ActionChunkingModel(nn.Module):
             if is_pad is not None and (is_pad.shape != (b, k) or is_pad.dtype != torch.bool):
                 raise ValueError(f"is_pad must be a bool tensor (B={b}, k={k}), got {is_pad.dtype} {tuple(is_pad.shape)}")
             named.append(("actions", actions))
-        for name, t in named:
-            if not torch.isfinite(t).all():
+        for name, t in named:  # on an accelerator the check would wait for the device every pass: CPU tensors only
+            if t.device.type == "cpu" and not torch.isfinite(t).all():
                 raise ValueError(f"{name} contains NaN or inf")
 
     def forward(self, qpos, images, actions=None, is_pad=None):
@@ -878,8 +875,8 @@ class Policy(nn.Module):
     # -- optional: torch.compile (Policy(compile=True)), for a robot's batch-1 latency ------------------------
     def compiled_query(self, qpos, images):
         """The query through torch.compile (inductor; a C++ compiler on a CPU) with the weights frozen in as
-        constants: at the cpu preset on 2 cores a batch-1 query takes about half the time (results/README.md,
-        section 6), after a first query that compiles (10-35 s). One graph per batch size, so fewer episodes
+        constants: at the cpu preset on 2 cores a batch-1 query takes about half the time (results/README.md),
+        after a first query that compiles (10-35 s). One graph per batch size, so fewer episodes
         than reset's batch are padded up to it; the graph keeps the weights of its first query."""
         n, pad = len(qpos), self.padded_batch - len(qpos)
         if pad > 0:  # the padding rows are discarded
@@ -896,12 +893,20 @@ class Policy(nn.Module):
 
 # ----------------------------------------------------------------------------------------------------
 # Checkpoints: plain dicts of tensors, numbers and strings, so torch.load(..., weights_only=True) works.
+class WriteError(OSError):
+    """A file could not be written (a full disk, a read-only directory); what was at its path is unchanged."""
+
+
 def atomic_save(obj, path, save=None):
-    """save(obj, tmp) (torch.save by default), then rename tmp to path: a crash never leaves half a file."""
+    """save(obj, tmp) (torch.save by default), then rename tmp to path: a crash never leaves half a file, and a
+    failed write raises WriteError naming the path and the cause, the file already there intact."""
     tmp = f"{path}.tmp{os.getpid()}"
     try:
         (save or torch.save)(obj, tmp)
         os.replace(tmp, path)
+    except (OSError, RuntimeError) as e:  # torch.save reports a full disk as its zip writer's RuntimeError
+        cause = e.strerror if isinstance(e, OSError) and e.strerror else str(e).strip().splitlines()[0]
+        raise WriteError(f"cannot write {path}: {cause} (the file there, if any, is unchanged)") from e
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
@@ -915,7 +920,7 @@ def save_policy(path, policy):
 def load_policy(path, mode="ensemble", m=0.01, chunk_steps=None, map_location="cpu", compile=False):
     """A Policy from save_policy's file or train.py's checkpoint (same keys), or from such a dict, loaded."""
     ckpt = path if isinstance(path, dict) else torch.load(path, map_location=map_location, weights_only=True)
-    model = MODELS[ckpt["policy"]](InterACTConfig.from_dict(ckpt["config"], ckpt["policy"]))
+    model = MODELS[ckpt["policy"]](InterACTConfig.from_dict(ckpt["config"]))
     policy = Policy(model, mode=mode, m=m, chunk_steps=chunk_steps, compile=compile)
     policy.load_state_dict(ckpt["model"])
     return policy.eval()

@@ -3,6 +3,7 @@
 Every test asserts a property that could be false; all are deterministic on a CPU.
 """
 import dataclasses
+import errno
 import glob
 import importlib.util
 import json
@@ -435,11 +436,8 @@ def test_bad_inputs_raise_naming_the_shape():
         (lambda: policy.select_action(np.zeros(13), {"top": frame}), r"qpos must be \(14,\) or \(B, 14\), got \(13,\)"),
         (lambda: policy.select_action(np.zeros(14), {"left_wrist": frame}), r"images lacks cameras \['top'\]"),
         (lambda: InterACTConfig.from_dict({"d_model": 32, "colour": "red"}), "unknown config fields"),
-        (lambda: InterACTConfig.from_dict({"backbone_layers": 3}), r"interact config \{'backbone_layers': 3\}: a model this version no"),
     ]:
         pytest.raises(ValueError, call).match(message)
-    # a retired field at its one value, or one the model never read (ACT's cpu-preset checkpoints had layer3 there)
-    assert InterACTConfig.from_dict({"backbone_layers": 4}) == InterACTConfig.from_dict({"backbone_layers": 3}, "act")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -770,6 +768,55 @@ def test_no_partial_file_after_a_crash(tmp_path, monkeypatch):
     assert torch.load(ckpt, weights_only=True) == {"step": 1} and os.listdir(tmp_path) == ["checkpoint.pt"]
 
 
+def test_a_failed_write_is_one_line_naming_the_path_and_the_checkpoint_before_it_stays(tmp_path, demo_dir, capsys,
+                                                                                        monkeypatch):
+    out = str(tmp_path / "run")
+    common = ["train", "--data", demo_dir, "--preset", "tiny", "--out", out]
+    train_py.main(common + ["--steps", "1"])
+    ckpt = os.path.join(out, "checkpoint.pt")
+    before = open(ckpt, "rb").read()
+    real_save = torch.save
+    for error in (RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 4096 vs 0"),  # a full disk
+                  OSError(errno.ENOSPC, "No space left on device"), PermissionError(errno.EACCES, "Permission denied")):
+        def failing_save(obj, f, error=error):  # half a file, then the file system's error
+            open(f, "wb").write(b"half")
+            raise error
+        monkeypatch.setattr(torch, "save", failing_save)
+        err = cli_error(common + ["--steps", "2", "--resume"], capsys)
+        cause = error.strerror if isinstance(error, OSError) else "unexpected pos 4096"
+        assert err.startswith(f"error: cannot write {ckpt}: ") and cause in err, err
+        assert open(ckpt, "rb").read() == before and sorted(os.listdir(out)) == ["checkpoint.pt", "log.jsonl"]
+    monkeypatch.setattr(torch, "save", real_save)
+    assert train_py.load_checkpoint(ckpt)["step"] == 1
+    train_py.main(common + ["--steps", "2", "--resume"])  # and it resumes once the disk has room
+    assert train_py.load_checkpoint(ckpt)["step"] == 2
+    blocked = tmp_path / "a_file"
+    blocked.write_text("")
+    err = cli_error(["train", "--data", demo_dir, "--preset", "tiny", "--steps", "1", "--out", str(blocked / "run")], capsys)
+    assert str(blocked) in err and "Not a directory" in err
+
+
+def test_eval_runs_the_task_the_checkpoint_learnt_and_refuses_another_unless_told(tmp_path, demo_dir, capsys):
+    ckpt = train_py.train(demo_dir, policy_name="act", out=str(tmp_path / "tc"), steps=1, preset="tiny")
+    made = torch.load(ckpt, weights_only=True)
+    assert made["demonstrations"] == {"task": "transfer_cube", "demonstrator": "scripted", "episode_len": 400}
+    peg = dict(made, demonstrations={"task": "peg_insertion", "demonstrator": "human", "episode_len": 7})
+    torch.save(peg, tmp_path / "peg.pt")  # as if trained on 7-step human-like Peg demonstrations
+    train_py.main(["eval", "--ckpt", str(tmp_path / "peg.pt"), "--episodes", "1", "--json", str(tmp_path / "e.json")])
+    result = json.load(open(tmp_path / "e.json"))  # no --task: Peg, for the demonstrations' length
+    assert set(result["success"]) == {"grasp", "contact", "insert"} and result["per_episode"][0]["steps"] == 7
+    err = cli_error(["eval", "--ckpt", str(tmp_path / "peg.pt"), "--task", "transfer_cube"], capsys)
+    assert "learnt peg_insertion from its demonstrations; evaluating it on transfer_cube needs --other-task" in err
+    other = train_py.evaluate(str(tmp_path / "peg.pt"), 1, "transfer_cube", episode_len=3, other_task=True, quiet=True)
+    assert set(other["success"]) == {"touch", "lift", "transfer"}
+    recordings_dir = tmp_path / "recordings"  # episodes that no collect.json describes, as a robot's
+    shutil.copytree(demo_dir, recordings_dir, ignore=shutil.ignore_patterns("collect.json"))
+    real = train_py.train(str(recordings_dir), policy_name="act", out=str(tmp_path / "real"), steps=1, preset="tiny")
+    assert torch.load(real, weights_only=True)["demonstrations"] is None
+    assert "names no sim task (it was trained on recordings); give --task" in cli_error(["eval", "--ckpt", real], capsys)
+    assert train_py.evaluate(real, 1, "slot_insertion", episode_len=2, quiet=True)["per_episode"][0]["steps"] == 2
+
+
 def test_cosine_schedule_decays_the_learning_rate_and_resumes_where_it_was_killed(tmp_path, demo_dir, monkeypatch):
     optimizer = train_py.make_optimizer(InterACT(InterACTConfig.preset("tiny")), 1e-3)
     for schedule, step, factor in (("cosine", 0, 1.0), ("cosine", 5, 0.5), ("cosine", 10, 0.0), ("constant", 5, 1.0)):
@@ -806,7 +853,7 @@ def test_bad_command_lines_and_a_missing_truncated_or_foreign_checkpoint_exit_in
     (tmp_path / "truncated.pt").write_bytes((tmp_path / "foreign.pt").read_bytes()[:100])  # as if killed while saving
     torch.save({"config": {"backbone_layers": 3}, "policy": "interact", "model": {}}, tmp_path / "stride16.pt")  # retired
     for name, message in (("foreign.pt", "is not a checkpoint of this project"), ("truncated.pt", "cannot read checkpoint"),
-                          ("missing.pt", "does not exist"), ("stride16.pt", "a model this version no longer builds")):
+                          ("missing.pt", "does not exist"), ("stride16.pt", "a model this version does not build")):
         bad = str(tmp_path / name)
         with pytest.raises(train_py.CommandError, match=message) as exc:  # a library call raises; only main() exits
             train_py.evaluate(bad, episodes=1)

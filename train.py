@@ -213,7 +213,7 @@ def set_learning_rate(optimizer, lr, schedule, step, steps):
 
 def load_checkpoint(path):
     """torch.load(weights_only=True) with a one-line error for a missing, corrupt or foreign file; its "config"
-    read as this version's (fields added since take their defaults)."""
+    read as this version's (fields added since take their defaults; an unknown one is an error)."""
     if not os.path.isfile(path):
         raise CommandError(f"checkpoint {path!r} does not exist")
     try:
@@ -224,10 +224,21 @@ def load_checkpoint(path):
     if missing:
         raise CommandError(f"{path!r} is not a checkpoint of this project (missing {sorted(missing)})")
     try:
-        ckpt["config"] = InterACTConfig.from_dict(ckpt["config"], ckpt["policy"]).to_dict()  # a model this version builds
+        ckpt["config"] = InterACTConfig.from_dict(ckpt["config"]).to_dict()  # a model this version builds
     except ValueError as e:
         raise CommandError(f"{path!r}: {first_line(e)}") from e
     return ckpt
+
+
+def demonstrations_of(data):
+    """{"task", "demonstrator", "episode_len"} of a directory that collect wrote (its collect.json), else None:
+    recordings of a real robot or of another program name no sim task. A checkpoint keeps it, for eval."""
+    manifest = os.path.join(data, "collect.json")
+    if not os.path.isfile(manifest):
+        return None
+    with open(manifest) as f:
+        made = {"demonstrator": "scripted", **json.load(f)}  # one written before demonstrators had names
+    return {k: made[k] for k in ("task", "demonstrator", "episode_len")}
 
 
 def train(data, *, policy_name="interact", out="runs/train", steps=CPU_STEPS, preset="cpu", seed=0, cameras=("top",),
@@ -268,6 +279,7 @@ def train(data, *, policy_name="interact", out="runs/train", steps=CPU_STEPS, pr
     training = {"recipe": recipe, "lr": lr or RECIPES[recipe]["lr"], "lr_schedule": RECIPES[recipe]["lr_schedule"],
                 "batch_size": batch_size or BATCH_SIZE, "weight_decay": WEIGHT_DECAY}
     dataset = EpisodeData(data, tuple(cameras), image_size=image_size)
+    demonstrations = demonstrations_of(data)
     try:  # built once, at the training image size
         cfg = build_config(preset, cameras, dataset.image_size, no_cls, no_cross_segment, no_sync, **(overrides or {}))
     except (ValueError, TypeError) as e:
@@ -309,6 +321,7 @@ def train(data, *, policy_name="interact", out="runs/train", steps=CPU_STEPS, pr
     def save(step):
         if rank == 0:  # the plain module's state_dict, never the DDP wrapper's
             atomic_save({"config": cfg.to_dict(), "training": training, "policy": policy_name, "model": policy.state_dict(),
+                         "demonstrations": demonstrations,  # the sim task it learnt, or None (eval reads it)
                          "optimizer": optimizer.state_dict(), "step": step, "seed": seed,
                          "stats": {k: getattr(policy, k).cpu() for k in dataset.stats},
                          "rng": {"seed": seed, "derived_from": "seed, rank, step"}}, ckpt_path)  # see step_seed
@@ -423,20 +436,34 @@ def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episod
     return records, video
 
 
-def evaluate(ckpt_path, episodes=50, task="transfer_cube", mode="ensemble", chunk_steps=None, episode_len=400, m=0.01,
+def evaluate(ckpt_path, episodes=50, task=None, mode="ensemble", chunk_steps=None, episode_len=None, m=0.01,
              out=None, save_frames=None, attention=None, trace=None, batch=50, device="auto",
-             precision="auto", quiet=False, record_actions=False, compile=False, phases=False):
+             precision="auto", quiet=False, record_actions=False, compile=False, phases=False, other_task=False):
     """`episodes` rollouts on seeds EVAL_SEED_OFFSET + 0, 1, ..., `batch` at a time. Returns (and writes to
-    `out`) the success rate of each subtask and every episode's seed and subtasks. `save_frames`: a PNG of
+    `out`) the success rate of each subtask and every episode's seed and subtasks. `task`: by default the one
+    the checkpoint's demonstrations are of (one trained on recordings needs it); another one only with
+    `other_task`. `episode_len`: by default the demonstrations' (400 scripted, 500 human). `save_frames`: a PNG of
     the first rollout every 25 steps; `attention`: a JSON file (and a PNG beside it, with matplotlib) of the first rollout's decoder
     attention on each memory group at every query, with the steps each subtask was reached (Figure 2's
     illustration), and every rollout's mean attention in each phase of the task (attention_phases);
     `phases`: return that across-episode summary as results["attention_phases"] (InterACT only);
     `trace`: a JSON-lines file of every step of every rollout (step_trace), written as each batch ends.
     `compile`: the policy's queries through torch.compile (Policy's compile=True; the first query compiles)."""
-    if episodes < 1 or batch < 1 or episode_len < 1:
+    if episodes < 1 or batch < 1 or (episode_len or 1) < 1:
         raise CommandError(f"episodes, batch and episode_len must be >= 1, got {episodes}, {batch}, {episode_len}")
     ckpt = load_checkpoint(ckpt_path)
+    made = ckpt.get("demonstrations")  # None: trained on recordings, or before checkpoints named their task
+    if task is None and made is None:
+        raise CommandError(f"{ckpt_path} names no sim task (it was trained on recordings); give --task, one of "
+                           f"{', '.join(sim_aloha.TASKS)}")
+    task = task or made["task"]
+    if task not in sim_aloha.TASKS:
+        raise CommandError(f"unknown task {task!r}, expected one of {', '.join(sim_aloha.TASKS)}")
+    if made is not None and task != made["task"] and not other_task:
+        raise CommandError(f"{ckpt_path} learnt {made['task']} from its demonstrations; evaluating it on {task} "
+                           f"needs --other-task")
+    if episode_len is None:
+        episode_len = made["episode_len"] if made is not None and made["task"] == task else EPISODE_LEN["scripted"]
     try:
         policy = load_policy(ckpt, mode=mode, m=m, chunk_steps=chunk_steps, compile=compile).to(pick_device(device))
     except (RuntimeError, KeyError, ValueError, TypeError) as e:
@@ -997,9 +1024,16 @@ class ArgumentParser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-def add_precision(parser, dest="precision"):
-    parser.add_argument("--precision", dest=dest, choices=["auto", "fp32", "bf16"], default="auto",
-                        help="auto (default): bfloat16 autocast where it is faster (CUDA, a CPU with AMX-BF16)")
+PRECISION_HELP = "auto (default): bfloat16 autocast where it is faster (CUDA, a CPU with AMX-BF16)"
+DEVICE_HELP = "auto (default: cuda, then mps, then cpu), cpu, cuda, mps"
+
+
+def add_precision(parser):
+    parser.add_argument("--precision", choices=["auto", "fp32", "bf16"], default="auto", help=PRECISION_HELP)
+
+
+def add_device(parser):
+    parser.add_argument("--device", default="auto", help=DEVICE_HELP)
 
 
 def parse_args(argv):
@@ -1010,6 +1044,8 @@ def parse_args(argv):
     main_flags.add_argument("--out", dest="main_out", metavar="DIR", help="where data, checkpoints and results go (default: runs/)")
     main_flags.add_argument("--smoke", dest="main_smoke", action="store_true", default=None,
                             help="run the main job tiny, in about a minute")
+    main_flags.add_argument("--precision", dest="main_precision", choices=["auto", "fp32", "bf16"], help=PRECISION_HELP)
+    main_flags.add_argument("--device", dest="main_device", help=DEVICE_HELP)
     sub = p.add_subparsers(dest="command")
 
     c = sub.add_parser("collect", help="demonstrations, successful ones only: scripted (400 control steps each) or "
@@ -1019,7 +1055,7 @@ def parse_args(argv):
     c.add_argument("--demonstrator", choices=sim_aloha.DEMONSTRATORS, default="scripted",
                    help="scripted (default: waypoints on a fixed clock) or human (human-like timing, paths and "
                         "coordination by watching the other arm)")
-    c.add_argument("--out", required=True, help="directory for the episode files")
+    c.add_argument("--out", required=True, metavar="DIR", help="directory for the episode files")
     c.add_argument("--cameras", nargs="+", default=["top"], choices=sim_aloha.CAMERAS, help="cameras to record")
     c.add_argument("--image-size", nargs=2, type=positive_int, default=list(InterACTConfig.preset("cpu").image_size),
                    metavar=("H", "W"), help="recorded image size (default: the cpu preset's)")
@@ -1027,7 +1063,7 @@ def parse_args(argv):
                    help="episodes: a directory of .npy arrays per episode (default); lerobot: a LeRobot v3.0 dataset")
 
     t = sub.add_parser("train", help="train a policy on a directory of episodes")
-    t.add_argument("--data", required=True, help="directory of episodes: collect's episode directories, ACT/ALOHA .hdf5 "
+    t.add_argument("--data", required=True, metavar="DIR", help="directory of episodes: collect's episode directories, ACT/ALOHA .hdf5 "
                                                  "files, or a LeRobot dataset (v2.1, v3.0)")
     t.add_argument("--variant", choices=list(VARIANTS), default="interact",
                    help="interact (default), act (the baseline), or an ablation: " + ", ".join(list(VARIANTS)[2:]))
@@ -1044,32 +1080,36 @@ def parse_args(argv):
     t.add_argument("--image-size", nargs=2, type=positive_int, metavar=("H", "W"),
                    help="resize frames to H W on load, e.g. 120 160 for 480x640 recordings (default: as recorded)")
     t.add_argument("--workers", type=non_negative_int, default=0, help="loader processes reading frames ahead (0: in the trainer)")
-    t.add_argument("--backbone-weights", help="a torchvision ResNet18 state-dict file (e.g. ImageNet) to start the backbone from")
-    t.add_argument("--out", default="runs/train", help="directory for checkpoint.pt and log.jsonl (a checkpoint every 500 steps)")
+    t.add_argument("--backbone-weights", metavar="FILE", help="a torchvision ResNet18 state-dict file (e.g. ImageNet) to start the backbone from")
+    t.add_argument("--out", default="runs/train", metavar="DIR", help="directory for checkpoint.pt and log.jsonl (a checkpoint every 500 steps)")
     resume = t.add_mutually_exclusive_group()
     resume.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     resume.add_argument("--overwrite", action="store_true", help="replace a checkpoint already in --out (else an error)")
     add_precision(t)
-    t.add_argument("--device", default="auto", help="auto (default: cuda, then mps, then cpu), cpu, cuda, mps")
+    add_device(t)
 
     e = sub.add_parser("eval", help="roll a checkpoint out in the sim; success of each subtask")
-    e.add_argument("--ckpt", required=True, help="a checkpoint.pt written by train")
+    e.add_argument("--ckpt", required=True, metavar="FILE", help="a checkpoint.pt written by train")
     e.add_argument("--episodes", type=positive_int, default=50, help="rollouts, on seeds never used for demonstrations")
-    e.add_argument("--task", choices=sim_aloha.TASKS, default="transfer_cube", help="sim task")
+    e.add_argument("--task", choices=sim_aloha.TASKS,
+                   help="sim task (default: the one the checkpoint's demonstrations are of; needed for recordings)")
+    e.add_argument("--other-task", action="store_true",
+                   help="evaluate on --task although the checkpoint learnt another task")
     e.add_argument("--mode", choices=MODES, default="ensemble",
                    help="ensemble: query every step, temporal ensembling (default, the paper's); chunk: execute each "
                         "chunk open loop, then query again")
-    e.add_argument("--json", help="write the results here (default: eval.json beside the checkpoint)")
-    e.add_argument("--frames", help="write a PNG of the first rollout's frames here")
-    e.add_argument("--attention", help="write the decoders' attention per memory group here, the first rollout's at "
+    e.add_argument("--json", metavar="FILE", help="write the results here (default: eval.json beside the checkpoint)")
+    e.add_argument("--frames", metavar="FILE", help="write a PNG of the first rollout's frames here")
+    e.add_argument("--attention", metavar="FILE", help="write the decoders' attention per memory group here, the first rollout's at "
                                        "every query and every rollout's mean per phase (JSON; a PNG beside it with "
                                        "matplotlib): Figure 2")
-    e.add_argument("--trace", help="write every step of every rollout here, one JSON object a line: the action, "
+    e.add_argument("--trace", metavar="FILE", help="write every step of every rollout here, one JSON object a line: the action, "
                                    "qpos, object poses, contacts and subtasks reached (why did a rollout fail?)")
     e.add_argument("--compile", action="store_true",
                    help="run the policy through torch.compile (needs a C++ compiler), for a robot's batch-1 latency: "
                         "the first query compiles, 10-35 s; a batched eval pads ended episodes and is slower")
     add_precision(e)
+    add_device(e)
 
     x = sub.add_parser("experiment", help="Table 1 and Table 2 at reduced scale, cell by cell, resumable")
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
@@ -1083,13 +1123,14 @@ def parse_args(argv):
     x.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (the paper: 3)")
     x.add_argument("--steps", type=positive_int, help=f"training steps per cell (default {CPU_STEPS}, the committed "
                                                       "results' own, so that a plain run continues them; smoke 4)")
-    x.add_argument("--results", help="result files and tables (default: <out>/results; smoke: <out>/results_smoke); "
+    x.add_argument("--results", metavar="DIR", help="result files and tables (default: <out>/results; smoke: <out>/results_smoke); "
                                      "the committed ones are in results/")
     x.add_argument("--redo", action="store_true", help="replace a result made with other settings (else an error)")
-    x.add_argument("--out", default="runs", help="demonstrations and checkpoints (default: runs/)")
+    x.add_argument("--out", default="runs", metavar="DIR", help="demonstrations and checkpoints (default: runs/)")
     x.add_argument("--smoke", action="store_true", help="every cell at toy size (tiny preset, 2 demos, 2 rollouts)")
     x.add_argument("--tables-only", action="store_true", help="only rebuild the tables from the result files")
     add_precision(x)
+    add_device(x)
     args = p.parse_args(argv)
     if getattr(args, "task", None) not in (None, *sim_aloha.TASKS):
         p.error(f"unknown task {args.task!r}, expected one of {', '.join(sim_aloha.TASKS)}")
@@ -1114,9 +1155,10 @@ def main(argv=None):
                   device=args.device, precision=args.precision, image_size=args.image_size, workers=args.workers,
                   backbone_weights=args.backbone_weights, recipe=args.recipe, overwrite=args.overwrite, **switches)
         elif args.command == "eval":
-            evaluate(args.ckpt, args.episodes, args.task, args.mode,
+            evaluate(args.ckpt, args.episodes, args.task, args.mode, other_task=args.other_task,
                      out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"), save_frames=args.frames,
-                     attention=args.attention, trace=args.trace, precision=args.precision, compile=args.compile)
+                     attention=args.attention, trace=args.trace, precision=args.precision, compile=args.compile,
+                     device=args.device)
         elif args.command == "experiment":
             small = args.smoke
             results = args.results or os.path.join(args.out, "results_smoke" if small else "results")
@@ -1125,11 +1167,12 @@ def main(argv=None):
             else:
                 paths = experiment(args.tasks, args.variants, args.seeds, args.steps or (4 if small else CPU_STEPS),
                                    args.recipe, results, args.out, 2 if small else 50, 2 if small else 50, small,
-                                   args.precision, "auto", args.redo, args.demonstrator)
+                                   args.precision, args.device, args.redo, args.demonstrator)
             print("tables: " + ", ".join(paths.values()))
         else:
-            main_job(args.main_out or "runs", bool(args.main_smoke))
-    except (CommandError, DatasetError) as e:
+            main_job(args.main_out or "runs", bool(args.main_smoke), args.main_precision or "auto",
+                     args.main_device or "auto")
+    except (CommandError, DatasetError, OSError) as e:  # OSError: a full disk, a read-only directory, ...
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
 

@@ -28,14 +28,14 @@ from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, HumanDemonstrator, LoopTi
                        scripted_policy, unnormalize_gripper)
 
 
-def results_script(name):  # a diagnostic script of results/, imported as a module
-    spec = importlib.util.spec_from_file_location(name, os.path.join(train_py.HERE, "results", f"{name}.py"))
+def tool(name):  # a script of tools/, imported as a module
+    spec = importlib.util.spec_from_file_location(name, os.path.join(train_py.HERE, "tools", f"{name}.py"))
     spec.loader.exec_module(module := importlib.util.module_from_spec(spec))
     return module
 
 
-probe_py = results_script("probe")  # the probes of what a model reads
-trace_summary_py = results_script("trace_summary")  # why a rollout fails
+probe_py = tool("probe")  # the probes of what a model reads
+trace_summary_py = tool("trace_summary")  # why a rollout fails
 mujoco = sim_aloha.mujoco  # imported by sim_aloha, after it set MUJOCO_GL for headless rendering
 
 torch.set_num_threads(2)
@@ -796,6 +796,14 @@ def test_a_failed_write_is_one_line_naming_the_path_and_the_checkpoint_before_it
     assert str(blocked) in err and "Not a directory" in err
 
 
+def test_the_benchmark_times_the_sim_and_a_training_subprocess(tmp_path, demo_dir):
+    benchmark = tool("benchmark")
+    sim = benchmark.benchmark_sim(steps=3, repeats=1)
+    assert sim and all(v > 0 for v in sim.values() if isinstance(v, (int, float))), sim
+    peak, ms = benchmark.peak_training(demo_dir, str(tmp_path / "t"), ("top",), 20, 0)  # train.py's own command line
+    assert peak > 100 and ms > 0 and len(open(tmp_path / "t" / "log.jsonl").readlines()) == 2
+
+
 def test_eval_runs_the_task_the_checkpoint_learnt_and_refuses_another_unless_told(tmp_path, demo_dir, capsys):
     ckpt = train_py.train(demo_dir, policy_name="act", out=str(tmp_path / "tc"), steps=1, preset="tiny")
     made = torch.load(ckpt, weights_only=True)
@@ -1286,9 +1294,7 @@ def test_the_two_regimes_train_on_their_own_demonstrations_and_never_take_each_o
 
 
 def test_demonstration_statistics_tell_the_regimes_apart(tmp_path, monkeypatch):
-    demo_stats = importlib.util.module_from_spec(spec := importlib.util.spec_from_file_location(
-        "demo_stats", os.path.join(train_py.HERE, "tools", "demo_stats.py")))
-    spec.loader.exec_module(demo_stats)
+    demo_stats = tool("demo_stats")
     monkeypatch.setattr(demo_stats, "fit", lambda x, y, seed, steps=1500, f=demo_stats.fit: f(x, y, seed, 200))
     assert demo_stats.r_squared([1, 2, 3, 4], [3, 5, 7, 9]) == pytest.approx(1.0) and demo_stats.r_squared([1, 1], [2, 3]) == 0
     result = demo_stats.main(["--episodes", "6", "--tasks", "transfer_cube", "--out", str(tmp_path / "d.json")])

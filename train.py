@@ -1081,7 +1081,9 @@ def parse_args(argv):
                    help="resize frames to H W on load, e.g. 120 160 for 480x640 recordings (default: as recorded)")
     t.add_argument("--workers", type=non_negative_int, default=0, help="loader processes reading frames ahead (0: in the trainer)")
     t.add_argument("--backbone-weights", metavar="FILE", help="a torchvision ResNet18 state-dict file (e.g. ImageNet) to start the backbone from")
-    t.add_argument("--out", default="runs/train", metavar="DIR", help="directory for checkpoint.pt and log.jsonl (a checkpoint every 500 steps)")
+    t.add_argument("--out", default="runs/train", metavar="DIR", help="directory for checkpoint.pt and log.jsonl")
+    t.add_argument("--save-every", type=positive_int, default=500, help="steps between checkpoints (default 500)")
+    t.add_argument("--log-every", type=positive_int, default=100, help="steps between log lines (default 100)")
     resume = t.add_mutually_exclusive_group()
     resume.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     resume.add_argument("--overwrite", action="store_true", help="replace a checkpoint already in --out (else an error)")
@@ -1153,7 +1155,8 @@ def main(argv=None):
             train(args.data, policy_name=policy_name, out=args.out, steps=args.steps, preset=args.preset,
                   seed=args.seed, cameras=args.cameras, batch_size=args.batch_size, resume=args.resume,
                   device=args.device, precision=args.precision, image_size=args.image_size, workers=args.workers,
-                  backbone_weights=args.backbone_weights, recipe=args.recipe, overwrite=args.overwrite, **switches)
+                  backbone_weights=args.backbone_weights, recipe=args.recipe, overwrite=args.overwrite,
+                  save_every=args.save_every, log_every=args.log_every, **switches)
         elif args.command == "eval":
             evaluate(args.ckpt, args.episodes, args.task, args.mode, other_task=args.other_task,
                      out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"), save_frames=args.frames,

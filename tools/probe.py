@@ -1,6 +1,6 @@
 """What a model reads, untrained (the cpu preset, both policies) or trained (a checkpoint):
 
-    python results/probe.py [--ckpt runs/interact/checkpoint.pt] [--task peg_insertion] [--json P.json]
+    python tools/probe.py [--ckpt runs/interact/checkpoint.pt] [--task peg_insertion] [--json P.json]
 
 Printed and written as JSON; results/README.md, section 1, gives the figures before and after each change.
     joints     permuting one arm's six joint values moves that arm's CLS outputs and actions by this fraction of

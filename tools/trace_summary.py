@@ -1,7 +1,7 @@
 """Why a rollout fails, from a trace of its rollouts (results/README.md, the Peg and Slot Insertion entries):
     python train.py eval --ckpt CKPT --task peg_insertion --episodes 12 --trace TRACE.jsonl
-    python results/trace_summary.py TRACE.jsonl
-    python results/trace_summary.py --demos peg_insertion     # the same of 12 scripted demonstrations
+    python tools/trace_summary.py TRACE.jsonl
+    python tools/trace_summary.py --demos peg_insertion     # the same of 12 scripted demonstrations
 For each arm that picks an object from the table (peg and slot insertion: both; transfer cube: the right,
 which picks the cube), over the trace's rollouts: in how many its fingers both held its object for 50+ steps; the
 tool's distance from the scripted demonstrations' grasp point at the step its gripper command first closes

@@ -1,6 +1,6 @@
 """How fast the sim, the models, the batched evaluation and the data loading are on this machine:
 
-    python results/benchmark.py [--parts sim model eval data lerobot] [--json runs/benchmark.json]
+    python tools/benchmark.py [--parts sim model eval data lerobot] [--json runs/benchmark.json]
 
 Printed and written as JSON. sim: control steps per second, physics only and with rendering; model: a
 training step and a batch-1 query of each policy, per precision; eval: 50 batched ensembled rollouts;
@@ -205,7 +205,7 @@ def benchmark_data(gigabytes=6.0, steps=40, directory=os.path.join("runs", "benc
 def peak_training(data, out, cameras, steps, workers):
     """`train` ACT on `data` at 120x160 in a subprocess: its peak resident memory (MiB, with its loader
     processes) and ms per step past the first logged step."""
-    cmd = [sys.executable, os.path.join(REPO, "train.py"), "train", "--data", data, "--policy", "act", "--cameras", *cameras,
+    cmd = [sys.executable, os.path.join(REPO, "train.py"), "train", "--data", data, "--variant", "act", "--cameras", *cameras,
            "--image-size", "120", "160", "--steps", str(steps), "--log-every", "10", "--save-every", str(steps),
            "--workers", str(workers), "--out", out, "--overwrite"]
     proc, peak = subprocess.Popen(cmd, stdout=subprocess.DEVNULL), 0.0

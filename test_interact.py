@@ -798,9 +798,10 @@ def test_a_failed_write_is_one_line_naming_the_path_and_the_checkpoint_before_it
 
 def test_the_benchmark_times_the_sim_and_a_training_subprocess(tmp_path, demo_dir):
     benchmark = tool("benchmark")
-    sim = benchmark.benchmark_sim(steps=3, repeats=1)
-    assert sim and all(v > 0 for v in sim.values() if isinstance(v, (int, float))), sim
-    peak, ms = benchmark.peak_training(demo_dir, str(tmp_path / "t"), ("top",), 20, 0)  # train.py's own command line
+    sim = benchmark.benchmark_sim(steps=3, repeats=1, episodes=1)
+    assert all(sim[k] > 0 for k in ("physics only", "top camera 120x160", "raw mj_step x10")), sim
+    assert sim["scripted transfer_cube"]["successes_of_1"] == 1  # the demonstration of seed 0 succeeds
+    peak, ms = benchmark.peak_training(demo_dir, str(tmp_path / "t"), ("top",), 20, 0, preset="tiny")  # train.py's CLI
     assert peak > 100 and ms > 0 and len(open(tmp_path / "t" / "log.jsonl").readlines()) == 2
 
 
@@ -1186,7 +1187,7 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     os.makedirs(tmp_path / "archive" / "transfer_cube" / "act")  # not a recipe: not read
     json.dump({"task": "transfer_cube"}, open(tmp_path / "archive" / "transfer_cube" / "act" / "seed0.json", "w"))
     paths = train_py.write_tables(str(tmp_path))
-    cpu, paper = open(paths["table1"]).read().split("## Recipe `paper`")
+    cpu, paper = open(paths["table1"]).read().split(", recipe `paper`")
     ensemble, chunk = cpu.split("### open-loop chunks")
     # mean, sample std of (80, 90, 100) = 90 ± 10; (60, 70, 80) = 70 ± 10; (40, 60, 50) = 50 ± 10; 3 seeds, 2 precisions
     assert table_row(ensemble, "ACT, ours")[1:4] == ["90 ± 10 (3, bf16/fp32)", "70 ± 10 (3, bf16/fp32)", "50 ± 10 (3, bf16/fp32)"]
@@ -1198,7 +1199,7 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     table2 = open(paths["table2"]).read()
     assert table_row(table2, "InterACT (no sync block), ours")[1:4] == ["97 ± 1 (2, fp32)", "45 ± 7 (2, fp32)", "63 ± 4 (2, fp32)"]
     assert table_row(table2, "InterACT (no sync block), paper")[1:4] == ["74", "54", "54"]
-    assert "Recipe `paper`" not in table2  # no ablation on that recipe
+    assert ", recipe `paper`" not in table2  # no ablation on that recipe
     # the claim checked per subtask against the full model's 90 ± 0 / 80 ± 0 / 65 ± 7: no sync's touch 97 ± 1 is
     # above it by more than the spread (the binomial std of 50 rollouts at 93.5%: 3.5), its lift 45 ± 7 below,
     # its transfer 63 ± 4 within; no CLS's lift 76 ± 0 is 4 below 80 ± 0, within the binomial std at 78% (5.9)

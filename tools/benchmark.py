@@ -39,9 +39,10 @@ def median_ms(fn, repeats, warmup=2):
     return round(float(np.median(times)) * 1000, 1)
 
 
-def benchmark_sim(steps=400, repeats=5):
+def benchmark_sim(steps=400, repeats=5, episodes=20):
     """Control steps per second (the median of `repeats` episodes of `steps` from reset), physics only and
-    rendering; the wrapper's cost over MuJoCo's own mj_step on the same model and states; scripted episodes."""
+    rendering; the wrapper's cost over MuJoCo's own mj_step on the same model and states; `episodes` scripted
+    episodes of each task (success and time)."""
     import mujoco
     report = {}
 
@@ -68,15 +69,15 @@ def benchmark_sim(steps=400, repeats=5):
     for task in sim_aloha.TASKS:  # scripted demonstrations: success rate and time, collect's seeds, 1 cm jitter
         env = sim_aloha.AlohaEnv(task, cameras=(), episode_len=400)
         t, successes = time.perf_counter(), 0
-        for seed in range(20):
+        for seed in range(episodes):
             obs, _ = env.reset(seed=seed)
             policy = sim_aloha.scripted_policy(env, noise=0.01, seed=seed)
             for _ in range(400):
                 obs, _, _, _, info = env.step(policy(obs))
             successes += info["success"]
-        ms = (time.perf_counter() - t) / 20 * 1000
-        report[f"scripted {task}"] = {"successes_of_20": int(successes), "ms_per_episode": round(ms)}
-        print(f"scripted {task:15s}: {successes}/20 seeds succeed, {ms:.0f} ms an episode of 400 steps (no camera)")
+        ms = (time.perf_counter() - t) / episodes * 1000
+        report[f"scripted {task}"] = {f"successes_of_{episodes}": int(successes), "ms_per_episode": round(ms)}
+        print(f"scripted {task:15s}: {successes}/{episodes} seeds succeed, {ms:.0f} ms an episode of 400 steps (no camera)")
     return report
 
 
@@ -202,10 +203,11 @@ def benchmark_data(gigabytes=6.0, steps=40, directory=os.path.join("runs", "benc
     return results
 
 
-def peak_training(data, out, cameras, steps, workers):
-    """`train` ACT on `data` at 120x160 in a subprocess: its peak resident memory (MiB, with its loader
-    processes) and ms per step past the first logged step."""
+def peak_training(data, out, cameras, steps, workers, preset="cpu"):
+    """`train` ACT (the `preset`) on `data` at 120x160 in a subprocess: its peak resident memory (MiB, with its
+    loader processes) and ms per step past the first logged step."""
     cmd = [sys.executable, os.path.join(REPO, "train.py"), "train", "--data", data, "--variant", "act", "--cameras", *cameras,
+           "--preset", preset,
            "--image-size", "120", "160", "--steps", str(steps), "--log-every", "10", "--save-every", str(steps),
            "--workers", str(workers), "--out", out, "--overwrite"]
     proc, peak = subprocess.Popen(cmd, stdout=subprocess.DEVNULL), 0.0

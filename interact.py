@@ -4,7 +4,7 @@ One-file reference implementation of Lee et al., CoRL 2024 ("the paper"), and of
 is compared against (Zhao et al., RSS 2023). Read top to bottom, it follows the paper:
 
     configuration   InterACTConfig: Appendix C's hyperparameters; presets "paper", "cpu", "tiny"
-    primitives      sinusoidal positions, Dropout, Attention, transformer encoder and decoder layers
+    primitives      sinusoidal positions, Attention, transformer encoder and decoder layers
     backbone        ResNet18 with frozen batch norm; VisualTokens: images -> one visual segment
     Sec. 3.1        hierarchical attention encoder: segment-wise + cross-segment layers, CLS tokens (Alg. 1)
     Sec. 3.2        multi-arm decoder: two arm decoders and a synchronization block (Alg. 2)
@@ -91,7 +91,7 @@ class InterACTConfig:
         # after layer 0 the sync block would mix the target tokens alone, which do not depend on the input
         if not 1 <= self.sync_after <= self.decoder_layers:
             raise ValueError(f"sync_after must be in 1..decoder_layers={self.decoder_layers}, got {self.sync_after}")
-        if not 0 <= self.dropout < 1:  # p = 1 would scale the kept nothing by 1 / 0
+        if not 0 <= self.dropout < 1:  # p = 1 would drop every activation
             raise ValueError(f"dropout must be a fraction in [0, 1), got {self.dropout}")
         if not self.cameras:
             raise ValueError("cameras must name at least one camera, got ()")
@@ -165,23 +165,9 @@ def sinusoid_2d(h, w, d):
     return torch.cat([encode(y), encode(x)], dim=-1).flatten(0, 1)  # (h * w, d)
 
 
-class Dropout(nn.Dropout):
-    """nn.Dropout with a cheaper mask (on a CPU nn.Dropout was half the time of the cpu preset's layers):
-    one 64-bit draw gives four elements' 16-bit numbers; an element is kept when its number is at or above
-    p's quantile, so P(keep) = 1 - p to within 1/65536; kept elements are scaled by 1 / (1 - p)."""
-
-    def forward(self, x):
-        if not self.training or self.p == 0:
-            return x
-        n = x.numel()
-        draws = torch.randint(-2 ** 63, 2 ** 63 - 1, ((n + 3) // 4,), dtype=torch.int64, device=x.device)
-        keep = draws.view(torch.int16)[:n].view(x.shape) >= round(-2 ** 15 + self.p * 2 ** 16)  # (x.shape) bool
-        return x * (keep.to(x.dtype) / (1 - self.p))  # the scaled mask needs no gradient: one op to backpropagate
-
-
 class Attention(nn.Module):
     """softmax(Q K^T / sqrt(d_head)) V over n_heads, dropout on the weights: nn.MultiheadAttention's
-    computation and parameter names (batch_first; its weights load here, tested equal), the cheaper Dropout."""
+    computation and parameter names (batch_first; its weights load here, tested equal)."""
 
     def __init__(self, d_model, n_heads, dropout):
         super().__init__()
@@ -189,7 +175,7 @@ class Attention(nn.Module):
         self.in_proj_weight = nn.Parameter(torch.empty(3 * d_model, d_model))  # W_q, W_k, W_v stacked
         self.in_proj_bias = nn.Parameter(torch.zeros(3 * d_model))
         self.out_proj = nn.Linear(d_model, d_model)
-        self.dropout = Dropout(dropout)
+        self.dropout = nn.Dropout(dropout)
         nn.init.xavier_uniform_(self.in_proj_weight)
         nn.init.zeros_(self.out_proj.bias)
 
@@ -217,9 +203,9 @@ class EncoderLayer(nn.Module):
         self.norm1 = nn.LayerNorm(cfg.d_model)
         self.attn = Attention(cfg.d_model, cfg.n_heads, cfg.dropout)
         self.norm2 = nn.LayerNorm(cfg.d_model)
-        self.ff = nn.Sequential(nn.Linear(cfg.d_model, cfg.dim_feedforward), nn.ReLU(), Dropout(cfg.dropout),
+        self.ff = nn.Sequential(nn.Linear(cfg.d_model, cfg.dim_feedforward), nn.ReLU(), nn.Dropout(cfg.dropout),
                                 nn.Linear(cfg.dim_feedforward, cfg.d_model))
-        self.dropout = Dropout(cfg.dropout)
+        self.dropout = nn.Dropout(cfg.dropout)
 
     def forward(self, x, pos, key_padding_mask=None):  # x, pos: (B, S, D); mask: (B, S) True = ignore
         h = self.norm1(x)
@@ -236,9 +222,9 @@ class DecoderLayer(nn.Module):
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
         self.self_attn = Attention(d, cfg.n_heads, cfg.dropout)
         self.cross_attn = Attention(d, cfg.n_heads, cfg.dropout)
-        self.ff = nn.Sequential(nn.Linear(d, cfg.dim_feedforward), nn.ReLU(), Dropout(cfg.dropout),
+        self.ff = nn.Sequential(nn.Linear(d, cfg.dim_feedforward), nn.ReLU(), nn.Dropout(cfg.dropout),
                                 nn.Linear(cfg.dim_feedforward, d))
-        self.dropout = Dropout(cfg.dropout)
+        self.dropout = nn.Dropout(cfg.dropout)
 
     def forward(self, x, query_pos, memory, memory_pos, memory_mask=None, attention=None):
         """x, query_pos (B, k, D); memory, memory_pos (B, S, D); memory_mask (B, S), True = not to attend to;

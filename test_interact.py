@@ -21,7 +21,7 @@ import torch
 import recordings
 import sim_aloha
 import train as train_py
-from interact import (ACT, Attention, ChunkExecutor, Dropout, InterACT, InterACTConfig, Policy, ResNet18,
+from interact import (ACT, Attention, ChunkExecutor, InterACT, InterACTConfig, Policy, ResNet18,
                       TemporalEnsembler, kl_divergence, load_policy, load_torchvision_resnet18,
                       atomic_save, resize_images, save_policy)
 from sim_aloha import (TASKS, AlohaEnv, AlohaHardware, HumanDemonstrator, LoopTimer, SafetyFilter, normalize_gripper,
@@ -232,21 +232,6 @@ def test_attention_equals_torch_multihead_attention():
     torch.testing.assert_close(out, out_ref, atol=1e-6, rtol=1e-5)
     torch.testing.assert_close(w, w_ref, atol=1e-6, rtol=1e-5)
     assert w[1, :, 6:].abs().max() == 0 and ours(q, kv, kv)[1] is None
-
-
-def test_dropout_keeps_1_minus_p_and_scales_the_kept():
-    drop = Dropout(0.1)
-    x = torch.ones(200_000, requires_grad=True)
-    torch.manual_seed(0)
-    y = drop(x)
-    kept = y != 0
-    assert abs(kept.float().mean().item() - 0.9) < 0.003  # 600 draws of standard error 0.00067 would be 0.003
-    torch.testing.assert_close(y[kept], torch.full_like(y[kept], 1 / 0.9))
-    y.sum().backward()
-    torch.testing.assert_close(x.grad, kept.float() / 0.9)  # the gradient goes through the kept elements only
-    assert not torch.equal(Dropout(0.1)(torch.ones(1000)), Dropout(0.1)(torch.ones(1000)))  # a new mask every call
-    assert drop.eval()(x) is x  # the identity at inference
-    assert Dropout(0.5)(torch.ones(100_000)).eq(0).float().mean().item() == pytest.approx(0.5, abs=0.01)
 
 
 def test_the_loss_is_masked_l1_plus_beta_times_the_closed_form_kl_or_l1_alone_without_cvae():
@@ -811,9 +796,14 @@ def test_eval_runs_the_task_the_checkpoint_learnt_and_refuses_another_unless_tol
     assert made["demonstrations"] == {"task": "transfer_cube", "demonstrator": "scripted", "episode_len": 400}
     peg = dict(made, demonstrations={"task": "peg_insertion", "demonstrator": "human", "episode_len": 7})
     torch.save(peg, tmp_path / "peg.pt")  # as if trained on 7-step human-like Peg demonstrations
-    train_py.main(["eval", "--ckpt", str(tmp_path / "peg.pt"), "--episodes", "1", "--json", str(tmp_path / "e.json")])
+    train_py.main(["eval", "--ckpt", str(tmp_path / "peg.pt"), "--episodes", "1", "--json", str(tmp_path / "e.json"),
+                   "--frames", str(tmp_path / "f.png")])
     result = json.load(open(tmp_path / "e.json"))  # no --task: Peg, for the demonstrations' length
     assert set(result["success"]) == {"grasp", "contact", "insert"} and result["per_episode"][0]["steps"] == 7
+    if importlib.util.find_spec("matplotlib"):  # the first rollout's frames every 25 steps, 4 to a row: 1 and 3 blank
+        import matplotlib.pyplot as plt
+        frames = plt.imread(tmp_path / "f.png")
+        assert frames.shape[:2] == (48, 4 * 64) and frames[:, :64].std() > 0 and frames[:, 64:, :3].max() == 0
     err = cli_error(["eval", "--ckpt", str(tmp_path / "peg.pt"), "--task", "transfer_cube"], capsys)
     assert "learnt peg_insertion from its demonstrations; evaluating it on transfer_cube needs --other-task" in err
     other = train_py.evaluate(str(tmp_path / "peg.pt"), 1, "transfer_cube", episode_len=3, other_task=True, quiet=True)

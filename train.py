@@ -18,6 +18,7 @@ exit status.
 import argparse
 import contextlib
 import glob
+import io
 import json
 import math
 import os
@@ -603,29 +604,13 @@ def frame_grid(frames, cols=4):
     return np.concatenate([np.concatenate(frames[i:i + cols], 1) for i in range(0, len(frames), cols)], 0)
 
 
-def _png_chunk(tag, data):
-    import struct
-    import zlib
-    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data))
-
-
-def _png_header(h, w):
-    import struct
-    return b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-
-
-def _png_pixels(image):  # (H, W, 3) uint8 -> zlib-compressed scanlines, each with filter byte 0
-    import zlib
-    return zlib.compress(b"".join(b"\x00" + row.tobytes() for row in np.ascontiguousarray(image)))
-
-
-def png_bytes(image):
-    """A (H, W, 3) uint8 array as the bytes of a PNG file, with the standard library (zlib) only."""
-    return _png_header(*image.shape[:2]) + _png_chunk(b"IDAT", _png_pixels(image)) + _png_chunk(b"IEND", b"")
-
-
 def write_png(path, image):
-    atomic_save(png_bytes(image), path, save=_write_bytes)
+    """A (H, W, 3) uint8 image as a PNG file, by matplotlib (optional: a note, and no file, without it)."""
+    plt = pyplot(f"the picture {path}")
+    if plt is not None:
+        buf = io.BytesIO()
+        plt.imsave(buf, image, format="png")
+        atomic_save(buf.getvalue(), path, save=_write_bytes)
 
 
 def _write_bytes(data, path):

@@ -283,14 +283,81 @@ def open_parquet(path):
     return file, np.cumsum([file.metadata.row_group(g).num_rows for g in range(file.num_row_groups)])
 
 
-def read_stats(root):
-    """meta/stats.json's mean and std of observation.state and action, or None."""
-    path = os.path.join(root, "meta", "stats.json")
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        stats = json.load(f)
-    if not all(k in stats and {"mean", "std"} <= set(stats[k]) for k in (STATE, ACTION)):
+# LeRobot's statistics. Each episode's, of every feature but strings: min, max, mean, std (over the frames),
+# count (the frames), and the quantiles q01, q10, q50, q90, q99; of an image or video feature per channel, shape
+# (3, 1, 1), in [0, 1], over the pixels of about 100 evenly spaced frames (count: those frames). The dataset's
+# (stats.json) aggregate the episodes': min of the minima, max of the maxima, the pooled mean and std, and
+# each quantile's mean over the episodes weighted by their counts (LeRobot's aggregate_stats). v3.0 keeps each
+# episode's as columns "stats/<feature>/<stat>" of the episodes parquet file, v2.1 as meta/episodes_stats.jsonl
+# (without quantiles, as lerobot 0.3 writes them). LeRobot estimates the quantiles from a 5000-bin histogram;
+# here they are exact, which differs from its estimate by at most a bin, (max - min) / 5000.
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+
+
+def feature_stats(x, quantiles=True):
+    """LeRobot's statistics of x (n, ...) over its first axis: {stat: array of x's trailing shape, or (1,)}."""
+    x = np.asarray(x, np.float64).reshape(len(x), -1)  # (n, d)
+    stats = {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
+    if quantiles:  # with fewer than 2 values LeRobot gives the mean for each
+        stats.update({k: np.quantile(x, q, axis=0) if len(x) > 1 else stats["mean"] for k, q in QUANTILES.items()})
+    return stats
+
+
+def sample_frame_indices(n):
+    """LeRobot's frames for an image feature's statistics: about n^0.75 of n, at least 100 (or all), at most 10,000."""
+    m = max(min(100, n), min(int(n ** 0.75), 10_000))
+    return np.round(np.linspace(0, n - 1, m)).astype(int)
+
+
+def image_stats(frames, quantiles=True):
+    """LeRobot's statistics of an image feature, frames (T, H, W, 3) uint8: per channel, (3, 1, 1), in [0, 1]."""
+    sample = frames[sample_frame_indices(len(frames))]  # (m, H, W, 3)
+    h, w = sample.shape[1:3]
+    if max(h, w) >= 300:  # LeRobot's downsampling of large frames to about 150 pixels on the long side
+        step = int(w / 150) if w > h else int(h / 150)
+        sample = sample[:, ::step, ::step]
+    stats = feature_stats(sample.reshape(-1, 3), quantiles)
+    return {k: v if k == "count" else (v / 255).reshape(3, 1, 1) for k, v in {**stats, "count": np.array([len(sample)])}.items()}
+
+
+def aggregate_stats(episodes):
+    """[{feature: {stat: array}}, ...] per episode -> the dataset's {feature: {stat: array}}, as LeRobot aggregates."""
+    out = {}
+    for key in episodes[0]:
+        parts = [e[key] for e in episodes]
+        counts = np.array([p["count"][0] for p in parts], np.float64)  # (E,)
+        total = counts.sum()
+        weight = lambda v: counts.reshape(-1, *[1] * (v.ndim - 1)) / total  # (E, 1, ...) over stacked stats
+        means = np.stack([p["mean"] for p in parts])
+        mean = (means * weight(means)).sum(0)
+        variance = ((np.stack([p["std"] for p in parts]) ** 2 + (means - mean) ** 2) * weight(means)).sum(0)
+        out[key] = {"min": np.min([p["min"] for p in parts], 0), "max": np.max([p["max"] for p in parts], 0),
+                    "mean": mean, "std": np.sqrt(variance), "count": np.array([int(total)])}
+        for q in QUANTILES:
+            if all(q in p for p in parts):
+                values = np.stack([p[q] for p in parts])
+                out[key][q] = (values * weight(values)).sum(0)
+    return out
+
+
+def as_lists(stats):  # {feature: {stat: array}} -> the same with lists, for JSON and parquet
+    return {key: {k: np.asarray(v).tolist() for k, v in feature.items()} for key, feature in stats.items()}
+
+
+def read_stats(root, version):
+    """The dataset's own mean and std of observation.state and action, as LeRobot reads them, or None: v2.1 from
+    meta/episodes_stats.jsonl (aggregated), v3.0 from meta/stats.json (also a v2.1 dataset's fallback)."""
+    stats, per_episode = None, os.path.join(root, "meta", "episodes_stats.jsonl")
+    if version == "v2.1" and os.path.isfile(per_episode):
+        with open(per_episode) as f:
+            rows = [json.loads(line)["stats"] for line in f if line.strip()]
+        features = [k for k in (STATE, ACTION) if rows and all(k in r for r in rows)]
+        if features:
+            stats = aggregate_stats([{k: {s: np.asarray(v) for s, v in r[k].items()} for k in features} for r in rows])
+    elif os.path.isfile(os.path.join(root, "meta", "stats.json")):
+        with open(os.path.join(root, "meta", "stats.json")) as f:
+            stats = json.load(f)
+    if stats is None or not all(k in stats and {"mean", "std"} <= set(stats[k]) for k in (STATE, ACTION)):
         return None
     return {f"{name}_{m}": np.asarray(stats[key][m], np.float32) for name, key in (("qpos", STATE), ("action", ACTION))
             for m in ("mean", "std")}
@@ -434,8 +501,7 @@ class LeRobotWriter:
         shutil.rmtree(self.tmp, ignore_errors=True)
         os.makedirs(os.path.join(self.tmp, "meta"))
         self.episodes, self.rows, self.total = [], [], 0
-        self.sums = {k: [] for k in (STATE, ACTION)}
-        self.pixels = {c: [] for c in cameras}  # per episode: min, max, sum, sum of squares, count (camera stats)
+        self.episode_stats = []  # per episode, {feature: {stat: array}} (LeRobot's statistics, above)
         self.video = {}  # v3.0: one open mp4 per camera, every episode appended
         self.data_path = ("data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet" if version == "v3.0" else
                           "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet")
@@ -475,15 +541,15 @@ class LeRobotWriter:
             if self.version != "v3.0":
                 container.mux(stream.encode())
                 container.close()
-            sample = frames[::10, ::4, ::4].reshape(-1, 3) / 255.0  # a frame in ten, a pixel in 16: (n, 3)
-            self.pixels[cam].append([sample.min(0), sample.max(0), sample.sum(0), (sample ** 2).sum(0), len(sample)])
         rows = {STATE: qpos.astype(np.float32), ACTION: action.astype(np.float32),
                 "timestamp": (np.arange(t) / self.fps).astype(np.float32), "frame_index": np.arange(t),
                 "episode_index": np.full(t, e), "index": self.total + np.arange(t), "task_index": np.zeros(t, np.int64),
                 "next.done": np.arange(t) == t - 1}
         self.rows.append(rows)
-        for k in self.sums:
-            self.sums[k].append(rows[k])
+        quantiles = self.version == "v3.0"
+        stats = {k: feature_stats(v, quantiles) for k, v in rows.items()}
+        stats.update({IMAGES + cam: image_stats(episode[f"observations/images/{cam}"], quantiles) for cam in self.cameras})
+        self.episode_stats.append(stats)
         meta = {"episode_index": e, "tasks": [self.task], "length": t}
         if self.version == "v3.0":
             meta.update({"data/chunk_index": 0, "data/file_index": 0, "dataset_from_index": self.total,
@@ -492,6 +558,7 @@ class LeRobotWriter:
                 meta.update({f"videos/{IMAGES + cam}/chunk_index": 0, f"videos/{IMAGES + cam}/file_index": 0,
                              f"videos/{IMAGES + cam}/from_timestamp": from_timestamp,
                              f"videos/{IMAGES + cam}/to_timestamp": from_timestamp + t / self.fps})
+            meta.update({f"stats/{key}/{k}": v for key, feature in as_lists(stats).items() for k, v in feature.items()})
         else:
             self.write_rows([rows], self.data_path.format(episode_chunk=e // CHUNKS_SIZE, episode_index=e))
         self.episodes.append(meta)
@@ -547,22 +614,14 @@ class LeRobotWriter:
                 f.writelines(json.dumps(e) + "\n" for e in self.episodes)
             with open(os.path.join(meta, "tasks.jsonl"), "w") as f:
                 f.write(json.dumps({"task_index": 0, "task": self.task}) + "\n")
-        stats = {}
-        for k, parts in self.sums.items():
-            v = np.concatenate(parts).astype(np.float64)
-            stats[k] = {"min": v.min(0).tolist(), "max": v.max(0).tolist(), "mean": v.mean(0).tolist(),
-                        "std": v.std(0).tolist(), "count": [len(v)]}
-        for cam, parts in self.pixels.items():  # per channel, (3, 1, 1), in [0, 1], as LeRobot's
-            lo, hi, total, squares, n = (np.min([p[0] for p in parts], 0), np.max([p[1] for p in parts], 0),
-                                         sum(p[2] for p in parts), sum(p[3] for p in parts), sum(p[4] for p in parts))
-            mean = total / n
-            stats[IMAGES + cam] = {name: v.reshape(3, 1, 1).tolist() for name, v in
-                                   (("min", lo), ("max", hi), ("mean", mean), ("std", np.sqrt(np.maximum(squares / n - mean ** 2, 0))))}
-            stats[IMAGES + cam]["count"] = [int(n)]
+            with open(os.path.join(meta, "episodes_stats.jsonl"), "w") as f:  # v2.1 keeps no stats.json
+                f.writelines(json.dumps({"episode_index": e, "stats": as_lists(stats)}) + "\n"
+                             for e, stats in enumerate(self.episode_stats))
         with open(os.path.join(meta, "info.json"), "w") as f:
             json.dump(info, f, indent=4)
-        with open(os.path.join(meta, "stats.json"), "w") as f:
-            json.dump(stats, f, indent=4)
+        if self.version == "v3.0":
+            with open(os.path.join(meta, "stats.json"), "w") as f:
+                json.dump(as_lists(aggregate_stats(self.episode_stats)), f, indent=4)
         shutil.rmtree(self.root, ignore_errors=True)
         os.rename(self.tmp, self.root)
 
@@ -626,7 +685,7 @@ class EpisodeData(torch.utils.data.Dataset):
         given_stats = None
         if os.path.isdir(directory) and is_lerobot(directory):  # a LeRobot dataset (v2.1, v3.0)
             self.episodes = open_episodes(directory)
-            files, given_stats = [e.path for e in self.episodes], read_stats(directory)
+            files, given_stats = [e.path for e in self.episodes], read_stats(directory, read_info(directory)["codebase_version"])
         else:
             files = episode_files(directory) if os.path.isdir(directory) else []
             self.episodes = [open_episode(f) for f in files]
@@ -643,7 +702,7 @@ class EpisodeData(torch.utils.data.Dataset):
             qpos_stats.add(arrays["observations/qpos"])
             action_stats.add(arrays["action"])
         (qpos_mean, qpos_std), (action_mean, action_std) = qpos_stats.mean_std(), action_stats.mean_std()
-        if given_stats is not None:  # the dataset's own meta/stats.json, as LeRobot uses it
+        if given_stats is not None:  # the dataset's own statistics, as LeRobot uses them
             qpos_mean, qpos_std, action_mean, action_std = (given_stats[k] for k in
                                                             ("qpos_mean", "qpos_std", "action_mean", "action_std"))
         self.stats = {"qpos_mean": qpos_mean, "qpos_std": np.clip(qpos_std, 1e-2, None),

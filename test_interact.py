@@ -6,6 +6,7 @@ import dataclasses
 import errno
 import glob
 import importlib.util
+import io
 import json
 import math
 import os
@@ -1421,14 +1422,72 @@ def test_lerobot_round_trip_reads_back_and_trains(tmp_path, version):
     for e in (0, 1, 0):
         assert np.abs(data.frame(e, "top", 3).astype(int) - episodes[e]["observations/images/top"][3]).mean() < 3
         assert len(files.open) == 1
-    every = np.concatenate([ep["observations/qpos"] for ep in episodes])
-    np.testing.assert_allclose(data.stats["qpos_mean"], every.mean(0), atol=1e-5)  # the dataset's stats.json
-    camera = json.load(open(os.path.join(root, "meta", "stats.json")))["observation.images.top"]
-    pixels = np.concatenate([ep["observations/images/top"][::10].reshape(-1, 3) for ep in episodes]) / 255
-    assert np.array(camera["mean"]).shape == (3, 1, 1)  # per channel, in [0, 1], from a frame in ten
-    np.testing.assert_allclose(np.array(camera["mean"]).ravel(), pixels.mean(0), atol=0.03)
+    every = np.concatenate([ep["observations/qpos"] for ep in episodes])  # the dataset's own statistics
+    np.testing.assert_allclose(data.stats["qpos_mean"], every.mean(0), atol=1e-5)
+    np.testing.assert_allclose(data.stats["qpos_std"], every.std(0), atol=1e-5)
     ckpt = train_py.train(root, policy_name="act", out=str(tmp_path / "run"), steps=2, preset="tiny")
     assert train_py.load_checkpoint(ckpt)["step"] == 2
+
+
+def test_lerobot_statistics_are_lerobots_per_episode_and_aggregated(tmp_path):
+    episodes = lerobot_episodes()  # 24 and 25 frames
+    import pyarrow.parquet as pq
+    numeric = {"observation.state", "action", "timestamp", "frame_index", "episode_index", "index", "task_index",
+               "next.done"}
+    root = write_lerobot(tmp_path / "v3", episodes)
+    rows = pq.read_table(os.path.join(root, "meta", "episodes", "chunk-000", "file-000.parquet")).to_pylist()
+    for e, episode in enumerate(episodes):  # each episode's own, as columns "stats/<feature>/<stat>"
+        qpos, frames = episode["observations/qpos"].astype(np.float64), episode["observations/images/top"]
+        assert {c.split("/")[1] for c in rows[e] if c.startswith("stats/")} == numeric | {"observation.images.top"}
+        direct = {"min": qpos.min(0), "max": qpos.max(0), "mean": qpos.mean(0), "std": qpos.std(0),
+                  **{f"q{round(100 * q):02d}": np.quantile(qpos, q, axis=0) for q in (0.01, 0.1, 0.5, 0.9, 0.99)}}
+        for stat, value in direct.items():
+            np.testing.assert_allclose(rows[e][f"stats/observation.state/{stat}"], value, rtol=1e-12)
+        assert rows[e]["stats/observation.state/count"] == [len(qpos)] and rows[e]["stats/index/min"] == [24.0 * e]
+        pixels = frames.reshape(-1, 3) / 255  # under 100 frames LeRobot samples them all
+        np.testing.assert_allclose(np.array(rows[e]["stats/observation.images.top/mean"]), pixels.mean(0).reshape(3, 1, 1))
+        np.testing.assert_allclose(np.array(rows[e]["stats/observation.images.top/q99"]).ravel(), np.quantile(pixels, 0.99, 0))
+        assert rows[e]["stats/observation.images.top/count"] == [len(frames)]
+    stats = json.load(open(os.path.join(root, "meta", "stats.json")))  # the episodes' aggregated, as LeRobot's
+    assert set(stats) == numeric | {"observation.images.top"}
+    assert all(set(f) == {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"} for f in stats.values())
+    qpos = [ep["observations/qpos"].astype(np.float64) for ep in episodes]
+    every = np.concatenate(qpos)
+    np.testing.assert_allclose(stats["observation.state"]["std"], every.std(0), rtol=1e-9)  # pooled exactly
+    np.testing.assert_allclose(stats["observation.state"]["q50"],  # each quantile: the count-weighted mean
+                               (24 * np.median(qpos[0], 0) + 25 * np.median(qpos[1], 0)) / 49, rtol=1e-12)
+    assert stats["observation.state"]["count"] == [49] and stats["observation.images.top"]["count"] == [49]
+    root = write_lerobot(tmp_path / "v21", episodes, version="v2.1")  # v2.1: per episode in a file of its own
+    assert not os.path.exists(os.path.join(root, "meta", "stats.json"))
+    path = os.path.join(root, "meta", "episodes_stats.jsonl")
+    lines = [json.loads(line) for line in open(path)]
+    assert [line["episode_index"] for line in lines] == [0, 1]
+    assert set(lines[1]["stats"]["observation.state"]) == {"min", "max", "mean", "std", "count"}  # lerobot 0.3's
+    np.testing.assert_allclose(lines[1]["stats"]["observation.state"]["mean"], qpos[1].mean(0), rtol=1e-12)
+    for line in lines:  # training normalises by their aggregate
+        line["stats"]["observation.state"]["mean"] = (np.array(line["stats"]["observation.state"]["mean"]) + 5).tolist()
+    open(path, "w").writelines(json.dumps(line) + "\n" for line in lines)
+    np.testing.assert_allclose(recordings.EpisodeData(root, ("top",)).stats["qpos_mean"], every.mean(0) + 5, atol=1e-5)
+
+
+def test_the_lerobot_library_resumes_reopens_and_normalises_a_dataset_written_here(tmp_path):
+    pytest.importorskip("lerobot", reason="the LeRobot library is optional (lerobot 0.6 needs Python >= 3.12)")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    episodes = lerobot_episodes()
+    root = write_lerobot(tmp_path / "ds", episodes)
+    dataset = LeRobotDataset.resume("local/interact_test", root=root)
+    for e in range(2):  # two more episodes, by LeRobot's writer
+        for t in range(20):
+            dataset.add_frame({"observation.state": np.full(14, e, np.float32), "action": np.zeros(14, np.float32),
+                               "observation.images.top": episodes[0]["observations/images/top"][t], "task": "Do the task.",
+                               "next.done": np.array([t == 19])})
+        dataset.save_episode()
+    dataset.finalize()
+    reopened = LeRobotDataset("local/interact_test", root=root)
+    assert reopened.meta.total_episodes == 4 and {"q01", "q99"} <= set(reopened.meta.stats["observation.state"])
+    ours = recordings.EpisodeData(root, ("top",))
+    assert list(ours.lengths) == [24, 25, 20, 20]
+    assert np.array_equal(np.asarray(reopened[49]["observation.state"]), ours.qpos[2][0])
 
 
 def test_collect_writes_a_lerobot_v3_dataset_that_trains(tmp_path, capsys):
@@ -1465,7 +1524,13 @@ def test_lerobot_image_features_read_back_exactly_each_from_its_row_group(tmp_pa
     shutil.rmtree(os.path.join(root, "videos"))  # the frames as PNG bytes in the data file instead
     path = os.path.join(root, "data", "chunk-000", "file-000.parquet")
     frames = [f for episode in episodes for f in episode["observations/images/top"]]  # 6 + 7 rows
-    png = [{"bytes": train_py.png_bytes(f), "path": f"frame_{i:06d}.png"} for i, f in enumerate(frames)]
+    image = pytest.importorskip("PIL.Image", reason="Pillow (matplotlib's) writes the PNG frames of this test")
+
+    def png(frame):
+        buf = io.BytesIO()
+        image.fromarray(frame).save(buf, format="PNG")
+        return buf.getvalue()
+    png = [{"bytes": png(f), "path": f"frame_{i:06d}.png"} for i, f in enumerate(frames)]
     pq.write_table(pq.read_table(path).append_column("observation.images.top", pa.array(png)), path, row_group_size=4)
     info = json.load(open(os.path.join(root, "meta", "info.json")))
     info["features"]["observation.images.top"] = {"dtype": "image", "shape": [3, 24, 32], "names": ["channels", "height", "width"]}

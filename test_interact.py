@@ -1472,22 +1472,12 @@ def test_lerobot_statistics_are_lerobots_per_episode_and_aggregated(tmp_path):
 
 def test_the_lerobot_library_resumes_reopens_and_normalises_a_dataset_written_here(tmp_path):
     pytest.importorskip("lerobot", reason="the LeRobot library is optional (lerobot 0.6 needs Python >= 3.12)")
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    episodes = lerobot_episodes()
-    root = write_lerobot(tmp_path / "ds", episodes)
-    dataset = LeRobotDataset.resume("local/interact_test", root=root)
-    for e in range(2):  # two more episodes, by LeRobot's writer
-        for t in range(20):
-            dataset.add_frame({"observation.state": np.full(14, e, np.float32), "action": np.zeros(14, np.float32),
-                               "observation.images.top": episodes[0]["observations/images/top"][t], "task": "Do the task.",
-                               "next.done": np.array([t == 19])})
-        dataset.save_episode()
-    dataset.finalize()
-    reopened = LeRobotDataset("local/interact_test", root=root)
-    assert reopened.meta.total_episodes == 4 and {"q01", "q99"} <= set(reopened.meta.stats["observation.state"])
-    ours = recordings.EpisodeData(root, ("top",))
-    assert list(ours.lengths) == [24, 25, 20, 20]
-    assert np.array_equal(np.asarray(reopened[49]["observation.state"]), ours.qpos[2][0])
+    tool("lerobot_check").main(["--out", str(tmp_path / "ds"), "--json", str(tmp_path / "r.json")])
+    report = json.load(open(tmp_path / "r.json"))  # 2 episodes written here, 2 more by LeRobot's own writer
+    assert (report["reopened_episodes"], report["frames"]) == (4, 24 + 25 + 20 + 20)
+    assert report["states_equal"] and report["quantiles_normalised"]
+    ours = recordings.EpisodeData(str(tmp_path / "ds"), ("top",))  # and this project's reader reads LeRobot's
+    assert list(ours.lengths) == [24, 25, 20, 20] and np.array_equal(ours.qpos[3], np.ones((20, 14), np.float32))
 
 
 def test_collect_writes_a_lerobot_v3_dataset_that_trains(tmp_path, capsys):

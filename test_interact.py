@@ -1471,10 +1471,15 @@ def test_lerobot_statistics_are_lerobots_per_episode_and_aggregated(tmp_path):
 
 
 def test_the_lerobot_library_resumes_reopens_and_normalises_a_dataset_written_here(tmp_path):
-    pytest.importorskip("lerobot", reason="the LeRobot library is optional (lerobot 0.6 needs Python >= 3.12)")
-    tool("lerobot_check").main(["--out", str(tmp_path / "ds"), "--json", str(tmp_path / "r.json")])
-    report = json.load(open(tmp_path / "r.json"))  # 2 episodes written here, 2 more by LeRobot's own writer
-    assert (report["reopened_episodes"], report["frames"]) == (4, 24 + 25 + 20 + 20)
+    lerobot = pytest.importorskip("lerobot", reason="the LeRobot library is optional (lerobot 0.6 needs Python >= 3.12)")
+    version = "v2.1" if tuple(int(x) for x in lerobot.__version__.split(".")[:2]) < (0, 4) else "v3.0"  # its format
+    tool("lerobot_check").main(["--version", version, "--out", str(tmp_path / "ds"), "--json", str(tmp_path / "r.json")])
+    report = json.load(open(tmp_path / "r.json"))
+    if version == "v2.1":  # lerobot 0.3 opens it, its statistics aggregated from episodes_stats.jsonl
+        assert (report["reopened_episodes"], report["frames"]) == (2, 24 + 25) and report["states_equal"]
+        assert report["stats_equal"] and report["frames_mean_abs_difference"] < 3
+        return
+    assert (report["reopened_episodes"], report["frames"]) == (4, 24 + 25 + 20 + 20)  # 2 more by LeRobot's writer
     assert report["states_equal"] and report["quantiles_normalised"]
     ours = recordings.EpisodeData(str(tmp_path / "ds"), ("top",))  # and this project's reader reads LeRobot's
     assert list(ours.lengths) == [24, 25, 20, 20] and np.array_equal(ours.qpos[3], np.ones((20, 14), np.float32))

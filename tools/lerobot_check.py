@@ -1,14 +1,17 @@
 """Whether the LeRobot library opens, extends and normalises a dataset this project wrote, and how fast each
 reader fetches a training item. Run it where the library is installed (lerobot 0.6 needs Python >= 3.12):
 
-    python3.12 -m venv lerobot-venv && lerobot-venv/bin/pip install lerobot av pyarrow
-    lerobot-venv/bin/python tools/lerobot_check.py [--out runs/lerobot_check] [--json runs/lerobot_check.json]
+    python3.12 -m venv lerobot-venv && lerobot-venv/bin/pip install "lerobot[dataset]" av pyarrow
+    lerobot-venv/bin/python tools/lerobot_check.py [--version v3.0] [--out DIR] [--json FILE]
 
-1. recordings.LeRobotWriter writes a v3.0 dataset: 2 synthetic episodes of 24 and 25 frames, a 24x32 camera.
-2. LeRobotDataset.resume adds 2 episodes of 20 frames with LeRobot's own writer (add_frame, save_episode,
-   finalize), then LeRobotDataset reopens the whole.
-3. Both readers read it back: every frame's state, LeRobot's against this project's EpisodeData.
-4. LeRobot's QUANTILES normalisation (NormalizerProcessorStep) takes the dataset's statistics.
+1. recordings.LeRobotWriter writes a dataset of `--version`: 2 synthetic episodes of 24 and 25 frames, a
+   24x32 camera.
+2. v3.0 (lerobot 0.4 and later): LeRobotDataset.resume adds 2 episodes of 20 frames with LeRobot's own
+   writer (add_frame, save_episode, finalize). v2.1 (lerobot 0.3): nothing is added.
+3. LeRobotDataset opens the whole, and both readers read it back: every frame's state, LeRobot's against
+   this project's EpisodeData, and (v2.1) its frames' mean absolute difference and the statistics LeRobot
+   aggregates from episodes_stats.jsonl against this project's.
+4. v3.0: LeRobot's QUANTILES normalisation (NormalizerProcessorStep) takes the dataset's statistics.
 5. The time one item takes, each reader, over every frame (a random order, 3 passes, the median).
 """
 import argparse
@@ -50,31 +53,34 @@ def item_ms(fetch, n, passes=3):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", choices=recordings.VERSIONS, default="v3.0", help="the format written (default v3.0)")
     p.add_argument("--out", default=os.path.join("runs", "lerobot_check"), metavar="DIR", help="the dataset (replaced)")
     p.add_argument("--json", default=os.path.join("runs", "lerobot_check.json"), metavar="FILE", help="the report")
     args = p.parse_args(argv)
     import lerobot
-    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.processor import NormalizerProcessorStep, TransitionKey
-    from lerobot.processor.converters import create_transition
+    try:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    except ImportError:  # lerobot 0.3
+        from lerobot.common.datasets.lerobot_dataset import LeRobotDataset
 
     shutil.rmtree(args.out, ignore_errors=True)
     episodes = synthetic_episodes()
-    writer = recordings.LeRobotWriter(args.out, "Do the task.", ["top"], (24, 32))
+    writer = recordings.LeRobotWriter(args.out, "Do the task.", ["top"], (24, 32), version=args.version)
     for episode in episodes:
         writer.add(episode)
     writer.close()
-    report = {"lerobot": lerobot.__version__, "python": sys.version.split()[0], "torch": torch.__version__}
+    report = {"lerobot": lerobot.__version__, "python": sys.version.split()[0], "torch": torch.__version__,
+              "version": args.version}
 
-    dataset = LeRobotDataset.resume("local/lerobot_check", root=args.out)  # 2. LeRobot appends
-    for e in range(2):
-        for t in range(20):
-            dataset.add_frame({"observation.state": np.full(14, e, np.float32), "action": np.zeros(14, np.float32),
-                               "observation.images.top": episodes[0]["observations/images/top"][t],
-                               "next.done": np.array([t == 19]), "task": "Do the task."})
-        dataset.save_episode()
-    dataset.finalize()
+    if args.version == "v3.0":  # 2. LeRobot appends
+        dataset = LeRobotDataset.resume("local/lerobot_check", root=args.out)
+        for e in range(2):
+            for t in range(20):
+                dataset.add_frame({"observation.state": np.full(14, e, np.float32), "action": np.zeros(14, np.float32),
+                                   "observation.images.top": episodes[0]["observations/images/top"][t],
+                                   "next.done": np.array([t == 19]), "task": "Do the task."})
+            dataset.save_episode()
+        dataset.finalize()
     theirs = LeRobotDataset("local/lerobot_check", root=args.out)
     report["reopened_episodes"] = theirs.meta.total_episodes
 
@@ -83,12 +89,22 @@ def main(argv=None):
     report["frames"] = len(states)
     report["states_equal"] = bool(all(np.array_equal(np.asarray(theirs[i]["observation.state"]), states[i])
                                       for i in range(len(states))))
-
-    features = {"observation.state": PolicyFeature(FeatureType.STATE, (14,))}  # 4. QUANTILES normalisation
-    normalise = NormalizerProcessorStep.from_lerobot_dataset(
-        theirs, features, {FeatureType.STATE: NormalizationMode.QUANTILES})
-    out = normalise(create_transition(observation={"observation.state": torch.from_numpy(states[:4])}))
-    report["quantiles_normalised"] = bool(torch.isfinite(out[TransitionKey.OBSERVATION]["observation.state"]).all())
+    if args.version == "v2.1":
+        items = [(e, t) for e in range(len(ours.lengths)) for t in range(int(ours.lengths[e]))]
+        report["frames_mean_abs_difference"] = round(float(np.mean([np.abs(
+            np.asarray(theirs[i]["observation.images.top"]).transpose(1, 2, 0) * 255 - ours.frame(*items[i], "top")).mean()
+            for i in range(len(items))])), 3)
+        report["stats_equal"] = bool(np.allclose(np.asarray(theirs.meta.stats["observation.state"]["mean"]),
+                                                 ours.stats["qpos_mean"], atol=1e-6))
+    else:  # 4. QUANTILES normalisation
+        from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+        from lerobot.processor import NormalizerProcessorStep, TransitionKey
+        from lerobot.processor.converters import create_transition
+        features = {"observation.state": PolicyFeature(FeatureType.STATE, (14,))}
+        normalise = NormalizerProcessorStep.from_lerobot_dataset(
+            theirs, features, {FeatureType.STATE: NormalizationMode.QUANTILES})
+        out = normalise(create_transition(observation={"observation.state": torch.from_numpy(states[:4])}))
+        report["quantiles_normalised"] = bool(torch.isfinite(out[TransitionKey.OBSERVATION]["observation.state"]).all())
 
     items = [(e, t) for e in range(len(ours.lengths)) for t in range(int(ours.lengths[e]))]  # 5. speed
     report["item_ms_this_project"] = item_ms(lambda i: ours[items[i]], len(items))

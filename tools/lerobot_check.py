@@ -5,7 +5,10 @@ reader fetches a training item. Run it where the library is installed (lerobot 0
     lerobot-venv/bin/python tools/lerobot_check.py [--version v3.0] [--out DIR] [--json FILE]
 
 1. recordings.LeRobotWriter writes a dataset of `--version`: 2 synthetic episodes of 24 and 25 frames, a
-   24x32 camera.
+   24x32 camera. For lerobot 0.3, write it with the project's own Python first and give --written:
+
+    python -c "import sys; sys.path.insert(0, 'tools'); import lerobot_check as c; c.write('v2.1', 'runs/v21')"
+    lerobot03-venv/bin/python tools/lerobot_check.py --version v2.1 --out runs/v21 --written
 2. v3.0 (lerobot 0.4 and later): LeRobotDataset.resume adds 2 episodes of 20 frames with LeRobot's own
    writer (add_frame, save_episode, finalize). v2.1 (lerobot 0.3): nothing is added.
 3. LeRobotDataset opens the whole, and both readers read it back: every frame's state, LeRobot's against
@@ -40,6 +43,15 @@ def synthetic_episodes(lengths=(24, 25), size=(24, 32)):
     return out
 
 
+def write(version, out):
+    """The check's dataset: its synthetic episodes by recordings.LeRobotWriter, at `out` (replaced)."""
+    shutil.rmtree(out, ignore_errors=True)
+    writer = recordings.LeRobotWriter(out, "Do the task.", ["top"], (24, 32), version=version)
+    for episode in synthetic_episodes():
+        writer.add(episode)
+    writer.close()
+
+
 def item_ms(fetch, n, passes=3):
     """The median over `passes` of the mean time of fetch(i) over every i < n, in a random order."""
     order, times = np.random.default_rng(0).permutation(n), []
@@ -55,6 +67,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", choices=recordings.VERSIONS, default="v3.0", help="the format written (default v3.0)")
     p.add_argument("--out", default=os.path.join("runs", "lerobot_check"), metavar="DIR", help="the dataset (replaced)")
+    p.add_argument("--written", action="store_true",
+                   help="--out already holds the dataset, written by this project's Python (lerobot 0.3's torchvision "
+                        "decoder needs PyAV <= 13, whose wheels cannot encode AV1)")
     p.add_argument("--json", default=os.path.join("runs", "lerobot_check.json"), metavar="FILE", help="the report")
     args = p.parse_args(argv)
     import lerobot
@@ -63,12 +78,9 @@ def main(argv=None):
     except ImportError:  # lerobot 0.3
         from lerobot.common.datasets.lerobot_dataset import LeRobotDataset
 
-    shutil.rmtree(args.out, ignore_errors=True)
     episodes = synthetic_episodes()
-    writer = recordings.LeRobotWriter(args.out, "Do the task.", ["top"], (24, 32), version=args.version)
-    for episode in episodes:
-        writer.add(episode)
-    writer.close()
+    if not args.written:
+        write(args.version, args.out)
     report = {"lerobot": lerobot.__version__, "python": sys.version.split()[0], "torch": torch.__version__,
               "version": args.version}
 
@@ -81,7 +93,7 @@ def main(argv=None):
                                    "next.done": np.array([t == 19]), "task": "Do the task."})
             dataset.save_episode()
         dataset.finalize()
-    theirs = LeRobotDataset("local/lerobot_check", root=args.out)
+    theirs = LeRobotDataset("local/lerobot_check", root=args.out, video_backend="pyav")  # torchcodec needs FFmpeg
     report["reopened_episodes"] = theirs.meta.total_episodes
 
     ours = recordings.EpisodeData(args.out, ("top",))  # 3. both read it back
@@ -92,7 +104,7 @@ def main(argv=None):
     if args.version == "v2.1":
         items = [(e, t) for e in range(len(ours.lengths)) for t in range(int(ours.lengths[e]))]
         report["frames_mean_abs_difference"] = round(float(np.mean([np.abs(
-            np.asarray(theirs[i]["observation.images.top"]).transpose(1, 2, 0) * 255 - ours.frame(*items[i], "top")).mean()
+            np.asarray(theirs[i]["observation.images.top"]).transpose(1, 2, 0) * 255 - ours.frame(items[i][0], "top", items[i][1])).mean()
             for i in range(len(items))])), 3)
         report["stats_equal"] = bool(np.allclose(np.asarray(theirs.meta.stats["observation.state"]["mean"]),
                                                  ours.stats["qpos_mean"], atol=1e-6))

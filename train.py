@@ -657,7 +657,7 @@ def main_job(out="runs", smoke=False, precision="auto", device="auto"):
 
 
 VARIANTS = {  # name: (policy, train() switches over the recipe's): Table 1's rows, Table 2's, InterACT without the CVAE,
-    # and the cpu recipe without its own-joint dropout (results/README.md, section 1)
+    # and InterACT without its own-joint dropout (results/README.md)
     "act": ("act", {}), "interact": ("interact", {}),
     "no_cls": ("interact", {"no_cls": True}), "no_cross_segment": ("interact", {"no_cross_segment": True}),
     "no_sync": ("interact", {"no_sync": True}),

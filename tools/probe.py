@@ -2,7 +2,7 @@
 
     python tools/probe.py [--ckpt runs/interact/checkpoint.pt] [--task peg_insertion] [--json P.json]
 
-Printed and written as JSON; results/README.md, section 1, gives the figures before and after each change.
+Printed and written as JSON; the notebook, results/README.md, gives the figures before and after each change.
     joints     permuting one arm's six joint values moves that arm's CLS outputs and actions by this fraction of
                what another frame's six values move them by (1: the joints are told apart; 0: only their set counts)
     attention  each arm decoder's attention share per memory group (record_attention), on demonstration frames

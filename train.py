@@ -247,7 +247,8 @@ def train(data, *, policy_name="interact", out="runs/train", steps=CPU_STEPS, pr
           save_every=500, log_every=100, device="auto", precision="auto", overrides=None, image_size=None, workers=0,
           backbone_weights=None, overwrite=False):
     """Train `policy_name` on the episodes in `data`; writes <out>/checkpoint.pt and <out>/log.jsonl and
-    returns the checkpoint's path. `recipe`: a name of RECIPES; `lr`, `batch_size`: over the recipe's; `overrides`: InterACTConfig fields over the preset's. `image_size`
+    returns the checkpoint's path. `recipe`: a name of RECIPES; `lr`, `batch_size`: over the recipe's;
+    `overrides`: InterACTConfig fields over the preset's. `image_size`
     (H, W): frames are resized to it on load (default: as recorded); it is stored in the checkpoint and
     Policy resizes camera frames to it at run time. `workers`: loader processes reading frames ahead.
     `backbone_weights`: a torchvision ResNet18 state-dict file loaded into the backbone before step 0. A
@@ -656,7 +657,7 @@ def main_job(out="runs", smoke=False, precision="auto", device="auto"):
 # continued on another machine from committed result files, picks up where it stopped.
 
 
-VARIANTS = {  # name: (policy, train() switches over the recipe's): Table 1's rows, Table 2's, InterACT without the CVAE,
+VARIANTS = {  # name: (policy, train() switches over the cpu preset): Table 1's rows, Table 2's, InterACT without the CVAE,
     # and InterACT without its own-joint dropout (results/README.md)
     "act": ("act", {}), "interact": ("interact", {}),
     "no_cls": ("interact", {"no_cls": True}), "no_cross_segment": ("interact", {"no_cross_segment": True}),
@@ -664,7 +665,7 @@ VARIANTS = {  # name: (policy, train() switches over the recipe's): Table 1's ro
     "no_cvae": ("interact", {"overrides": {"use_cvae": False}}),
     "no_joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.0}}),
     # the own-joint dropout grid on Slot Insertion (results/README.md): a weaker rate, an arm hidden from its own
-    # decoder only, and one CLS token a segment (the official code's) with the recipe's dropout
+    # decoder only, and one CLS token a segment (the official code's) with the preset's dropout
     "weak_joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.2}}),
     "decoder_joint_dropout": ("interact", {"overrides": {"own_joint_dropout_scope": "own_decoder"}}),
     "one_cls": ("interact", {"overrides": {"n_cls_arm": 1, "n_cls_visual": 1}}),
@@ -852,7 +853,7 @@ REGIMES = {"scripted": "scripted demonstrations (sim_aloha.scripted_policy: wayp
 def write_tables(results):
     """<results>/table1.md, table2.md and grid.md (and table1.png, table2.png with matplotlib; table1_human.png
     for the human-like regime) from the result files: a section per regime and recipe, Table 1 ACT against
-    InterACT, Table 2 InterACT against its ablations, the grid InterACT against its recipe's variants."""
+    InterACT, Table 2 InterACT against its ablations, the grid InterACT against its own-joint dropout variants."""
     regimes = {d: load_results(results, d) for d in sim_aloha.DEMONSTRATORS}
     everything = [key for cells in regimes.values() for key in cells]
     tasks = [t for t in sim_aloha.TASKS if any(key[1] == t for key in everything)] or list(sim_aloha.TASKS)

@@ -1307,13 +1307,13 @@ def test_each_variant_trains_its_model_a_plain_experiment_writes_under_runs_and_
     monkeypatch.setattr(train_py, "load_checkpoint", lambda path: {"step": 0, "config": {}, "training": {}})
     train_py.experiment(tasks=("slot_insertion",), variants=tuple(train_py.VARIANTS), steps=1, results=str(tmp_path / "r"),
                         out=str(tmp_path), demos=2, eval_episodes=1, smoke=True)
-    switches_named, trained = ("no_cls", "no_cross_segment", "no_sync"), {}
-    for variant, (policy, switches) in train_py.VARIANTS.items():
+    trained = {}
+    for variant, (policy, overrides) in train_py.VARIANTS.items():
         kw = trained[variant] = next(v for k, v in built.items() if os.sep + variant + os.sep in k)
-        assert kw["policy_name"] == policy and kw["recipe"] == "cpu", variant
-        assert {k: kw.get(k, False) for k in switches_named} == {k: switches.get(k, False) for k in switches_named}
-        assert kw.get("overrides", {}) == switches.get("overrides", {})
-    assert trained["no_joint_dropout"]["overrides"] == {"own_joint_dropout": 0.0}  # known answers, not the table's
+        assert kw["policy_name"] == policy and kw["recipe"] == "cpu" and kw["overrides"] == overrides, variant
+    for variant, fields in [("no_joint_dropout", {"own_joint_dropout": 0.0}), ("no_cls", {"cls_to_decoder": False}),
+                            ("no_sync", {"sync_block": False}), ("no_cross_segment", {"cross_segment": False})]:
+        assert trained[variant]["overrides"] == fields  # known answers, not the table's
     asked = []
     monkeypatch.setattr(train_py, "experiment", lambda *a: asked.append(a) or {})
     train_py.main(["experiment"])

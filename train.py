@@ -181,10 +181,8 @@ def use_bf16(precision):
     return precision == "bf16" or (precision == "auto" and fast_bf16())
 
 
-def build_config(preset, cameras, image_size, no_cls=False, no_cross_segment=False, no_sync=False, **overrides):
-    return InterACTConfig.preset(preset, cameras=tuple(cameras), image_size=tuple(image_size),
-                                 cls_to_decoder=not no_cls, cross_segment=not no_cross_segment, sync_block=not no_sync,
-                                 **overrides)
+def build_config(preset, cameras, image_size, **overrides):
+    return InterACTConfig.preset(preset, cameras=tuple(cameras), image_size=tuple(image_size), **overrides)
 
 
 # How a model is trained (a recipe); interact.py's config (a preset) says what it is, own-joint dropout included.
@@ -243,7 +241,7 @@ def demonstrations_of(data):
 
 
 def train(data, *, policy_name="interact", out="runs/train", steps=CPU_STEPS, preset="cpu", seed=0, cameras=("top",),
-          batch_size=None, lr=None, recipe="cpu", no_cls=False, no_cross_segment=False, no_sync=False, resume=False,
+          batch_size=None, lr=None, recipe="cpu", resume=False,
           save_every=500, log_every=100, device="auto", precision="auto", overrides=None, image_size=None, workers=0,
           backbone_weights=None, overwrite=False):
     """Train `policy_name` on the episodes in `data`; writes <out>/checkpoint.pt and <out>/log.jsonl and
@@ -283,7 +281,7 @@ def train(data, *, policy_name="interact", out="runs/train", steps=CPU_STEPS, pr
     dataset = EpisodeData(data, tuple(cameras), image_size=image_size)
     demonstrations = demonstrations_of(data)
     try:  # built once, at the training image size
-        cfg = build_config(preset, cameras, dataset.image_size, no_cls, no_cross_segment, no_sync, **(overrides or {}))
+        cfg = build_config(preset, cameras, dataset.image_size, **(overrides or {}))
     except (ValueError, TypeError) as e:
         raise CommandError(str(e)) from e
     batch_size = training["batch_size"]
@@ -657,18 +655,18 @@ def main_job(out="runs", smoke=False, precision="auto", device="auto"):
 # continued on another machine from committed result files, picks up where it stopped.
 
 
-VARIANTS = {  # name: (policy, train() switches over the cpu preset): Table 1's rows, Table 2's, InterACT without the CVAE,
-    # and InterACT without its own-joint dropout (results/README.md)
+VARIANTS = {  # name: (policy, InterACTConfig fields over the preset): Table 1's rows, Table 2's, InterACT without
+    # the CVAE, and InterACT without its own-joint dropout (results/README.md)
     "act": ("act", {}), "interact": ("interact", {}),
-    "no_cls": ("interact", {"no_cls": True}), "no_cross_segment": ("interact", {"no_cross_segment": True}),
-    "no_sync": ("interact", {"no_sync": True}),
-    "no_cvae": ("interact", {"overrides": {"use_cvae": False}}),
-    "no_joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.0}}),
+    "no_cls": ("interact", {"cls_to_decoder": False}), "no_cross_segment": ("interact", {"cross_segment": False}),
+    "no_sync": ("interact", {"sync_block": False}),
+    "no_cvae": ("interact", {"use_cvae": False}),
+    "no_joint_dropout": ("interact", {"own_joint_dropout": 0.0}),
     # the own-joint dropout grid on Slot Insertion (results/README.md): a weaker rate, an arm hidden from its own
     # decoder only, and one CLS token a segment (the official code's) with the preset's dropout
-    "weak_joint_dropout": ("interact", {"overrides": {"own_joint_dropout": 0.2}}),
-    "decoder_joint_dropout": ("interact", {"overrides": {"own_joint_dropout_scope": "own_decoder"}}),
-    "one_cls": ("interact", {"overrides": {"n_cls_arm": 1, "n_cls_visual": 1}}),
+    "weak_joint_dropout": ("interact", {"own_joint_dropout": 0.2}),
+    "decoder_joint_dropout": ("interact", {"own_joint_dropout_scope": "own_decoder"}),
+    "one_cls": ("interact", {"n_cls_arm": 1, "n_cls_visual": 1}),
 }
 GRID = ("interact", "no_joint_dropout", "weak_joint_dropout", "decoder_joint_dropout", "one_cls")  # its rows
 TABLE2 = ("interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae", "no_joint_dropout")  # its rows
@@ -752,14 +750,14 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
         data = os.path.join(out, "data", task_dir(task, smoke, demonstrator))
         collect(task, demos, data, image_size=InterACTConfig.preset(preset).image_size, demonstrator=demonstrator,
                 quiet=True)  # cached
-        policy_name, switches = VARIANTS[variant]
+        policy_name, overrides = VARIANTS[variant]
         run_dir = os.path.join(out, "experiment_smoke" if smoke else "experiment", recipe,
                                task_dir(task, demonstrator=demonstrator), variant, f"seed{seed}")
         ckpt = os.path.join(run_dir, "checkpoint.pt")
         begun = load_checkpoint(ckpt)["step"] if os.path.exists(ckpt) else 0  # a killed or shorter run's
         print(f"cell {n + 1}/{len(todo)}: {recipe} {task} {variant} seed {seed}, steps {begun}..{steps}", flush=True)
         ckpt = train(data, policy_name=policy_name, out=run_dir, steps=steps, preset=preset, seed=seed, resume=True,
-                     log_every=max(1, steps // 10), device=device, precision=precision, recipe=recipe, **switches)
+                     log_every=max(1, steps // 10), device=device, precision=precision, recipe=recipe, overrides=overrides)
         trained, made = time.time(), load_checkpoint(ckpt)
         evals = {mode: evaluate(ckpt, eval_episodes, task, mode=mode, episode_len=episode_len, device=device,
                                 precision=precision, quiet=True, phases=mode == "ensemble") for mode in MODES}
@@ -1137,12 +1135,12 @@ def main(argv=None):
             collect(args.task, args.episodes, args.out, tuple(args.cameras), tuple(args.image_size), args.demonstrator,
                     format=args.format)
         elif args.command == "train":
-            policy_name, switches = VARIANTS[args.variant]
+            policy_name, overrides = VARIANTS[args.variant]
             train(args.data, policy_name=policy_name, out=args.out, steps=args.steps, preset=args.preset,
                   seed=args.seed, cameras=args.cameras, batch_size=args.batch_size, resume=args.resume,
                   device=args.device, precision=args.precision, image_size=args.image_size, workers=args.workers,
                   backbone_weights=args.backbone_weights, recipe=args.recipe, overwrite=args.overwrite,
-                  save_every=args.save_every, log_every=args.log_every, **switches)
+                  save_every=args.save_every, log_every=args.log_every, overrides=overrides)
         elif args.command == "eval":
             evaluate(args.ckpt, args.episodes, args.task, args.mode, other_task=args.other_task,
                      out=args.json or os.path.join(os.path.dirname(args.ckpt), "eval.json"), save_frames=args.frames,

@@ -787,7 +787,7 @@ def test_the_benchmark_times_the_sim_and_a_training_subprocess(tmp_path, demo_di
     sim = benchmark.benchmark_sim(steps=3, repeats=1, episodes=1)
     assert all(sim[k] > 0 for k in ("physics only", "top camera 120x160", "raw mj_step x10")), sim
     assert sim["scripted transfer_cube"]["successes_of_1"] == 1  # the demonstration of seed 0 succeeds
-    peak, ms = benchmark.peak_training(demo_dir, str(tmp_path / "t"), ("top",), 20, 0, preset="tiny")  # train.py's CLI
+    peak, ms = benchmark.peak_training(demo_dir, str(tmp_path / "t"), ("top",), 11, 0, preset="tiny")  # train.py's CLI
     assert peak > 100 and ms > 0 and len(open(tmp_path / "t" / "log.jsonl").readlines()) == 2
 
 

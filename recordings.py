@@ -316,8 +316,8 @@ def image_stats(frames, quantiles=True):
     if max(h, w) >= 300:  # LeRobot's downsampling of large frames to about 150 pixels on the long side
         step = int(w / 150) if w > h else int(h / 150)
         sample = sample[:, ::step, ::step]
-    stats = feature_stats(sample.reshape(-1, 3), quantiles)
-    return {k: v if k == "count" else (v / 255).reshape(3, 1, 1) for k, v in {**stats, "count": np.array([len(sample)])}.items()}
+    return {k: np.array([len(sample)]) if k == "count" else (v / 255).reshape(3, 1, 1)  # count: frames, not pixels
+            for k, v in feature_stats(sample.reshape(-1, 3), quantiles).items()}
 
 
 def aggregate_stats(episodes):
@@ -685,7 +685,8 @@ class EpisodeData(torch.utils.data.Dataset):
         given_stats = None
         if os.path.isdir(directory) and is_lerobot(directory):  # a LeRobot dataset (v2.1, v3.0)
             self.episodes = open_episodes(directory)
-            files, given_stats = [e.path for e in self.episodes], read_stats(directory, read_info(directory)["codebase_version"])
+            files = [e.path for e in self.episodes]
+            given_stats = read_stats(directory, self.episodes[0].info["codebase_version"]) if self.episodes else None
         else:
             files = episode_files(directory) if os.path.isdir(directory) else []
             self.episodes = [open_episode(f) for f in files]

@@ -115,12 +115,8 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), demons
         os.makedirs(out, exist_ok=True)
         settings = {"task": task, "cameras": sorted(cameras), "image_size": list(image_size), "episode_len": episode_len,
                     "demonstrator": demonstrator}
-        manifest, cached = os.path.join(out, "collect.json"), episode_files(out)
-        recorded = settings
-        if os.path.exists(manifest):
-            with open(manifest) as f:  # one written before demonstrators had names is the script's
-                recorded = {"demonstrator": "scripted", **json.load(f)}
-        elif cached:  # recorded before collect.json was written: what its first episode's arrays tell
+        cached, recorded = episode_files(out), read_manifest(out) or settings
+        if recorded is settings and cached:  # recorded before collect.json was written: what its first episode's arrays tell
             first = open_episode(cached[0])
             images = sorted(n for n in first.names() if n.startswith("observations/images/"))
             recorded = {**settings, "cameras": [n.split("/")[-1] for n in images], "episode_len": first.shape("action")[0],
@@ -129,7 +125,7 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), demons
         if differ:
             raise CommandError(f"{out} holds episodes recorded with {differ}, this call asks for "
                                f"{({k: settings[k] for k in differ})}; choose another --out or delete {out}")
-        write_json(manifest, settings)
+        write_json(os.path.join(out, "collect.json"), settings)
         have, seed = len(cached), 0
         while have < episodes:
             path = os.path.join(out, f"episode_{seed:06d}")
@@ -229,15 +225,20 @@ def load_checkpoint(path):
     return ckpt
 
 
-def demonstrations_of(data):
-    """{"task", "demonstrator", "episode_len"} of a directory that collect wrote (its collect.json), else None:
-    recordings of a real robot or of another program name no sim task. A checkpoint keeps it, for eval."""
-    manifest = os.path.join(data, "collect.json")
+def read_manifest(directory):
+    """The settings collect recorded `directory`'s episodes with (its collect.json), or None without one."""
+    manifest = os.path.join(directory, "collect.json")
     if not os.path.isfile(manifest):
         return None
-    with open(manifest) as f:
-        made = {"demonstrator": "scripted", **json.load(f)}  # one written before demonstrators had names
-    return {k: made[k] for k in ("task", "demonstrator", "episode_len")}
+    with open(manifest) as f:  # one written before demonstrators had names is the script's
+        return {"demonstrator": "scripted", **json.load(f)}
+
+
+def demonstrations_of(data):
+    """{"task", "demonstrator", "episode_len"} of a directory that collect wrote, else None: recordings of a
+    real robot or of another program name no sim task. A checkpoint keeps it, for eval."""
+    made = read_manifest(data)
+    return None if made is None else {k: made[k] for k in ("task", "demonstrator", "episode_len")}
 
 
 def train(data, *, policy_name="interact", out="runs/train", steps=CPU_STEPS, preset="cpu", seed=0, cameras=("top",),
@@ -449,8 +450,6 @@ def evaluate(ckpt_path, episodes=50, task=None, mode="ensemble", chunk_steps=Non
     `phases`: return that across-episode summary as results["attention_phases"] (InterACT only);
     `trace`: a JSON-lines file of every step of every rollout (step_trace), written as each batch ends.
     `compile`: the policy's queries through torch.compile (Policy's compile=True; the first query compiles)."""
-    if episodes < 1 or batch < 1 or (episode_len or 1) < 1:
-        raise CommandError(f"episodes, batch and episode_len must be >= 1, got {episodes}, {batch}, {episode_len}")
     ckpt = load_checkpoint(ckpt_path)
     made = ckpt.get("demonstrations")  # None: trained on recordings, or before checkpoints named their task
     if task is None and made is None:
@@ -464,6 +463,8 @@ def evaluate(ckpt_path, episodes=50, task=None, mode="ensemble", chunk_steps=Non
                            f"needs --other-task")
     if episode_len is None:
         episode_len = made["episode_len"] if made is not None and made["task"] == task else EPISODE_LEN["scripted"]
+    if episodes < 1 or batch < 1 or episode_len < 1:
+        raise CommandError(f"episodes, batch and episode_len must be >= 1, got {episodes}, {batch}, {episode_len}")
     try:
         policy = load_policy(ckpt, mode=mode, m=m, chunk_steps=chunk_steps, compile=compile).to(pick_device(device))
     except (RuntimeError, KeyError, ValueError, TypeError) as e:

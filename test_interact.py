@@ -1208,6 +1208,44 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     assert all(len(c) == 1 for c in colours.values()) and len(colours) == (3 if figures else 0), colours
 
 
+def test_the_grid_rule_takes_stage_1s_best_two_and_adopts_by_the_coordination_mean(tmp_path):
+    def cells(variant, **tasks):  # two seeds that agree, per task
+        for task, ensemble in tasks.items():
+            for seed in (0, 1):
+                write_result(tmp_path, task, variant, seed, ensemble)
+
+    def decision():  # what grid.md will say, without drawing every table's plots
+        cells = {(t, v): runs for (_, t, v), runs in train_py.load_results(str(tmp_path)).items()}
+        return "\n".join(train_py.grid_decision(cells))
+
+    # today's: coordination subtasks transfer 60, contact 50, insert 10, slot insert 50: mean 42.5
+    cells("interact", transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10), slot_insertion=(100, 50))
+    cells("no_joint_dropout", slot_insertion=(100, 90), peg_insertion=(20, 10, 10))  # best on Slot, but Peg contact falls
+    cells("weak_joint_dropout", slot_insertion=(100, 80))
+    cells("decoder_joint_dropout", slot_insertion=(100, 70))
+    grid = decision()
+    assert "- InterACT: slot_insertion insert 50; 60, 50, 10, 50: mean 42.5" in grid
+    assert "- InterACT (no own-joint dropout): slot_insertion insert 90; ruled out, peg_insertion contact below today's" in grid
+    assert "- InterACT (1 CLS token a segment): slot_insertion: needs 2 seeds" in grid
+    assert "Not decided: stage 1 is not complete." in grid
+    cells("one_cls", slot_insertion=(100, 60))  # stage 1 complete: 0.2 and the decoder-only scope go on, 1 CLS stays
+    grid = decision()
+    assert "- InterACT (1 CLS token a segment): slot_insertion insert 60; left at stage 1" in grid
+    assert "- InterACT (own-joint dropout 0.2): slot_insertion insert 80; needs 2 seeds on transfer_cube, peg_insertion" in grid
+    assert ("Not decided: stage 2 needs cells of InterACT (own-joint dropout 0.2), InterACT (an arm hidden from its "
+            "own decoder only).") in grid
+    cells("weak_joint_dropout", transfer_cube=(90, 80, 70), peg_insertion=(80, 50, 10))  # mean 52.5
+    # the best mean (100, 20, 60, 70: 62.5), but its contact is 30 below today's, beyond the spread (binomial: 6.7)
+    cells("decoder_joint_dropout", transfer_cube=(100, 100, 100), peg_insertion=(80, 20, 60))
+    grid = decision()
+    assert ("- InterACT (an arm hidden from its own decoder only): slot_insertion insert 70; ruled out, peg_insertion "
+            "contact below today's; 100, 20, 60, 70: mean 62.5") in grid
+    assert "Not decided: stage 2 needs cells of InterACT (1 CLS token a segment)." in grid  # the next takes its place
+    cells("one_cls", transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10))  # 60, 50, 10, 60: mean 45
+    assert "Adopted by the rule: InterACT (own-joint dropout 0.2) (mean 52.5)." in decision()
+    assert decision() in open(train_py.write_tables(str(tmp_path))["grid"]).read()  # grid.md ends with it
+
+
 def test_experiment_resumes_after_a_kill_and_refuses_a_result_of_other_settings(tmp_path, monkeypatch):
     results, out = str(tmp_path / "results"), str(tmp_path / "runs")
     monkeypatch.setattr(train_py, "fast_bf16", lambda: False)  # auto is fp32, as in the cells written here

@@ -11,7 +11,7 @@ Transfer Cube: the experiment's two seed-0 cells of it, 1-2 hours on a 2-core CP
     torchrun --nproc_per_node=2 train.py train ...   # DistributedDataParallel (gloo on CPU, nccl on GPU)
 
 Read top to bottom: collect, recipes and train, eval, the main job, the experiment and its tables, arguments.
-Episode files and the training dataset are recordings.py's; the probes and the benchmark are in results/.
+Episode files and the training dataset are recordings.py's; the probes and the benchmark are in tools/.
 Functions raise CommandError on bad input (recordings.py its DatasetError); only main() turns them into an
 exit status.
 """
@@ -823,10 +823,20 @@ def table_markdown(cells, rows, paper, mode, tasks):
     return "\n".join(lines)
 
 
+def against_full(full, other, sub):
+    """One subtask (ensembled) of a variant's runs against the full model's: their means, the spread (the larger of
+    the two std over seeds and one cell's binomial std over n rollouts, 100 sqrt(p (1 - p) / n), as two seeds may
+    agree by chance) and the verdict: "below" or "above" the full model by more than the spread, or "within"."""
+    n = min(r["eval_episodes"] for r in full + other)
+    (m0, s0), (m1, s1) = (mean_std([r["success"]["ensemble"][sub] for r in runs]) for runs in (full, other))
+    p = (m0 + m1) / 200
+    spread = max(s0, s1, 100 * (p * (1 - p) / n) ** 0.5)
+    return m0, m1, spread, "below" if m0 - m1 > spread else "above" if m1 - m0 > spread else "within"
+
+
 def ablation_verdicts(cells, tasks, rows=TABLE2):
     """Table 2's claim per ablation, task and subtask (ensembled; every subtask, as a last one near 0 cannot show a
-    loss): below the full model by more than the spread: the larger of the cells' std over seeds (2 of each needed)
-    and one cell's binomial std over n rollouts, 100 sqrt(p (1 - p) / n), as two seeds may agree by chance."""
+    loss): below the full model by more than the spread (against_full; 2 seeds of each needed)."""
     lines = ["\n### Below the full model by more than the spread? (each subtask, temporal ensembling; the spread: "
              "the larger of the cells' std over seeds and one cell's binomial std over its rollouts)\n"]
     for variant, task in ((v, t) for v in rows[1:] for t in tasks if cells.get((t, v))):
@@ -834,14 +844,62 @@ def ablation_verdicts(cells, tasks, rows=TABLE2):
         if min(len(full), len(ablated)) < 2:
             lines.append(f"- {VARIANT_LABELS[variant]}, {task}: {len(ablated)} seed(s) against {len(full)}: needs 2 seeds of each")
             continue
-        verdicts, n = [], min(r["eval_episodes"] for r in full + ablated)
+        verdicts = []
         for sub in sim_aloha.SUBTASKS[task]:
-            (m0, s0), (m1, s1) = (mean_std([r["success"]["ensemble"][sub] for r in runs]) for runs in (full, ablated))
-            p = (m0 + m1) / 200
-            spread = max(s0, s1, 100 * (p * (1 - p) / n) ** 0.5)
-            verdict = "below" if m0 - m1 > spread else "above" if m1 - m0 > spread else "within the spread"
-            verdicts.append(f"{sub} {m1:.0f} against {m0:.0f}, spread {spread:.0f}: {verdict}")
+            m0, m1, spread, verdict = against_full(full, ablated, sub)
+            verdicts.append(f"{sub} {m1:.0f} against {m0:.0f}, spread {spread:.0f}: "
+                            + ("within the spread" if verdict == "within" else verdict))
         lines.append(f"- {VARIANT_LABELS[variant]}, {task}: " + "; ".join(verdicts))
+    return lines + [""]
+
+
+# Table 1's subtasks at which the two arms work together: the grid's rule adopts by their mean
+COORDINATION = (("transfer_cube", "transfer"), ("peg_insertion", "contact"), ("peg_insertion", "insert"),
+                ("slot_insertion", "insert"))
+
+
+def grid_decision(cells, rows=GRID):
+    """The grid's rule, fixed before its cells ran. Stage 1, Slot Insertion: of the variants of today's setting
+    ("interact") not ruled out, the two with the best insert rate go on to stage 2, the other tasks (one ruled out
+    there gives its place to the next). Ruled out: a COORDINATION subtask (ensembled, 2 seeds of each) below
+    today's by more than the spread (against_full). Of today's and the two, adopt the one with the best mean over
+    the COORDINATION subtasks: one recipe for all three tasks. Lines for grid.md, ending with the decision or
+    what it still waits for."""
+    lines = ["\n### The rule: the best mean over Table 1's coordination subtasks ("
+             + ", ".join(f"{t} {s}" for t, s in COORDINATION) + "; temporal ensembling), none below today's by more "
+             "than the spread; stage 2 takes stage 1's two best on slot_insertion insert\n"]
+    seeds = lambda t, v: cells.get((t, v), [])
+    slot = {v: mean_std([r["success"]["ensemble"]["insert"] for r in seeds("slot_insertion", v)])[0]
+            for v in rows if len(seeds("slot_insertion", v)) >= 2}
+    below, means = {}, {}
+    for v in rows:
+        below[v] = [f"{t} {s}" for t, s in COORDINATION if v != "interact" and min(
+            len(seeds(t, v)), len(seeds(t, "interact"))) >= 2 and against_full(seeds(t, "interact"), seeds(t, v), s)[3] == "below"]
+        if all(len(seeds(t, v)) >= 2 for t, _ in COORDINATION):
+            means[v] = [mean_std([r["success"]["ensemble"][s] for r in seeds(t, v)])[0] for t, s in COORDINATION]
+    stage1 = [v for v in rows if v != "interact"]
+    chosen = None
+    if all(v in slot for v in stage1):
+        chosen = sorted((v for v in stage1 if not below[v]), key=slot.get, reverse=True)[:2]
+    for v in rows:
+        what = [f"slot_insertion insert {slot[v]:.0f}" if v in slot else "slot_insertion: needs 2 seeds"]
+        if below[v]:
+            what.append(f"ruled out, {', '.join(below[v])} below today's")
+        elif chosen is not None and v in stage1 and v not in chosen:
+            what.append("left at stage 1")
+        if v in means:
+            what.append(", ".join(f"{m:.0f}" for m in means[v]) + f": mean {np.mean(means[v]):.1f}")
+        elif not below[v] and (v == "interact" or (chosen and v in chosen)):
+            what.append("needs 2 seeds on " + ", ".join(dict.fromkeys(t for t, _ in COORDINATION if len(seeds(t, v)) < 2)))
+        lines.append(f"- {VARIANT_LABELS[v]}: " + "; ".join(what))
+    finalists = ["interact"] + (chosen or [])
+    if chosen is None:
+        lines.append("\nNot decided: stage 1 is not complete.")
+    elif not all(v in means for v in finalists):
+        lines.append("\nNot decided: stage 2 needs cells of " + ", ".join(VARIANT_LABELS[v] for v in finalists if v not in means) + ".")
+    else:
+        best = max(finalists, key=lambda v: np.mean(means[v]))
+        lines.append(f"\nAdopted by the rule: {VARIANT_LABELS[best]} (mean {np.mean(means[best]):.1f}).")
     return lines + [""]
 
 
@@ -879,6 +937,8 @@ def write_tables(results):
                 body += [f"\n### {MODE_LABELS[mode]}\n", table_markdown(mine, rows, paper, mode, tasks), ""]
             if name != "table1":
                 body += ablation_verdicts(mine, tasks, rows)
+            if name == "grid":
+                body += grid_decision(mine)
         paths[name] = os.path.join(results, f"{name}.md")
         os.makedirs(results, exist_ok=True)
         atomic_save("\n".join(body).encode(), paths[name], save=_write_bytes)

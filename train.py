@@ -826,12 +826,12 @@ def table_markdown(cells, rows, paper, mode, tasks):
 def against_full(full, other, sub):
     """One subtask (ensembled) of a variant's runs against the full model's: their means, the spread (the larger of
     the two std over seeds and one cell's binomial std over n rollouts, 100 sqrt(p (1 - p) / n), as two seeds may
-    agree by chance) and the verdict: "below" or "above" the full model by more than the spread, or "within"."""
+    agree by chance) and the verdict: "below" or "above" the full model by more than the spread, or "within the spread"."""
     n = min(r["eval_episodes"] for r in full + other)
     (m0, s0), (m1, s1) = (mean_std([r["success"]["ensemble"][sub] for r in runs]) for runs in (full, other))
     p = (m0 + m1) / 200
     spread = max(s0, s1, 100 * (p * (1 - p) / n) ** 0.5)
-    return m0, m1, spread, "below" if m0 - m1 > spread else "above" if m1 - m0 > spread else "within"
+    return m0, m1, spread, "below" if m0 - m1 > spread else "above" if m1 - m0 > spread else "within the spread"
 
 
 def ablation_verdicts(cells, tasks, rows=TABLE2):
@@ -847,8 +847,7 @@ def ablation_verdicts(cells, tasks, rows=TABLE2):
         verdicts = []
         for sub in sim_aloha.SUBTASKS[task]:
             m0, m1, spread, verdict = against_full(full, ablated, sub)
-            verdicts.append(f"{sub} {m1:.0f} against {m0:.0f}, spread {spread:.0f}: "
-                            + ("within the spread" if verdict == "within" else verdict))
+            verdicts.append(f"{sub} {m1:.0f} against {m0:.0f}, spread {spread:.0f}: {verdict}")
         lines.append(f"- {VARIANT_LABELS[variant]}, {task}: " + "; ".join(verdicts))
     return lines + [""]
 
@@ -868,15 +867,17 @@ def grid_decision(cells, rows=GRID):
     lines = ["\n### The rule: the best mean over Table 1's coordination subtasks ("
              + ", ".join(f"{t} {s}" for t, s in COORDINATION) + "; temporal ensembling), none below today's by more "
              "than the spread; stage 2 takes stage 1's two best on slot_insertion insert\n"]
-    seeds = lambda t, v: cells.get((t, v), [])
-    slot = {v: mean_std([r["success"]["ensemble"]["insert"] for r in seeds("slot_insertion", v)])[0]
-            for v in rows if len(seeds("slot_insertion", v)) >= 2}
-    below, means = {}, {}
+    runs = lambda t, v: cells.get((t, v), [])  # a cell's result files, one a seed
+    ensembled = lambda t, v, sub: mean_std([r["success"]["ensemble"][sub] for r in runs(t, v)])[0]
+    slot = {v: ensembled("slot_insertion", v, "insert") for v in rows if len(runs("slot_insertion", v)) >= 2}
+    below, values = {}, {}  # per variant: the subtasks ruled out on; its COORDINATION means, once all are measured
     for v in rows:
-        below[v] = [f"{t} {s}" for t, s in COORDINATION if v != "interact" and min(
-            len(seeds(t, v)), len(seeds(t, "interact"))) >= 2 and against_full(seeds(t, "interact"), seeds(t, v), s)[3] == "below"]
-        if all(len(seeds(t, v)) >= 2 for t, _ in COORDINATION):
-            means[v] = [mean_std([r["success"]["ensemble"][s] for r in seeds(t, v)])[0] for t, s in COORDINATION]
+        below[v] = [f"{t} {s}" for t, s in COORDINATION
+                    if v != "interact" and min(len(runs(t, v)), len(runs(t, "interact"))) >= 2
+                    and against_full(runs(t, "interact"), runs(t, v), s)[3] == "below"]
+        if all(len(runs(t, v)) >= 2 for t, _ in COORDINATION):
+            values[v] = [ensembled(t, v, s) for t, s in COORDINATION]
+    score = {v: float(np.mean(m)) for v, m in values.items()}
     stage1 = [v for v in rows if v != "interact"]
     chosen = None
     if all(v in slot for v in stage1):
@@ -887,19 +888,19 @@ def grid_decision(cells, rows=GRID):
             what.append(f"ruled out, {', '.join(below[v])} below today's")
         elif chosen is not None and v in stage1 and v not in chosen:
             what.append("left at stage 1")
-        if v in means:
-            what.append(", ".join(f"{m:.0f}" for m in means[v]) + f": mean {np.mean(means[v]):.1f}")
+        if v in values:
+            what.append(", ".join(f"{m:.0f}" for m in values[v]) + f": mean {score[v]:.1f}")
         elif not below[v] and (v == "interact" or (chosen and v in chosen)):
-            what.append("needs 2 seeds on " + ", ".join(dict.fromkeys(t for t, _ in COORDINATION if len(seeds(t, v)) < 2)))
+            what.append("needs 2 seeds on " + ", ".join(dict.fromkeys(t for t, _ in COORDINATION if len(runs(t, v)) < 2)))
         lines.append(f"- {VARIANT_LABELS[v]}: " + "; ".join(what))
     finalists = ["interact"] + (chosen or [])
     if chosen is None:
         lines.append("\nNot decided: stage 1 is not complete.")
-    elif not all(v in means for v in finalists):
-        lines.append("\nNot decided: stage 2 needs cells of " + ", ".join(VARIANT_LABELS[v] for v in finalists if v not in means) + ".")
+    elif not all(v in score for v in finalists):
+        lines.append("\nNot decided: stage 2 needs cells of " + ", ".join(VARIANT_LABELS[v] for v in finalists if v not in score) + ".")
     else:
-        best = max(finalists, key=lambda v: np.mean(means[v]))
-        lines.append(f"\nAdopted by the rule: {VARIANT_LABELS[best]} (mean {np.mean(means[best]):.1f}).")
+        best = max(finalists, key=score.get)
+        lines.append(f"\nAdopted by the rule: {VARIANT_LABELS[best]} (mean {score[best]:.1f}).")
     return lines + [""]
 
 

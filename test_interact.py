@@ -1159,7 +1159,8 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     write_result(tmp_path, "transfer_cube", "act", 0, (80, 60, 40))
     write_result(tmp_path, "transfer_cube", "act", 1, (90, 70, 60), precision="bf16")
     write_result(tmp_path, "transfer_cube", "act", 2, (100, 80, 50), chunk=(10, 10, 10))
-    write_result(tmp_path, "peg_insertion", "interact", 0, (88, 70, 30))
+    write_result(tmp_path, "peg_insertion", "interact", 0, (88, 70, 30),
+                 config={"own_joint_dropout": 0.5, "own_joint_dropout_scope": "own_decoder"})
     write_result(tmp_path, "transfer_cube", "no_sync", 0, (98, 50, 60))
     write_result(tmp_path, "transfer_cube", "no_sync", 1, (96, 40, 66))
     for seed in (0, 1):  # two seeds that agree exactly: a std of 0 over seeds
@@ -1169,7 +1170,7 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     for seed, other_cls in ((0, 0.2), (1, 0.4)):  # Figure 2's across-episode phases, the arms' groups in two orders
         groups = {"other_cls": [other_cls, 0.1, 50], "visual_cls": [0.1, 0.1, 50], "visual": [0.7, 0.1, 50]}
         write_result(tmp_path, "transfer_cube", "interact", seed, (90, 80, 60 + 10 * seed), attention_phases={"to touch": {
-            "arm1": groups, "arm2": dict(reversed(groups.items()))}})
+            "arm1": groups, "arm2": dict(reversed(groups.items()))}}, config={"own_joint_dropout": 0.5})  # an old config
     figures = {}  # the plots, by file name: kept to be read instead of saved
     if importlib.util.find_spec("matplotlib"):
         import matplotlib.figure
@@ -1191,6 +1192,11 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     assert table_row(table2, "InterACT (no sync block), ours")[1:4] == ["97 ± 1 (2, fp32)", "45 ± 7 (2, fp32)", "63 ± 4 (2, fp32)"]
     assert table_row(table2, "InterACT (no sync block), paper")[1:4] == ["74", "54", "54"]
     assert ", recipe `paper`" not in table2  # no ablation on that recipe
+    # the full model's setting, per task, named from the cells' configs (one before the scope existed)
+    assert ("InterACT, the full model, in these cells: own-joint dropout 0.5, an arm hidden from its own decoder and "
+            "the CVAE's qpos token only (peg_insertion); own-joint dropout 0.5, an arm hidden from its decoder and its "
+            "CLS tokens, not yet from the CVAE's qpos token (trained before own_joint_dropout_scope existed) "
+            "(transfer_cube).") in table2
     # the claim checked per subtask against the full model's 90 ± 0 / 80 ± 0 / 65 ± 7: no sync's touch 97 ± 1 is
     # above it by more than the spread (the binomial std of 50 rollouts at 93.5%: 3.5), its lift 45 ± 7 below,
     # its transfer 63 ± 4 within; no CLS's lift 76 ± 0 is 4 below 80 ± 0, within the binomial std at 78% (5.9)

@@ -904,6 +904,32 @@ def grid_decision(cells, rows=GRID):
     return lines + [""]
 
 
+def joint_dropout_setting(config):
+    """How a cell's InterACT hid an arm's joint values in training (its config's own-joint dropout), in words."""
+    rate, scope = config.get("own_joint_dropout", 0.0), config.get("own_joint_dropout_scope")
+    if not rate:
+        return "no own-joint dropout"
+    where = {None: "from its decoder and its CLS tokens, not yet from the CVAE's qpos token (trained before "
+                   "own_joint_dropout_scope existed)",
+             "everywhere": "from its decoder, its CLS tokens and the CVAE's qpos token",
+             "own_decoder": "from its own decoder and the CVAE's qpos token only"}[scope]
+    return f"own-joint dropout {rate:g}, an arm hidden {where}"
+
+
+def full_model_setting(cells):
+    """A line naming the own-joint dropout of the full model's cells ("interact") in {(task, variant): runs}, the
+    tasks of each setting, or None where no cell records its config."""
+    tasks = {}
+    for (task, variant), runs in cells.items():
+        for r in runs:
+            if variant == "interact" and "config" in r:
+                tasks.setdefault(joint_dropout_setting(r["config"]), {})[task] = None
+    if not tasks:
+        return None
+    return ("InterACT, the full model, in these cells: "
+            + "; ".join(f"{setting} ({', '.join(ts)})" for setting, ts in tasks.items()) + ".\n")
+
+
 REGIMES = {"scripted": "scripted demonstrations (sim_aloha.scripted_policy: waypoints on a fixed clock)",
            "human": "human-like demonstrations (sim_aloha.HumanDemonstrator: coordination by watching)"}
 
@@ -934,6 +960,8 @@ def write_tables(results):
             kinds = sorted({(r["steps"], r["demos"], r["eval_episodes"]) for runs in mine.values() for r in runs})
             body.append(f"\n## {REGIMES[demonstrator].capitalize()}, recipe `{recipe}` ({RECIPES[recipe]}; steps, "
                         "demos, rollouts: " + ", ".join("/".join(map(str, k)) for k in kinds) + ")\n")
+            if setting := full_model_setting(mine):
+                body.append(setting)
             for mode in MODES:
                 body += [f"\n### {MODE_LABELS[mode]}\n", table_markdown(mine, rows, paper, mode, tasks), ""]
             if name != "table1":

@@ -836,11 +836,11 @@ def against_full(full, other, sub):
 
 def ablation_verdicts(cells, tasks, rows=TABLE2):
     """Table 2's claim per ablation, task and subtask (ensembled; every subtask, as a last one near 0 cannot show a
-    loss): below the full model by more than the spread (against_full; 2 seeds of each needed)."""
+    loss): below the full model, rows[0], by more than the spread (against_full; 2 seeds of each needed)."""
     lines = ["\n### Below the full model by more than the spread? (each subtask, temporal ensembling; the spread: "
              "the larger of the cells' std over seeds and one cell's binomial std over its rollouts)\n"]
     for variant, task in ((v, t) for v in rows[1:] for t in tasks if cells.get((t, v))):
-        full, ablated = (cells.get((task, v), []) for v in ("interact", variant))
+        full, ablated = (cells.get((task, v), []) for v in (rows[0], variant))
         if min(len(full), len(ablated)) < 2:
             lines.append(f"- {VARIANT_LABELS[variant]}, {task}: {len(ablated)} seed(s) against {len(full)}: needs 2 seeds of each")
             continue
@@ -859,7 +859,7 @@ COORDINATION = (("transfer_cube", "transfer"), ("peg_insertion", "contact"), ("p
 
 def grid_decision(cells, rows=GRID):
     """The grid's rule, fixed before its cells ran. Stage 1, Slot Insertion: of the variants of today's setting
-    ("interact") not ruled out, the two with the best insert rate go on to stage 2, the other tasks (one ruled out
+    (rows[0]) not ruled out, the two with the best insert rate go on to stage 2, the other tasks (one ruled out
     there gives its place to the next). Ruled out: a COORDINATION subtask (ensembled, 2 seeds of each) below
     today's by more than the spread (against_full). Of today's and the two, adopt the one with the best mean over
     the COORDINATION subtasks: one recipe for all three tasks. Lines for grid.md, ending with the decision or
@@ -867,18 +867,19 @@ def grid_decision(cells, rows=GRID):
     lines = ["\n### The rule: the best mean over Table 1's coordination subtasks ("
              + ", ".join(f"{t} {s}" for t, s in COORDINATION) + "; temporal ensembling), none below today's by more "
              "than the spread; stage 2 takes stage 1's two best on slot_insertion insert\n"]
+    today = rows[0]
     runs = lambda t, v: cells.get((t, v), [])  # a cell's result files, one a seed
     ensembled = lambda t, v, sub: mean_std([r["success"]["ensemble"][sub] for r in runs(t, v)])[0]
     slot = {v: ensembled("slot_insertion", v, "insert") for v in rows if len(runs("slot_insertion", v)) >= 2}
     below, values = {}, {}  # per variant: the subtasks ruled out on; its COORDINATION means, once all are measured
     for v in rows:
         below[v] = [f"{t} {s}" for t, s in COORDINATION
-                    if v != "interact" and min(len(runs(t, v)), len(runs(t, "interact"))) >= 2
-                    and against_full(runs(t, "interact"), runs(t, v), s)[3] == "below"]
+                    if v != today and min(len(runs(t, v)), len(runs(t, today))) >= 2
+                    and against_full(runs(t, today), runs(t, v), s)[3] == "below"]
         if all(len(runs(t, v)) >= 2 for t, _ in COORDINATION):
             values[v] = [ensembled(t, v, s) for t, s in COORDINATION]
     score = {v: float(np.mean(m)) for v, m in values.items()}
-    stage1 = [v for v in rows if v != "interact"]
+    stage1 = list(rows[1:])
     chosen = None
     if all(v in slot for v in stage1):
         chosen = sorted((v for v in stage1 if not below[v]), key=slot.get, reverse=True)[:2]
@@ -890,10 +891,10 @@ def grid_decision(cells, rows=GRID):
             what.append("left at stage 1")
         if v in values:
             what.append(", ".join(f"{m:.0f}" for m in values[v]) + f": mean {score[v]:.1f}")
-        elif not below[v] and (v == "interact" or (chosen and v in chosen)):
+        elif not below[v] and (v == today or (chosen and v in chosen)):
             what.append("needs 2 seeds on " + ", ".join(dict.fromkeys(t for t, _ in COORDINATION if len(runs(t, v)) < 2)))
         lines.append(f"- {VARIANT_LABELS[v]}: " + "; ".join(what))
-    finalists = ["interact"] + (chosen or [])
+    finalists = [today] + (chosen or [])
     if chosen is None:
         lines.append("\nNot decided: stage 1 is not complete.")
     elif not all(v in score for v in finalists):
@@ -916,13 +917,13 @@ def joint_dropout_setting(config):
     return f"own-joint dropout {rate:g}, an arm hidden {where}"
 
 
-def full_model_setting(cells):
-    """A line naming the own-joint dropout of the full model's cells ("interact") in {(task, variant): runs}, the
-    tasks of each setting, or None where no cell records its config."""
+def full_model_setting(cells, full="interact"):
+    """A line naming the own-joint dropout of the full model's cells (variant `full`) in {(task, variant): runs},
+    the tasks of each setting, or None where no cell records its config."""
     tasks = {}
     for (task, variant), runs in cells.items():
         for r in runs:
-            if variant == "interact" and "config" in r:
+            if variant == full and "config" in r:
                 tasks.setdefault(joint_dropout_setting(r["config"]), {})[task] = None
     if not tasks:
         return None
@@ -960,7 +961,7 @@ def write_tables(results):
             kinds = sorted({(r["steps"], r["demos"], r["eval_episodes"]) for runs in mine.values() for r in runs})
             body.append(f"\n## {REGIMES[demonstrator].capitalize()}, recipe `{recipe}` ({RECIPES[recipe]}; steps, "
                         "demos, rollouts: " + ", ".join("/".join(map(str, k)) for k in kinds) + ")\n")
-            if setting := full_model_setting(mine):
+            if setting := full_model_setting(mine, full=next(v for v in rows if v != "act")):  # its first InterACT row
                 body.append(setting)
             for mode in MODES:
                 body += [f"\n### {MODE_LABELS[mode]}\n", table_markdown(mine, rows, paper, mode, tasks), ""]

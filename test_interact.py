@@ -1376,11 +1376,15 @@ def test_each_variant_trains_its_model_a_plain_experiment_writes_under_runs_and_
                                         "recipe": r["recipe"], "sim_version": sim_aloha.TASK_VERSIONS[r["task"]],
                                         "precision": r["precision"]}), path
         precisions.setdefault((r["recipe"], r["task"]), set()).add(r["precision"])
-        if r["variant"] == "interact" or (r["variant"] == "act" and "config" in r):  # older ACT cells lack it
-            # the model they trained is the cpu preset, one call away
-            preset = InterACTConfig.preset("cpu").to_dict()  # fields added since default to what those cells ran
-            shared = [k for k in r["config"] if k in preset and k not in ("cameras", "image_size")]
-            assert "own_joint_dropout" in shared and {k: r["config"][k] for k in shared} == {k: preset[k] for k in shared}
+        if "config" in r:  # older ACT cells lack it
+            # the model a cell trained is the cpu preset with its variant's fields, one call away: so a cell whose
+            # setting the preset no longer is (an adopted change) must move to a variant that names it
+            preset = InterACTConfig.preset("cpu", **train_py.VARIANTS[r["variant"]][1]).to_dict()
+            # fields added since default to what those cells ran; an arm was hidden nearly everywhere before
+            # own_joint_dropout_scope existed (all but the CVAE's qpos token)
+            config = {"own_joint_dropout_scope": "everywhere", **r["config"]}
+            shared = [k for k in config if k in preset and k not in ("cameras", "image_size")]
+            assert "own_joint_dropout" in shared and {k: config[k] for k in shared} == {k: preset[k] for k in shared}, path
     assert all(len(p) == 1 for p in precisions.values()), precisions
 
 

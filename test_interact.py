@@ -1249,6 +1249,16 @@ def test_the_grid_rule_takes_stage_1s_best_two_and_adopts_by_the_coordination_me
     assert "Not decided: stage 2 needs cells of InterACT (1 CLS token a segment)." in grid  # the next takes its place
     cells("one_cls", transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10))  # 60, 50, 10, 60: mean 45
     assert "Adopted by the rule: InterACT (own-joint dropout 0.2) (mean 52.5)." in decision()
+    # two seeds 30 points apart on Peg contact (60 and 30 around today's 50, within the spread) are not yet a mean
+    write_result(tmp_path, "peg_insertion", "one_cls", 0, (80, 60, 10))
+    write_result(tmp_path, "peg_insertion", "one_cls", 1, (80, 30, 10))
+    grid = decision()
+    assert ("- InterACT (1 CLS token a segment): slot_insertion insert 60; needs a third seed on peg_insertion (2 seeds "
+            "more than 20 points apart)") in grid
+    assert "Not decided: stage 2 needs cells of InterACT (1 CLS token a segment)." in grid
+    write_result(tmp_path, "peg_insertion", "one_cls", 2, (80, 90, 10))  # contact 60: 60, 60, 10, 60
+    assert "- InterACT (1 CLS token a segment): slot_insertion insert 60; 60, 60, 10, 60: mean 47.5" in decision()
+    assert "Adopted by the rule: InterACT (own-joint dropout 0.2) (mean 52.5)." in decision()
     assert decision() in open(train_py.write_tables(str(tmp_path))["grid"]).read()  # grid.md ends with it
 
 

@@ -857,26 +857,37 @@ COORDINATION = (("transfer_cube", "transfer"), ("peg_insertion", "contact"), ("p
                 ("slot_insertion", "insert"))
 
 
+SEED_AGREEMENT = 20  # points: a cell whose two seeds differ by more on a subtask gets a third (README, Results)
+
+
+def needs_third_seed(runs, subtasks):
+    """Whether `runs` are two seeds that differ by more than SEED_AGREEMENT points on one of `subtasks` (ensembled)."""
+    return len(runs) == 2 and any(abs(runs[0]["success"]["ensemble"][s] - runs[1]["success"]["ensemble"][s])
+                                  > SEED_AGREEMENT for s in subtasks)
+
+
 def grid_decision(cells, rows=GRID):
     """The grid's rule, fixed before its cells ran. Stage 1, Slot Insertion: of the variants of today's setting
     (rows[0]) not ruled out, the two with the best insert rate go on to stage 2, the other tasks (one ruled out
     there gives its place to the next). Ruled out: a COORDINATION subtask (ensembled, 2 seeds of each) below
     today's by more than the spread (against_full). Of today's and the two, adopt the one with the best mean over
-    the COORDINATION subtasks: one recipe for all three tasks. Lines for grid.md, ending with the decision or
-    what it still waits for."""
+    the COORDINATION subtasks, each task's taken once its seeds agree (needs_third_seed): one recipe for all three
+    tasks. Lines for grid.md, ending with the decision or what it still waits for."""
     lines = ["\n### The rule: the best mean over Table 1's coordination subtasks ("
              + ", ".join(f"{t} {s}" for t, s in COORDINATION) + "; temporal ensembling), none below today's by more "
-             "than the spread; stage 2 takes stage 1's two best on slot_insertion insert\n"]
+             f"than the spread, a task's 2 seeds more than {SEED_AGREEMENT} points apart given a third first; stage 2 takes "
+             "stage 1's two best on slot_insertion insert\n"]
     today = rows[0]
     runs = lambda t, v: cells.get((t, v), [])  # a cell's result files, one a seed
     ensembled = lambda t, v, sub: mean_std([r["success"]["ensemble"][sub] for r in runs(t, v)])[0]
+    third = lambda t, v: needs_third_seed(runs(t, v), [s for task, s in COORDINATION if task == t])
     slot = {v: ensembled("slot_insertion", v, "insert") for v in rows if len(runs("slot_insertion", v)) >= 2}
     below, values = {}, {}  # per variant: the subtasks ruled out on; its COORDINATION means, once all are measured
     for v in rows:
         below[v] = [f"{t} {s}" for t, s in COORDINATION
                     if v != today and min(len(runs(t, v)), len(runs(t, today))) >= 2
                     and against_full(runs(t, today), runs(t, v), s)[3] == "below"]
-        if all(len(runs(t, v)) >= 2 for t, _ in COORDINATION):
+        if all(len(runs(t, v)) >= 2 and not third(t, v) for t, _ in COORDINATION):
             values[v] = [ensembled(t, v, s) for t, s in COORDINATION]
     score = {v: float(np.mean(m)) for v, m in values.items()}
     stage1 = list(rows[1:])
@@ -892,7 +903,10 @@ def grid_decision(cells, rows=GRID):
         if v in values:
             what.append(", ".join(f"{m:.0f}" for m in values[v]) + f": mean {score[v]:.1f}")
         elif not below[v] and (v == today or (chosen and v in chosen)):
-            what.append("needs 2 seeds on " + ", ".join(dict.fromkeys(t for t, _ in COORDINATION if len(runs(t, v)) < 2)))
+            few = dict.fromkeys(t for t, _ in COORDINATION if len(runs(t, v)) < 2)
+            apart = dict.fromkeys(t for t, _ in COORDINATION if third(t, v))
+            what += (["needs 2 seeds on " + ", ".join(few)] if few else []) + (
+                [f"needs a third seed on {', '.join(apart)} (2 seeds more than {SEED_AGREEMENT} points apart)"] if apart else [])
         lines.append(f"- {VARIANT_LABELS[v]}: " + "; ".join(what))
     finalists = [today] + (chosen or [])
     if chosen is None:

@@ -905,8 +905,10 @@ def grid_decision(cells, rows=GRID):
         elif not below[v] and (v == today or (chosen and v in chosen)):
             few = dict.fromkeys(t for t, _ in COORDINATION if len(runs(t, v)) < 2)
             apart = dict.fromkeys(t for t, _ in COORDINATION if third(t, v))
-            what += (["needs 2 seeds on " + ", ".join(few)] if few else []) + (
-                [f"needs a third seed on {', '.join(apart)} (2 seeds more than {SEED_AGREEMENT} points apart)"] if apart else [])
+            if few:
+                what.append("needs 2 seeds on " + ", ".join(few))
+            if apart:
+                what.append(f"needs a third seed on {', '.join(apart)} (2 seeds more than {SEED_AGREEMENT} points apart)")
         lines.append(f"- {VARIANT_LABELS[v]}: " + "; ".join(what))
     finalists = [today] + (chosen or [])
     if chosen is None:

@@ -1374,18 +1374,22 @@ def test_each_variant_trains_its_model_a_plain_experiment_writes_under_runs_and_
     tasks, variants, seeds, steps, recipe, results, out, demos, eval_episodes, smoke = asked[0][:10]
     assert results == os.path.join("runs", "results") and (recipe, smoke) == ("cpu", False)
     # `experiment --results results` continues the committed cells: each finished for the defaults, one precision a task
-    committed = sorted(glob.glob(os.path.join(train_py.HERE, "results", "*", "*", "*", "seed*.json")))
-    committed = [p for p in committed if p.split(os.sep)[-4] in train_py.RECIPES]
+    # (scripted cells under results/<recipe>/<task>/, human-like ones under results/<recipe>/human/<task>/)
+    committed = sorted(glob.glob(os.path.join(train_py.HERE, "results", "*", "*", "*", "seed*.json")) +
+                       glob.glob(os.path.join(train_py.HERE, "results", "*", "human", "*", "*", "seed*.json")))
+    committed = [p for p in committed if os.path.relpath(p, train_py.HERE).split(os.sep)[1] in train_py.RECIPES]
     assert len(committed) >= 4
     precisions = {}
     for path in committed:
+        with open(path) as f:
+            assert json.load(f)["demonstrator"] in sim_aloha.DEMONSTRATORS, path  # each file says its regime itself
         r = train_py.read_result(path)
         assert r["variant"] in train_py.VARIANTS and path == train_py.result_path(
-            os.path.join(train_py.HERE, "results"), r["recipe"], r["task"], r["variant"], r["seed"])
+            os.path.join(train_py.HERE, "results"), r["recipe"], r["task"], r["variant"], r["seed"], r["demonstrator"])
         assert train_py.finished(path, {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": "cpu",
                                         "recipe": r["recipe"], "sim_version": sim_aloha.TASK_VERSIONS[r["task"]],
                                         "precision": r["precision"]}), path
-        precisions.setdefault((r["recipe"], r["task"]), set()).add(r["precision"])
+        precisions.setdefault((r["recipe"], r["demonstrator"], r["task"]), set()).add(r["precision"])
         if "config" in r:  # older ACT cells lack it
             # the model a cell trained is the cpu preset with its variant's fields, one call away: so a cell whose
             # setting the preset no longer is (an adopted change) must move to a variant that names it

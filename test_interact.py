@@ -1373,11 +1373,11 @@ def test_each_variant_trains_its_model_a_plain_experiment_writes_under_runs_and_
     train_py.main(["experiment"])
     tasks, variants, seeds, steps, recipe, results, out, demos, eval_episodes, smoke = asked[0][:10]
     assert results == os.path.join("runs", "results") and (recipe, smoke) == ("cpu", False)
-    # `experiment --results results` continues the committed cells: each finished for the defaults, one precision a task
-    # (scripted cells under results/<recipe>/<task>/, human-like ones under results/<recipe>/human/<task>/)
-    committed = sorted(glob.glob(os.path.join(train_py.HERE, "results", "*", "*", "*", "seed*.json")) +
-                       glob.glob(os.path.join(train_py.HERE, "results", "*", "human", "*", "*", "seed*.json")))
-    committed = [p for p in committed if os.path.relpath(p, train_py.HERE).split(os.sep)[1] in train_py.RECIPES]
+    # `experiment --results results` continues the committed cells of both regimes: each finished for the defaults,
+    # one precision a regime and task
+    committed = sorted(p for recipe in train_py.RECIPES for demonstrator in sim_aloha.DEMONSTRATORS
+                       for p in glob.glob(train_py.result_path(os.path.join(train_py.HERE, "results"), recipe,
+                                                               "*", "*", "*", demonstrator)))
     assert len(committed) >= 4
     precisions = {}
     for path in committed:

@@ -1262,6 +1262,24 @@ def test_the_grid_rule_takes_stage_1s_best_two_and_adopts_by_the_coordination_me
     assert decision() in open(train_py.write_tables(str(tmp_path))["grid"]).read()  # grid.md ends with it
 
 
+def test_the_grid_rule_keeps_todays_setting_where_no_finalist_beats_it(tmp_path):
+    for variant, tasks in {  # ensembled subtasks per task; two seeds that agree
+            "interact": dict(transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10), slot_insertion=(100, 50)),  # 42.5
+            "no_joint_dropout": dict(slot_insertion=(100, 90), peg_insertion=(20, 10, 10)),  # ruled out on Peg contact
+            "weak_joint_dropout": dict(slot_insertion=(100, 50), transfer_cube=(90, 80, 60), peg_insertion=(80, 46, 10)),
+            "decoder_joint_dropout": dict(slot_insertion=(100, 45), transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10)),
+            "one_cls": dict(slot_insertion=(100, 44))}.items():  # the worst insert of stage 1: left there
+        for task, ensemble in tasks.items():
+            for seed in (0, 1):
+                write_result(tmp_path, task, variant, seed, ensemble)
+    cells = {(t, v): runs for (_, t, v), runs in train_py.load_results(str(tmp_path)).items()}
+    grid = "\n".join(train_py.grid_decision(cells))
+    assert "- InterACT (own-joint dropout 0.2): slot_insertion insert 50; 60, 46, 10, 50: mean 41.5" in grid
+    assert "- InterACT (an arm hidden from its own decoder only): slot_insertion insert 45; 60, 50, 10, 45: mean 41.2" in grid
+    assert "- InterACT (1 CLS token a segment): slot_insertion insert 44; left at stage 1" in grid
+    assert grid.rstrip().endswith("Kept by the rule: InterACT, today's setting (mean 42.5)."), grid
+
+
 def test_experiment_resumes_after_a_kill_and_refuses_a_result_of_other_settings(tmp_path, monkeypatch):
     results, out = str(tmp_path / "results"), str(tmp_path / "runs")
     monkeypatch.setattr(train_py, "fast_bf16", lambda: False)  # auto is fp32, as in the cells written here

@@ -917,7 +917,10 @@ def grid_decision(cells, rows=GRID):
         lines.append("\nNot decided: stage 2 needs cells of " + ", ".join(VARIANT_LABELS[v] for v in finalists if v not in score) + ".")
     else:
         best = max(finalists, key=score.get)
-        lines.append(f"\nAdopted by the rule: {VARIANT_LABELS[best]} (mean {score[best]:.1f}).")
+        if best == today:
+            lines.append(f"\nKept by the rule: {VARIANT_LABELS[today]}, today's setting (mean {score[today]:.1f}).")
+        else:
+            lines.append(f"\nAdopted by the rule: {VARIANT_LABELS[best]} (mean {score[best]:.1f}).")
     return lines + [""]
 
 

@@ -113,7 +113,9 @@ class InterACTConfig:
         is trained (learning rate, schedule) is train.py's recipe, not the model's config."""
         presets = {
             "paper": {},
-            # own-joint dropout 0.5: without it InterACT grasped the peg in 13% of rollouts against 61% (results/)
+            # own-joint dropout 0.5: without it InterACT grasped the peg in 13% of rollouts against 61%, though it
+            # inserted the beam in 88% against 55%; a grid of weaker and narrower forms (rate 0.2, an arm hidden
+            # from its own decoder only, 1 CLS token a segment) served the three tasks no better (results/grid.md)
             "cpu": dict(image_size=(120, 160), d_model=128, n_heads=4, dim_feedforward=512,
                         encoder_blocks=2, decoder_layers=2, sync_after=1, act_encoder_layers=2,
                         act_decoder_layers=2, cvae_encoder_layers=2, own_joint_dropout=0.5),

@@ -4,6 +4,7 @@ Every test asserts a property that could be false; all are deterministic on a CP
 """
 import dataclasses
 import errno
+import functools
 import glob
 import importlib.util
 import io
@@ -1214,15 +1215,20 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     assert all(len(c) == 1 for c in colours.values()) and len(colours) == (3 if figures else 0), colours
 
 
-def test_the_grid_rule_takes_stage_1s_best_two_and_adopts_by_the_coordination_mean(tmp_path):
-    def cells(variant, **tasks):  # two seeds that agree, per task
-        for task, ensemble in tasks.items():
-            for seed in (0, 1):
-                write_result(tmp_path, task, variant, seed, ensemble)
+def write_two_seeds(results, variant, **tasks):  # per task its ensembled subtasks, as two seeds that agree
+    for task, ensemble in tasks.items():
+        for seed in (0, 1):
+            write_result(results, task, variant, seed, ensemble)
 
-    def decision():  # what grid.md will say, without drawing every table's plots
-        cells = {(t, v): runs for (_, t, v), runs in train_py.load_results(str(tmp_path)).items()}
-        return "\n".join(train_py.grid_decision(cells))
+
+def grid_decision_text(results):  # what grid.md will say of the cells in results, without drawing every table's plots
+    cells = {(t, v): runs for (_, t, v), runs in train_py.load_results(str(results)).items()}
+    return "\n".join(train_py.grid_decision(cells))
+
+
+def test_the_grid_rule_takes_stage_1s_best_two_and_adopts_by_the_coordination_mean(tmp_path):
+    cells = functools.partial(write_two_seeds, tmp_path)
+    decision = functools.partial(grid_decision_text, tmp_path)
 
     # today's: coordination subtasks transfer 60, contact 50, insert 10, slot insert 50: mean 42.5
     cells("interact", transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10), slot_insertion=(100, 50))
@@ -1263,17 +1269,15 @@ def test_the_grid_rule_takes_stage_1s_best_two_and_adopts_by_the_coordination_me
 
 
 def test_the_grid_rule_keeps_todays_setting_where_no_finalist_beats_it(tmp_path):
-    for variant, tasks in {  # ensembled subtasks per task; two seeds that agree
-            "interact": dict(transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10), slot_insertion=(100, 50)),  # 42.5
-            "no_joint_dropout": dict(slot_insertion=(100, 90), peg_insertion=(20, 10, 10)),  # ruled out on Peg contact
-            "weak_joint_dropout": dict(slot_insertion=(100, 50), transfer_cube=(90, 80, 60), peg_insertion=(80, 46, 10)),
-            "decoder_joint_dropout": dict(slot_insertion=(100, 45), transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10)),
-            "one_cls": dict(slot_insertion=(100, 44))}.items():  # the worst insert of stage 1: left there
-        for task, ensemble in tasks.items():
-            for seed in (0, 1):
-                write_result(tmp_path, task, variant, seed, ensemble)
-    cells = {(t, v): runs for (_, t, v), runs in train_py.load_results(str(tmp_path)).items()}
-    grid = "\n".join(train_py.grid_decision(cells))
+    write_two_seeds(tmp_path, "interact", transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10),
+                    slot_insertion=(100, 50))  # mean 42.5
+    write_two_seeds(tmp_path, "no_joint_dropout", slot_insertion=(100, 90), peg_insertion=(20, 10, 10))  # out: Peg contact
+    write_two_seeds(tmp_path, "weak_joint_dropout", slot_insertion=(100, 50), transfer_cube=(90, 80, 60),
+                    peg_insertion=(80, 46, 10))
+    write_two_seeds(tmp_path, "decoder_joint_dropout", slot_insertion=(100, 45), transfer_cube=(90, 80, 60),
+                    peg_insertion=(80, 50, 10))
+    write_two_seeds(tmp_path, "one_cls", slot_insertion=(100, 44))  # the worst insert of stage 1: left there
+    grid = grid_decision_text(tmp_path)
     assert "- InterACT (own-joint dropout 0.2): slot_insertion insert 50; 60, 46, 10, 50: mean 41.5" in grid
     assert "- InterACT (an arm hidden from its own decoder only): slot_insertion insert 45; 60, 50, 10, 45: mean 41.2" in grid
     assert "- InterACT (1 CLS token a segment): slot_insertion insert 44; left at stage 1" in grid

@@ -1349,7 +1349,7 @@ def test_the_two_regimes_train_on_their_own_demonstrations_and_never_take_each_o
     train_py.experiment(demonstrator="scripted", **common)  # its own cell exists: nothing trained
     assert len(rollouts) == 2
     tables = open(os.path.join(results, "table1.md")).read()
-    scripted, human = tables.split("## Human-like demonstrations")
+    scripted, human = tables.split("## Human-like demonstrations (sim_aloha.HumanDemonstrator:")  # the class named as spelt
     assert "## Scripted demonstrations" in scripted and table_row(scripted, "ACT, ours")[1] == "1 (1, fp32)"
     assert table_row(human, "ACT, ours")[1] != "1 (1, fp32)"
     with pytest.raises(train_py.CommandError, match="demonstrator must be one of"):

@@ -950,8 +950,8 @@ def full_model_setting(cells, full="interact"):
             + "; ".join(f"{setting} ({', '.join(ts)})" for setting, ts in tasks.items()) + ".\n")
 
 
-REGIMES = {"scripted": "scripted demonstrations (sim_aloha.scripted_policy: waypoints on a fixed clock)",
-           "human": "human-like demonstrations (sim_aloha.HumanDemonstrator: coordination by watching)"}
+REGIMES = {"scripted": "Scripted demonstrations (sim_aloha.scripted_policy: waypoints on a fixed clock)",
+           "human": "Human-like demonstrations (sim_aloha.HumanDemonstrator: coordination by watching)"}
 
 
 def write_tables(results):
@@ -978,7 +978,7 @@ def write_tables(results):
             if not any(v in rows for _, v in mine):
                 continue
             kinds = sorted({(r["steps"], r["demos"], r["eval_episodes"]) for runs in mine.values() for r in runs})
-            body.append(f"\n## {REGIMES[demonstrator].capitalize()}, recipe `{recipe}` ({RECIPES[recipe]}; steps, "
+            body.append(f"\n## {REGIMES[demonstrator]}, recipe `{recipe}` ({RECIPES[recipe]}; steps, "
                         "demos, rollouts: " + ", ".join("/".join(map(str, k)) for k in kinds) + ")\n")
             if setting := full_model_setting(mine, full=next(v for v in rows if v != "act")):  # its first InterACT row
                 body.append(setting)

@@ -1215,6 +1215,40 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     assert all(len(c) == 1 for c in colours.values()) and len(colours) == (3 if figures else 0), colours
 
 
+def test_the_claim_table_sets_interact_against_act_in_each_regime(tmp_path):
+    human = {"demonstrator": "human"}
+    for seed, (act, interact) in enumerate((((60, 40, 80), (70, 60, 92)), ((60, 44, 84), (70, 60, 90)))):
+        write_result(tmp_path, "transfer_cube", "act", seed, act)  # transfer 82 ± 3 against 91 ± 1: beyond the spread
+        write_result(tmp_path, "transfer_cube", "interact", seed, interact)
+        write_result(tmp_path, "peg_insertion", "act", seed, (80, (50, 56)[seed], 20))
+        write_result(tmp_path, "peg_insertion", "interact", seed, (80, 50, 20))  # contact 50 against 53: within
+        write_result(tmp_path, "slot_insertion", "act", seed, (100, (10, 40)[seed]))  # 30 apart: a third seed due
+        write_result(tmp_path, "slot_insertion", "interact", seed, (100, 30))
+    write_result(tmp_path, "transfer_cube", "act", 0, (90, 50, 40), **human)
+    write_result(tmp_path, "transfer_cube", "interact", 0, (90, 50, 30), **human)
+    text = open(train_py.write_tables(str(tmp_path))["table1"]).read()
+    claim = text.split("## The paper's claim")[1].split("\n## ")[0]
+    assert table_row(claim, "transfer_cube transfer")[1:] == ["82 ± 3 (2)", "91 ± 1 (2)", "≥, by more than the spread",
+                                                              "40 (1)", "30 (1)", "below (1 seed: no spread)", "50 / 82"]
+    assert table_row(claim, "peg_insertion contact")[3] == "below, within the spread"
+    assert table_row(claim, "peg_insertion insert")[3] == "≥"  # equal means: the claim's ≥ holds
+    assert table_row(claim, "slot_insertion insert")[3].startswith("≥ (a third seed due")
+    assert "- Scripted demonstrations: the claim fails: InterACT is below ACT on peg_insertion contact." in claim
+    assert ("- Human-like demonstrations: not measured yet: peg_insertion contact, peg_insertion insert, "
+            "slot_insertion insert still lack a cell of ACT or of InterACT.") in claim
+    assert "transfer_cube touch 60 -> 90; transfer_cube lift 42 -> 50; transfer_cube transfer 82 -> 40." in claim
+    assert "peg_insertion grasp" not in claim.split("- ACT from")[1]  # only subtasks measured in both regimes
+
+
+def test_the_readmes_table1_is_the_committed_claim_table():
+    text = open(os.path.join(train_py.HERE, "results", "table1.md")).read()
+    claim = text.split("## The paper's claim")[1].split("\n## ")[0]
+    rows = [l for l in claim.splitlines() if l.startswith("| ") and not l.startswith("| task")]
+    readme = open(os.path.join(train_py.HERE, "README.md")).read()
+    assert len(rows) == len(train_py.COORDINATION)
+    assert [r for r in rows if r not in readme] == []  # each row as results/table1.md builds it from the result files
+
+
 def write_two_seeds(results, variant, **tasks):  # per task its ensembled subtasks, as two seeds that agree
     for task, ensemble in tasks.items():
         for seed in (0, 1):

@@ -924,6 +924,62 @@ def grid_decision(cells, rows=GRID):
     return lines + [""]
 
 
+def claim_lines(regimes, recipe="cpu"):
+    """The paper's claim, InterACT >= ACT on the mean of every COORDINATION subtask (ensembled), in each regime of
+    `regimes` ({demonstrator: {(recipe, task, variant): runs}}): a table of both policies' mean ± std over seeds in
+    both regimes beside the paper's human-data figures, a verdict per regime (against_full gives the spread), and how
+    far ACT falls from its scripted scores on human-like demonstrations, which tells whether the regime is the paper's."""
+    runs = lambda d, t, v: regimes.get(d, {}).get((recipe, t, v), [])
+    ensembled = lambda d, t, v, sub: mean_std([r["success"]["ensemble"][sub] for r in runs(d, t, v)])
+    def cell(d, t, v, sub):
+        if not runs(d, t, v):
+            return "–"
+        m, s = ensembled(d, t, v, sub)
+        return f"{m:.0f} ± {s:.0f} ({len(runs(d, t, v))})" if len(runs(d, t, v)) > 1 else f"{m:.0f} (1)"
+    def verdict(d, t, sub):
+        act, interact = runs(d, t, "act"), runs(d, t, "interact")
+        if not act or not interact:
+            return "–"
+        m_act, m_interact = ensembled(d, t, "act", sub)[0], ensembled(d, t, "interact", sub)[0]
+        if min(len(act), len(interact)) < 2:
+            return ("≥" if m_interact >= m_act else "below") + " (1 seed: no spread)"
+        if any(needs_third_seed(rs, [sub]) for rs in (act, interact)):
+            return ("≥" if m_interact >= m_act else "below") + f" (a third seed due: 2 more than {SEED_AGREEMENT} apart)"
+        where = against_full(act, interact, sub)[3]
+        return "≥" + (", by more than the spread" if where == "above" else "") if m_interact >= m_act else \
+            "below, " + ("by more than the spread" if where == "below" else "within the spread")
+    head = ["task subtask"] + [f"{REGIME_NAMES[d]}: {v}" for d in sim_aloha.DEMONSTRATORS for v in ("ACT", "InterACT", "InterACT ≥ ACT?")]
+    lines = ["\n## The paper's claim in both regimes: InterACT ≥ ACT on every coordination subtask\n",
+             f"Temporal ensembling, recipe `{recipe}`: mean ± std over training seeds (their count); the verdict sets "
+             "InterACT's mean against ACT's, and where each has 2 seeds, the gap against the spread (the larger of "
+             "the cells' std over seeds and one cell's binomial std over its rollouts). The paper's figures are on "
+             "human demonstrations.\n",
+             "| " + " | ".join(head) + " | paper: ACT / InterACT |", "|---" * (len(head) + 1) + "|"]
+    for t, sub in COORDINATION:
+        i = sim_aloha.SUBTASKS[t].index(sub)
+        row = [f"{t} {sub}"] + [x for d in sim_aloha.DEMONSTRATORS
+                                for x in (cell(d, t, "act", sub), cell(d, t, "interact", sub), verdict(d, t, sub))]
+        lines.append("| " + " | ".join(row) + f" | {PAPER_TABLE1['act'][t][i]} / {PAPER_TABLE1['interact'][t][i]} |")
+    lines.append("")
+    for d in sim_aloha.DEMONSTRATORS:
+        verdicts = [verdict(d, t, sub) for t, sub in COORDINATION]
+        which = lambda start: ", ".join(f"{t} {sub}" for (t, sub), v in zip(COORDINATION, verdicts) if v.startswith(start))
+        if any(v == "–" for v in verdicts):
+            answer = f"not measured yet: {which('–')} still lack a cell of ACT or of InterACT"
+        elif all(v.startswith("≥") for v in verdicts):
+            answer = "the claim holds"
+        else:
+            answer = f"the claim fails: InterACT is below ACT on {which('below')}"
+        lines.append(f"- {REGIME_NAMES[d].capitalize()} demonstrations: {answer}.")
+    falls = [f"{t} {sub} {ensembled('scripted', t, 'act', sub)[0]:.0f} -> {ensembled('human', t, 'act', sub)[0]:.0f}"
+             for t in sim_aloha.TASKS for sub in sim_aloha.SUBTASKS[t] if runs("scripted", t, "act") and runs("human", t, "act")]
+    if falls:
+        lines.append("- ACT from scripted to human-like demonstrations, every subtask measured in both (the paper's "
+                     "human-data ACT: " + "; ".join(f"{t} " + "/".join(map(str, PAPER_TABLE1["act"][t])) for t in sim_aloha.TASKS)
+                     + "): " + "; ".join(falls) + ".")
+    return lines + [""]
+
+
 def joint_dropout_setting(config):
     """How a cell's InterACT hid an arm's joint values in training (its config's own-joint dropout), in words."""
     rate, scope = config.get("own_joint_dropout", 0.0), config.get("own_joint_dropout_scope")
@@ -952,6 +1008,7 @@ def full_model_setting(cells, full="interact"):
 
 REGIMES = {"scripted": "Scripted demonstrations (sim_aloha.scripted_policy: waypoints on a fixed clock)",
            "human": "Human-like demonstrations (sim_aloha.HumanDemonstrator: coordination by watching)"}
+REGIME_NAMES = {"scripted": "scripted", "human": "human-like"}
 
 
 def write_tables(results):
@@ -973,6 +1030,8 @@ def write_tables(results):
             ("grid", GRID, {}, "The own-joint dropout grid: InterACT's recipe against its variants")):
         body = [f"# {title} (built by `python train.py experiment` from {shown}/<recipe>/[human/]<task>/<variant>/"
                 "seed*.json)\n", intro]
+        if name == "table1":
+            body += claim_lines(regimes)
         for (demonstrator, cells), recipe in ((c, r) for c in regimes.items() for r in RECIPES):
             mine = {(t, v): runs for (rc, t, v), runs in cells.items() if rc == recipe}
             if not any(v in rows for _, v in mine):

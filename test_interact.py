@@ -1172,6 +1172,8 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
         groups = {"other_cls": [other_cls, 0.1, 50], "visual_cls": [0.1, 0.1, 50], "visual": [0.7, 0.1, 50]}
         write_result(tmp_path, "transfer_cube", "interact", seed, (90, 80, 60 + 10 * seed), attention_phases={"to touch": {
             "arm1": groups, "arm2": dict(reversed(groups.items()))}}, config={"own_joint_dropout": 0.5})  # an old config
+    write_result(tmp_path, "transfer_cube", "interact", 0, (90, 80, 60), demonstrator="human", attention_phases={
+        "to touch": {"arm1": {**groups, "other_cls": [0.9, 0.1, 50]}, "arm2": groups}})  # its regime's Figure 2 alone
     figures = {}  # the plots, by file name: kept to be read instead of saved
     if importlib.util.find_spec("matplotlib"):
         import matplotlib.figure
@@ -1209,6 +1211,8 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     assert ("table2.png" in figures) == (importlib.util.find_spec("matplotlib") is not None)  # its plot
     figure2 = open(paths["figure2"]).read()  # other_cls (0.2 + 0.4) / 2, CLS tokens in all 0.3 + 0.1
     assert "| transfer_cube | to touch | 0.40 ± 0.14 | 0.40 ± 0.14 | 2 / 100 |" in figure2
+    assert "| transfer_cube | to touch | 1.00 ± 0.14 | 0.50 ± 0.14 | 1 / 50 |" in open(paths["figure2_human"]).read()
+    assert ("figure2_human.png" in figures) == ("figure2.png" in figures)
     colours = {}  # each group's line colour in every panel of figure2.png
     for bars in (bars for ax in (figures["figure2.png"].axes if figures else ()) for bars in ax.containers):
         colours.setdefault(bars.get_label(), set()).add(bars.lines[0].get_color())

@@ -1056,15 +1056,17 @@ def write_tables(results):
                  os.path.join(results, "table2.png"), TABLE2, PAPER_TABLE2)
     if regimes["human"]:
         plot_success(regimes["human"], tasks, os.path.join(results, "table1_human.png"), ("act", "interact"), PAPER_TABLE1)
-    figure2 = write_figure2(cells, tasks, results)
-    return {**paths, **({"figure2": figure2} if figure2 else {})}
+    for demonstrator, name in (("scripted", "figure2"), ("human", "figure2_human")):
+        if figure2 := write_figure2(regimes[demonstrator], tasks, results, name=name, demonstrator=demonstrator):
+            paths[name] = figure2
+    return paths
 
 
-def write_figure2(cells, tasks, results, recipe="cpu"):
-    """Figure 2 across episodes, from the attention_phases of the InterACT cells of `recipe`: <results>/figure2.md,
-    each arm decoder's share on the CLS tokens (the other arm's and the visual ones) in each phase, mean over
-    seeds of the per-seed means, ± the mean within-seed std across rollouts; and, with matplotlib,
-    figure2.png with every memory group. Returns the table's path, or None without such cells."""
+def write_figure2(cells, tasks, results, recipe="cpu", name="figure2", demonstrator="scripted"):
+    """Figure 2 across episodes, from the attention_phases of the InterACT cells of `recipe` on one regime's
+    demonstrations: <results>/<name>.md, each arm decoder's share on the CLS tokens (the other arm's and the visual
+    ones) in each phase, mean over seeds of the per-seed means, ± the mean within-seed std across rollouts; and,
+    with matplotlib, <name>.png with every memory group. Returns the table's path, or None without such cells."""
     rows, figure = [], {}
     for task in tasks:
         runs = [r for r in cells.get((recipe, task, "interact"), []) if "attention_phases" in r]
@@ -1083,15 +1085,16 @@ def write_figure2(cells, tasks, results, recipe="cpu"):
             rows.append(f"| {task} | {phase} | {line[0]} | {line[1]} | {len(runs)} / {n} |")
     if not rows:
         return None
-    path = os.path.join(results, "figure2.md")
-    body = ["# Figure 2 across episodes (built by `python train.py experiment` from the InterACT cells' attention_phases)\n",
+    path = os.path.join(results, f"{name}.md")
+    body = ["# Figure 2 across episodes (built by `python train.py experiment` from the InterACT cells' attention_phases), "
+            f"{REGIME_NAMES[demonstrator]} demonstrations\n",
             f"Each arm decoder's cross-attention share on the CLS tokens (the other arm's and the visual ones), recipe "
             f"`{recipe}`, temporal ensembling: within each phase of each rollout the mean over steps, layers and "
             "queries; then the mean over the rollouts of a seed, and over seeds. ± is the spread across rollouts "
             "(within a seed, averaged over seeds). A phase runs from one subtask reached to the next.\n",
             "| task | phase | arm1 (left) decoder | arm2 (right) decoder | seeds / rollouts |", "|---|---|---|---|---|", *rows, ""]
     atomic_save("\n".join(body).encode(), path, save=_write_bytes)
-    plt = pyplot(f"{path} written; figure2.png")
+    plt = pyplot(f"{path} written; {name}.png")
     if plt is not None:
         fig, axes = plt.subplots(len(figure), 2, figsize=(9, 2.8 * len(figure)), squeeze=False)
         for (task, (runs, phases)), row in zip(figure.items(), axes):
@@ -1110,8 +1113,9 @@ def write_figure2(cells, tasks, results, recipe="cpu"):
                 ax.set_title(f"{task}: {arm} ({'left' if arm == 'arm1' else 'right'}) decoder", fontsize=9)
             row[0].set_ylabel("attention share")
         axes[0][1].legend(fontsize=7)
+        fig.suptitle(f"{REGIME_NAMES[demonstrator]} demonstrations", fontsize=10)
         fig.tight_layout()
-        fig.savefig(os.path.join(results, "figure2.png"), dpi=100)
+        fig.savefig(os.path.join(results, f"{name}.png"), dpi=100)
         plt.close(fig)
     return path
 

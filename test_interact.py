@@ -1237,11 +1237,18 @@ def test_the_claim_table_sets_interact_against_act_in_each_regime(tmp_path):
     assert table_row(claim, "peg_insertion contact")[3] == "below, within the spread"
     assert table_row(claim, "peg_insertion insert")[3] == "≥"  # equal means: the claim's ≥ holds
     assert table_row(claim, "slot_insertion insert")[3].startswith("≥ (a third seed due")
-    assert "- Scripted demonstrations: the claim fails: InterACT is below ACT on peg_insertion contact." in claim
-    assert ("- Human-like demonstrations: not measured yet: peg_insertion contact, peg_insertion insert, "
-            "slot_insertion insert still lack a cell of ACT or of InterACT.") in claim
+    assert ("- Scripted demonstrations: not decided yet: slot_insertion insert still needs 2 seeds of each policy (3 "
+            "where two are more than 20 apart).") in claim
+    assert ("- Human-like demonstrations: not decided yet: transfer_cube transfer, peg_insertion contact, "
+            "peg_insertion insert, slot_insertion insert still need 2 seeds of each policy (3 where two are more "
+            "than 20 apart).") in claim
     assert "transfer_cube touch 60 -> 90; transfer_cube lift 42 -> 50; transfer_cube transfer 82 -> 40." in claim
     assert "peg_insertion grasp" not in claim.split("- ACT from")[1]  # only subtasks measured in both regimes
+    write_result(tmp_path, "slot_insertion", "act", 2, (100, 25))  # the third seed: ACT 25 ± 15 against 30 ± 0
+    text = open(train_py.write_tables(str(tmp_path))["table1"]).read()
+    claim = text.split("## The paper's claim")[1].split("\n## ")[0]
+    assert table_row(claim, "slot_insertion insert")[1:4] == ["25 ± 15 (3)", "30 ± 0 (2)", "≥"]
+    assert "- Scripted demonstrations: the claim fails: InterACT is below ACT on peg_insertion contact." in claim
 
 
 def test_the_readmes_table1_is_the_committed_claim_table():

@@ -936,18 +936,18 @@ def claim_lines(regimes, recipe="cpu"):
             return "–"
         m, s = ensembled(d, t, v, sub)
         return f"{m:.0f} ± {s:.0f} ({len(runs(d, t, v))})" if len(runs(d, t, v)) > 1 else f"{m:.0f} (1)"
-    def verdict(d, t, sub):
+    def verdict(d, t, sub):  # InterACT's mean against ACT's; then the gap against the spread, once it can be judged
         act, interact = runs(d, t, "act"), runs(d, t, "interact")
         if not act or not interact:
             return "–"
-        m_act, m_interact = ensembled(d, t, "act", sub)[0], ensembled(d, t, "interact", sub)[0]
+        holds = "≥" if ensembled(d, t, "interact", sub)[0] >= ensembled(d, t, "act", sub)[0] else "below"
         if min(len(act), len(interact)) < 2:
-            return ("≥" if m_interact >= m_act else "below") + " (1 seed: no spread)"
+            return f"{holds} (1 seed: no spread)"
         if any(needs_third_seed(rs, [sub]) for rs in (act, interact)):
-            return ("≥" if m_interact >= m_act else "below") + f" (a third seed due: 2 more than {SEED_AGREEMENT} apart)"
-        where = against_full(act, interact, sub)[3]
-        return "≥" + (", by more than the spread" if where == "above" else "") if m_interact >= m_act else \
-            "below, " + ("by more than the spread" if where == "below" else "within the spread")
+            return f"{holds} (a third seed due: 2 more than {SEED_AGREEMENT} apart)"
+        if against_full(act, interact, sub)[3] != "within the spread":  # InterACT above or below ACT beyond it
+            return f"{holds}, by more than the spread"
+        return "below, within the spread" if holds == "below" else holds
     head = ["task subtask"] + [f"{REGIME_NAMES[d]}: {v}" for d in sim_aloha.DEMONSTRATORS for v in ("ACT", "InterACT", "InterACT ≥ ACT?")]
     lines = ["\n## The paper's claim in both regimes: InterACT ≥ ACT on every coordination subtask\n",
              f"Temporal ensembling, recipe `{recipe}`: mean ± std over training seeds (their count); the verdict sets "
@@ -963,13 +963,14 @@ def claim_lines(regimes, recipe="cpu"):
     lines.append("")
     for d in sim_aloha.DEMONSTRATORS:
         verdicts = [verdict(d, t, sub) for t, sub in COORDINATION]
-        which = lambda start: ", ".join(f"{t} {sub}" for (t, sub), v in zip(COORDINATION, verdicts) if v.startswith(start))
-        if any(v == "–" for v in verdicts):
-            answer = f"not measured yet: {which('–')} still lack a cell of ACT or of InterACT"
+        which = lambda keep: ", ".join(f"{t} {sub}" for (t, sub), v in zip(COORDINATION, verdicts) if keep(v))
+        if pending := which(lambda v: v == "–" or "(" in v):  # no cell, or seeds too few to judge
+            answer = (f"not decided yet: {pending} still need{'s' if ', ' not in pending else ''} 2 seeds of each "
+                      f"policy (3 where two are more than {SEED_AGREEMENT} apart)")
         elif all(v.startswith("≥") for v in verdicts):
             answer = "the claim holds"
         else:
-            answer = f"the claim fails: InterACT is below ACT on {which('below')}"
+            answer = f"the claim fails: InterACT is below ACT on {which(lambda v: v.startswith('below'))}"
         lines.append(f"- {REGIME_NAMES[d].capitalize()} demonstrations: {answer}.")
     falls = [f"{t} {sub} {ensembled('scripted', t, 'act', sub)[0]:.0f} -> {ensembled('human', t, 'act', sub)[0]:.0f}"
              for t in sim_aloha.TASKS for sub in sim_aloha.SUBTASKS[t] if runs("scripted", t, "act") and runs("human", t, "act")]

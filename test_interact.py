@@ -1212,6 +1212,7 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     figure2 = open(paths["figure2"]).read()  # other_cls (0.2 + 0.4) / 2, CLS tokens in all 0.3 + 0.1
     assert "| transfer_cube | to touch | 0.40 ± 0.14 | 0.40 ± 0.14 | 2 / 100 |" in figure2
     assert "| transfer_cube | to touch | 1.00 ± 0.14 | 0.50 ± 0.14 | 1 / 50 |" in open(paths["figure2_human"]).read()
+    assert "Human-like" not in table2 and "Human-like" in open(paths["table1"]).read()  # no ablation of that regime
     assert ("figure2_human.png" in figures) == ("figure2.png" in figures)
     colours = {}  # each group's line colour in every panel of figure2.png
     for bars in (bars for ax in (figures["figure2.png"].axes if figures else ()) for bars in ax.containers):

@@ -1035,7 +1035,7 @@ def write_tables(results):
             body += claim_lines(regimes)
         for (demonstrator, cells), recipe in ((c, r) for c in regimes.items() for r in RECIPES):
             mine = {(t, v): runs for (rc, t, v), runs in cells.items() if rc == recipe}
-            if not any(v in rows for _, v in mine):
+            if not any(v in (rows if name == "table1" else rows[1:]) for _, v in mine):  # Table 2, the grid: a variant
                 continue
             kinds = sorted({(r["steps"], r["demos"], r["eval_episodes"]) for runs in mine.values() for r in runs})
             body.append(f"\n## {REGIMES[demonstrator]}, recipe `{recipe}` ({RECIPES[recipe]}; steps, "

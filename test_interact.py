@@ -1214,6 +1214,8 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     assert "| transfer_cube | to touch | 1.00 ± 0.14 | 0.50 ± 0.14 | 1 / 50 |" in open(paths["figure2_human"]).read()
     assert "Human-like" not in table2 and "Human-like" in open(paths["table1"]).read()  # no ablation of that regime
     assert ("figure2_human.png" in figures) == ("figure2.png" in figures)
+    for name, regime in (("table1.png", "scripted"), ("table1_human.png", "human-like"), ("figure2_human.png", "human-like")):
+        assert name not in figures or figures[name]._suptitle.get_text() == f"{regime} demonstrations"  # each plot names its regime
     colours = {}  # each group's line colour in every panel of figure2.png
     for bars in (bars for ax in (figures["figure2.png"].axes if figures else ()) for bars in ax.containers):
         colours.setdefault(bars.get_label(), set()).add(bars.lines[0].get_color())

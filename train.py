@@ -1056,7 +1056,8 @@ def write_tables(results):
     plot_success(cells, [t for t in tasks if any(k[0] == "cpu" and k[1] == t and k[2] in TABLE2[1:] for k in cells)],
                  os.path.join(results, "table2.png"), TABLE2, PAPER_TABLE2)
     if regimes["human"]:
-        plot_success(regimes["human"], tasks, os.path.join(results, "table1_human.png"), ("act", "interact"), PAPER_TABLE1)
+        plot_success(regimes["human"], tasks, os.path.join(results, "table1_human.png"), ("act", "interact"), PAPER_TABLE1,
+                     demonstrator="human")
     for demonstrator, name in (("scripted", "figure2"), ("human", "figure2_human")):
         if figure2 := write_figure2(regimes[demonstrator], tasks, results, name=name, demonstrator=demonstrator):
             paths[name] = figure2
@@ -1121,7 +1122,7 @@ def write_figure2(cells, tasks, results, recipe="cpu", name="figure2", demonstra
     return path
 
 
-def plot_success(cells, tasks, path, variants, paper, recipe="cpu"):
+def plot_success(cells, tasks, path, variants, paper, recipe="cpu", demonstrator="scripted"):
     """A table as bars: per task and subtask, each variant on `recipe` (mean, the seeds' spread as error bars
     and each seed as a dot), the paper's figure as a hatched bar beside it; temporal ensembling."""
     plt = pyplot(f"the tables are written; the plot {path}")
@@ -1149,6 +1150,7 @@ def plot_success(cells, tasks, path, variants, paper, recipe="cpu"):
         ax.set_title(task.replace("_", " "), fontsize=10)
     axes[0][0].set_ylabel("success (%), temporal ensembling")
     legend = {label: handle for ax in axes[0] for handle, label in zip(*ax.get_legend_handles_labels())}
+    fig.suptitle(f"{REGIME_NAMES[demonstrator]} demonstrations", fontsize=10)
     fig.tight_layout()
     fig.legend(legend.values(), legend.keys(), loc="upper center", bbox_to_anchor=(0.5, 0.02), fontsize=8,
                ncol=4 if len(variants) < 3 else 2, frameon=False)

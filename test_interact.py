@@ -1222,6 +1222,10 @@ def test_tables_are_built_from_result_files(tmp_path, monkeypatch):
     assert all(len(c) == 1 for c in colours.values()) and len(colours) == (3 if figures else 0), colours
 
 
+def claim_section(table1):  # the section of table1.md that sets the paper's claim against both regimes
+    return table1.split("## The paper's claim")[1].split("\n## ")[0]
+
+
 def test_the_claim_table_sets_interact_against_act_in_each_regime(tmp_path):
     human = {"demonstrator": "human"}
     for seed, (act, interact) in enumerate((((60, 40, 80), (70, 60, 92)), ((60, 44, 84), (70, 60, 90)))):
@@ -1233,8 +1237,7 @@ def test_the_claim_table_sets_interact_against_act_in_each_regime(tmp_path):
         write_result(tmp_path, "slot_insertion", "interact", seed, (100, 30))
     write_result(tmp_path, "transfer_cube", "act", 0, (90, 50, 40), **human)
     write_result(tmp_path, "transfer_cube", "interact", 0, (90, 50, 30), **human)
-    text = open(train_py.write_tables(str(tmp_path))["table1"]).read()
-    claim = text.split("## The paper's claim")[1].split("\n## ")[0]
+    claim = claim_section(open(train_py.write_tables(str(tmp_path))["table1"]).read())
     assert table_row(claim, "transfer_cube transfer")[1:] == ["82 ± 3 (2)", "91 ± 1 (2)", "≥, by more than the spread",
                                                               "40 (1)", "30 (1)", "below (1 seed: no spread)", "50 / 82"]
     assert table_row(claim, "peg_insertion contact")[3] == "below, within the spread"
@@ -1248,15 +1251,13 @@ def test_the_claim_table_sets_interact_against_act_in_each_regime(tmp_path):
     assert "transfer_cube touch 60 -> 90; transfer_cube lift 42 -> 50; transfer_cube transfer 82 -> 40." in claim
     assert "peg_insertion grasp" not in claim.split("- ACT from")[1]  # only subtasks measured in both regimes
     write_result(tmp_path, "slot_insertion", "act", 2, (100, 25))  # the third seed: ACT 25 ± 15 against 30 ± 0
-    text = open(train_py.write_tables(str(tmp_path))["table1"]).read()
-    claim = text.split("## The paper's claim")[1].split("\n## ")[0]
+    claim = claim_section(open(train_py.write_tables(str(tmp_path))["table1"]).read())
     assert table_row(claim, "slot_insertion insert")[1:4] == ["25 ± 15 (3)", "30 ± 0 (2)", "≥"]
     assert "- Scripted demonstrations: the claim fails: InterACT is below ACT on peg_insertion contact." in claim
 
 
 def test_the_readmes_table1_is_the_committed_claim_table():
-    text = open(os.path.join(train_py.HERE, "results", "table1.md")).read()
-    claim = text.split("## The paper's claim")[1].split("\n## ")[0]
+    claim = claim_section(open(os.path.join(train_py.HERE, "results", "table1.md")).read())
     rows = [l for l in claim.splitlines() if l.startswith("| ") and not l.startswith("| task")]
     readme = open(os.path.join(train_py.HERE, "README.md")).read()
     assert len(rows) == len(train_py.COORDINATION)

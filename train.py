@@ -1007,9 +1007,9 @@ def full_model_setting(cells, full="interact"):
             + "; ".join(f"{setting} ({', '.join(ts)})" for setting, ts in tasks.items()) + ".\n")
 
 
-REGIMES = {"scripted": "Scripted demonstrations (sim_aloha.scripted_policy: waypoints on a fixed clock)",
-           "human": "Human-like demonstrations (sim_aloha.HumanDemonstrator: coordination by watching)"}
 REGIME_NAMES = {"scripted": "scripted", "human": "human-like"}
+REGIMES = {"scripted": "sim_aloha.scripted_policy: waypoints on a fixed clock",  # what each regime's demonstrator is
+           "human": "sim_aloha.HumanDemonstrator: coordination by watching"}
 
 
 def write_tables(results):
@@ -1038,8 +1038,8 @@ def write_tables(results):
             if not any(v in (rows if name == "table1" else rows[1:]) for _, v in mine):  # Table 2, the grid: a variant
                 continue
             kinds = sorted({(r["steps"], r["demos"], r["eval_episodes"]) for runs in mine.values() for r in runs})
-            body.append(f"\n## {REGIMES[demonstrator]}, recipe `{recipe}` ({RECIPES[recipe]}; steps, "
-                        "demos, rollouts: " + ", ".join("/".join(map(str, k)) for k in kinds) + ")\n")
+            body.append(f"\n## {REGIME_NAMES[demonstrator].capitalize()} demonstrations ({REGIMES[demonstrator]}), "
+                        f"recipe `{recipe}` ({RECIPES[recipe]}; steps, demos, rollouts: " + ", ".join("/".join(map(str, k)) for k in kinds) + ")\n")
             if setting := full_model_setting(mine, full=next(v for v in rows if v != "act")):  # its first InterACT row
                 body.append(setting)
             for mode in MODES:

@@ -1241,7 +1241,7 @@ def test_the_claim_table_sets_interact_against_act_in_each_regime(tmp_path):
     assert table_row(claim, "transfer_cube transfer")[1:] == ["82 ± 3 (2)", "91 ± 1 (2)", "≥, by more than the spread",
                                                               "40 (1)", "30 (1)", "below (1 seed: no spread)", "50 / 82"]
     assert table_row(claim, "peg_insertion contact")[3] == "below, within the spread"
-    assert table_row(claim, "peg_insertion insert")[3] == "≥"  # equal means: the claim's ≥ holds
+    assert table_row(claim, "peg_insertion insert")[3] == "≥, within the spread"  # equal means: the claim's ≥ holds
     assert table_row(claim, "slot_insertion insert")[3].startswith("≥ (a third seed due")
     assert ("- Scripted demonstrations: not decided yet: slot_insertion insert still needs 2 seeds of each policy (3 "
             "where two are more than 20 apart).") in claim
@@ -1252,7 +1252,7 @@ def test_the_claim_table_sets_interact_against_act_in_each_regime(tmp_path):
     assert "peg_insertion grasp" not in claim.split("- ACT from")[1]  # only subtasks measured in both regimes
     write_result(tmp_path, "slot_insertion", "act", 2, (100, 25))  # the third seed: ACT 25 ± 15 against 30 ± 0
     claim = claim_section(open(train_py.write_tables(str(tmp_path))["table1"]).read())
-    assert table_row(claim, "slot_insertion insert")[1:4] == ["25 ± 15 (3)", "30 ± 0 (2)", "≥"]
+    assert table_row(claim, "slot_insertion insert")[1:4] == ["25 ± 15 (3)", "30 ± 0 (2)", "≥, within the spread"]
     assert "- Scripted demonstrations: the claim fails: InterACT is below ACT on peg_insertion contact." in claim
 
 

@@ -947,7 +947,7 @@ def claim_lines(regimes, recipe="cpu"):
             return f"{holds} (a third seed due: 2 more than {SEED_AGREEMENT} apart)"
         if against_full(act, interact, sub)[3] != "within the spread":  # InterACT above or below ACT beyond it
             return f"{holds}, by more than the spread"
-        return "below, within the spread" if holds == "below" else holds
+        return f"{holds}, within the spread"
     head = ["task subtask"] + [f"{REGIME_NAMES[d]}: {v}" for d in sim_aloha.DEMONSTRATORS for v in ("ACT", "InterACT", "InterACT ≥ ACT?")]
     lines = ["\n## The paper's claim in both regimes: InterACT ≥ ACT on every coordination subtask\n",
              f"Temporal ensembling, recipe `{recipe}`: mean ± std over training seeds (their count); the verdict sets "

@@ -662,10 +662,57 @@ def test_the_probes_readback_regression_has_known_answers_and_the_probe_runs_on_
     ckpt = train_py.train(demo_dir, policy_name="interact", out=str(tmp_path / "i"), steps=1, preset="tiny", log_every=1)
     probe_py.main(["--ckpt", ckpt, "--data", demo_dir, "--rollouts", "1", "--json", str(tmp_path / "p.json")])
     report = json.load(open(tmp_path / "p.json"))["interact"]
-    assert set(report) == {"joints", "attention", "readback", "follow"}
+    assert set(report) == {"joints", "attention", "readback", "follow", "wait"}
+    assert report["wait"]["hold"] == 40 and set(report["wait"]["transfer"]) == {"plain", "held"}
     assert set(report["attention"]["arm2"]) == {"latent", "other_cls", "own_joints", "visual_cls", "visual"}
     assert abs(sum(report["attention"]["arm1"].values()) - 1) < 0.01
     assert report["follow"]["right (cube)"]["n"] <= 1 and "interact: {" in capsys.readouterr().out
+
+
+class ScriptedPolicies:
+    """The scripted demonstrator behind the batched Policy interface (reset, select_action, keep), one per run of
+    `seeds`, in the wait probe's order (every seed plain, then every seed held): an arm on a clock, which never
+    looks. `seen[run]` is every qpos the run observed."""
+
+    def __init__(self, seeds):
+        self.seeds = list(seeds) * 2
+        self.model = type("Model", (), {"cfg": InterACTConfig.preset("tiny")})()
+        self.model.cfg.cameras = ()  # the probe's envs render nothing
+
+    def reset(self, batch_size):
+        assert batch_size == len(self.seeds)
+        self.live, self.seen, self.clocks = list(range(batch_size)), [[] for _ in self.seeds], []
+        for seed in self.seeds:  # each clock made on its own env, on the seed's scene
+            env = AlohaEnv("transfer_cube", cameras=())
+            env.reset(seed=seed)
+            self.clocks.append(sim_aloha.scripted_policy(env))
+
+    def select_action(self, qpos, images):
+        for row, run in enumerate(self.live):
+            self.seen[run].append(qpos[row].copy())
+        return np.stack([self.clocks[run]() for run in self.live])
+
+    def keep(self, still):
+        self.live = [run for run, s in zip(self.live, still) if s]
+
+
+def test_the_wait_probe_holds_the_giving_arm_from_the_lift_and_finds_a_clock_keeps_its_time():
+    seeds, hold = [1000000, 1000001], 40
+    clocks = ScriptedPolicies(seeds)
+    r = probe_py.handover_wait(clocks, seeds, hold=hold, episode_len=400)
+    assert r["shift"] == [0.0, 0.0] and r["n"] == 2 and r["hold"] == hold  # a clock closes the left on time
+    assert r["closed"] == {"plain": 1.0, "held": 1.0} and r["transfer"]["plain"] == 1.0
+    right = slice(7, 13)  # the right arm's six joints
+    for k in range(len(seeds)):
+        plain, held = np.array(clocks.seen[k]), np.array(clocks.seen[len(seeds) + k])
+        t = len(plain)
+        apart = np.abs(plain[:t] - held[:t]).max(1) > 1e-6
+        lift = int(np.argmax(apart))  # the same seed and commands until the hold begins
+        assert 50 < lift < 250, lift
+        moved = lambda qs: np.abs(qs[lift + hold, right] - qs[lift + 5, right]).max()  # rad, past the settling
+        assert moved(held) < 0.05 and moved(plain) > 0.3  # it stays where it was sent, where the clock moved it
+    with pytest.raises(train_py.CommandError, match="hold must be at least 1 step, got 0"):
+        probe_py.handover_wait(clocks, seeds, hold=0)
 
 
 def test_collected_episodes_succeed_and_round_trip_as_act_folders_and_as_acts_hdf5(tmp_path, demo_dir):

@@ -11,6 +11,10 @@ Printed and written as JSON; the notebook, results/README.md, gives the figures 
     follow     (a checkpoint) the task's objects moved 2 cm along x, then along y, at t = 0, nothing else changed:
                d(tool) / d(object) of each picking arm's commanded tool position where its gripper command first
                closes (1: the arm goes where the object is; 0: to the same place wherever it lies)
+    wait       (a checkpoint, Transfer Cube) each seed rolled out twice, as it is and with the giving (right) arm's
+               command held for --hold steps from the step the cube is lifted: how many steps later the receiving
+               (left) arm's gripper command closes (--hold: it waits for the cube; 0: it closes on its own clock),
+               and the transfer's success in each. The scripted demonstrator, on its clock, gives 0 (tested)
 """
 import argparse
 import json
@@ -137,38 +141,105 @@ def object_following(policy, task, seeds, shift=0.02, max_steps=250):
     return out
 
 
-def probe(ckpt=None, task="transfer_cube", data=None, rollouts=8, json_path=None, frames_every=20):
-    """Run the probes (see above) on a checkpoint, or on both policies untrained at the cpu preset; print
-    them and write them to `json_path`. `data`: the task's demonstrations (default: the main job's, collected
-    if missing), whose frames the joints, attention and readback probes use."""
-    data = data or os.path.join("runs", "data", task_dir(task))
-    if ckpt is None:
-        collect(task, 50, data, image_size=InterACTConfig.preset("cpu").image_size, quiet=True)  # cached
-    dataset = EpisodeData(data, ("top",))
+def handover_wait(policy, seeds, hold=40, episode_len=sim_aloha.HUMAN_EPISODE_LEN):
+    """Transfer Cube, ensembled or as `policy` runs: {"shift": (mean, std) of how many steps later the left gripper
+    command closes (goes below 0.5) with the right arm held, over the seeds whose held rollout lifted the cube and
+    whose left closed in both rollouts, after the lift in the held one; "n": those seeds, "hold": hold, "closed":
+    {"plain", "held"}: the share of rollouts whose left closed, "transfer": {"plain", "held"}: the share that
+    transferred the cube}. Held: from the first step after the cube is lifted, the right arm is sent, for `hold`
+    steps, the command it was sent at the lift; the policy itself runs on, unaware."""
+    if hold < 1:
+        raise CommandError(f"the wait probe's hold must be at least 1 step, got {hold}")
+    cfg, (left_grip, right_grip) = policy.model.cfg, sim_aloha.GRIPPER_INDICES
+    right = slice(left_grip + 1, right_grip + 1)  # the right arm's six joints and gripper
+    runs = [(seed, held) for held in (False, True) for seed in seeds]
+    envs = [sim_aloha.AlohaEnv("transfer_cube", cfg.cameras, cfg.image_size) for _ in runs]
+    obs = [env.reset(seed=seed)[0] for env, (seed, _) in zip(envs, runs)]
+    closed, lifted, sent = [None] * len(runs), [None] * len(runs), [None] * len(runs)
+    policy.reset(batch_size=len(runs))
+    live = list(range(len(runs)))
+    for t in range(episode_len):
+        actions = policy.select_action(np.stack([obs[i]["qpos"] for i in live]),
+                                       {c: np.stack([obs[i]["images"][c] for i in live]) for c in cfg.cameras})
+        still = []
+        for row, i in enumerate(live):
+            action = np.array(actions[row], dtype=float)
+            if runs[i][1] and lifted[i] is None and envs[i].reached["lift"]:
+                lifted[i] = (t, sent[i][right].copy())  # the step, and the right arm's command at the lift
+            if lifted[i] is not None and t < lifted[i][0] + hold:
+                action[right] = lifted[i][1]
+            if closed[i] is None and action[left_grip] < 0.5:
+                closed[i] = t
+            sent[i] = action
+            obs[i], _, terminated, truncated, _ = envs[i].step(action)
+            still.append(not (terminated or truncated or envs[i].reached["transfer"]))
+        if not all(still):
+            policy.keep(still)
+            live = [i for i, s in zip(live, still) if s]
+        if not live:
+            break
+    transferred = [env.reached["transfer"] for env in envs]
+    for env in envs:
+        env.close()
+    n = len(seeds)
+    held = [k for k in range(n) if lifted[n + k] is not None and closed[k] is not None  # lifted, then closed: the
+            and closed[n + k] is not None and closed[n + k] >= lifted[n + k][0]]       # close could have waited
+    shifts = [closed[n + k] - closed[k] for k in held]
+    share = lambda xs: round(float(np.mean(xs)), 3)
+    return {"hold": hold, "shift": [round(float(v), 1) for v in mean_std(shifts)] if shifts else None, "n": len(shifts),
+            "closed": {"plain": share([c is not None for c in closed[:n]]), "held": share([c is not None for c in closed[n:]])},
+            "transfer": {"plain": share(transferred[:n]), "held": share(transferred[n:])}}
+
+
+PROBES = ("joints", "attention", "readback", "follow", "wait")
+
+
+def probe(ckpt=None, task="transfer_cube", data=None, rollouts=8, json_path=None, frames_every=20, probes=PROBES, hold=40):
+    """Run the probes (see above) of `probes` on a checkpoint, or on both policies untrained at the cpu preset
+    (those that need no rollouts); print them and write them to `json_path`. `data`: the task's demonstrations
+    (default: the main job's, collected if missing), whose frames the joints, attention and readback probes use."""
+    if unknown := set(probes) - set(PROBES):
+        raise CommandError(f"unknown probe(s) {sorted(unknown)}, expected some of {', '.join(PROBES)}")
+    frame_probes = {"joints", "attention", "readback"} & set(probes)
+    if ckpt is None and not frame_probes:
+        raise CommandError(f"the probes {', '.join(probes)} roll a trained policy out: give --ckpt")
     if ckpt is not None:
         c = load_checkpoint(ckpt)
         policies = {c["policy"]: load_policy(c)}
+        made = c.get("demonstrations") or {}
     else:
-        policies = {}
-        for name in ("act", "interact"):
+        policies, made = {}, {}
+    report = {"checkpoint": ckpt, "task": task}
+    if frame_probes:
+        data = data or os.path.join("runs", "data", task_dir(task))
+        if ckpt is None:
+            collect(task, 50, data, image_size=InterACTConfig.preset("cpu").image_size, quiet=True)  # cached
+        dataset = EpisodeData(data, ("top",))
+        for name in () if ckpt is not None else ("act", "interact"):
             torch.manual_seed(0)
             policies[name] = Policy(MODELS[name](InterACTConfig.preset("cpu")), dataset.stats)
-    dataset.image_size = next(iter(policies.values())).model.cfg.image_size
-    items = [(e, t) for e in range(len(dataset)) for t in range(0, int(dataset.lengths[e]), frames_every)]
-    qpos_raw, images, _, _ = collate_items([dataset[item] for item in items])
-    episode = np.array([e for e, _ in items])
-    report = {"checkpoint": ckpt, "task": task, "data": data, "frames": len(items)}
+        dataset.image_size = next(iter(policies.values())).model.cfg.image_size
+        items = [(e, t) for e in range(len(dataset)) for t in range(0, int(dataset.lengths[e]), frames_every)]
+        qpos_raw, images, _, _ = collate_items([dataset[item] for item in items])
+        episode = np.array([e for e, _ in items])
+        report.update(data=data, frames=len(items))
+    seeds = [EVAL_SEED_OFFSET + i for i in range(rollouts)]
     for name, policy in policies.items():
-        model = policy.model.eval()
-        qpos = policy.normalize_qpos(qpos_raw)
-        some = np.linspace(0, len(items) - 1, 64).astype(int)  # frames from every episode: the batch's "other
-        # frame" (half the batch away) is of another episode
-        r = {"joints": joint_permutation_ratio(model, qpos[some], images[some])}
-        if isinstance(model, InterACT):
-            r["attention"] = attention_shares(model, qpos[some], images[some])
-            r["readback"] = own_state_readback(model, qpos, images, episode)
-        if ckpt is not None and task in sim_aloha.PICKS and rollouts:
-            r["follow"] = object_following(policy, task, [EVAL_SEED_OFFSET + i for i in range(rollouts)])
+        model, r = policy.model.eval(), {}
+        if frame_probes:
+            qpos = policy.normalize_qpos(qpos_raw)
+            some = np.linspace(0, len(items) - 1, 64).astype(int)  # frames from every episode: the batch's "other
+            # frame" (half the batch away) is of another episode
+            if "joints" in probes:
+                r["joints"] = joint_permutation_ratio(model, qpos[some], images[some])
+            if isinstance(model, InterACT) and "attention" in probes:
+                r["attention"] = attention_shares(model, qpos[some], images[some])
+            if isinstance(model, InterACT) and "readback" in probes:
+                r["readback"] = own_state_readback(model, qpos, images, episode)
+        if ckpt is not None and task in sim_aloha.PICKS and rollouts and "follow" in probes:
+            r["follow"] = object_following(policy, task, seeds)
+        if ckpt is not None and task == "transfer_cube" and rollouts and "wait" in probes:
+            r["wait"] = handover_wait(policy, seeds, hold, made.get("episode_len", sim_aloha.HUMAN_EPISODE_LEN))
         report[name] = r
         print(f"{name}: " + json.dumps(r))
     if json_path:
@@ -181,11 +252,14 @@ def main(argv=None):
     p.add_argument("--ckpt", help="a checkpoint.pt (default: both policies untrained at the cpu preset)")
     p.add_argument("--task", choices=sim_aloha.TASKS, default="transfer_cube", help="sim task, and its demonstrations")
     p.add_argument("--data", help="demonstrations whose frames are probed (default: runs/data/<task>, collected if missing)")
-    p.add_argument("--rollouts", type=int, default=8, help="seeds of the follow probe, 4 rollouts each")
+    p.add_argument("--rollouts", type=int, default=8, help="seeds of the follow probe (4 rollouts each) and of the "
+                   "wait probe (2 each)")
+    p.add_argument("--probes", nargs="+", choices=PROBES, default=list(PROBES), help="which probes (default: all)")
+    p.add_argument("--hold", type=int, default=40, help="the wait probe's steps of the right arm held (default 40)")
     p.add_argument("--json", help="write the figures here")
     args = p.parse_args(argv)
     try:
-        probe(args.ckpt, args.task, args.data, args.rollouts, args.json)
+        probe(args.ckpt, args.task, args.data, args.rollouts, args.json, probes=args.probes, hold=args.hold)
     except CommandError as e:
         sys.exit(f"error: {e}")
 

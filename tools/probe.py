@@ -87,6 +87,26 @@ def own_state_readback(model, qpos, images, episode):
     return out
 
 
+def lockstep(policy, envs, obs, max_steps, act, done):
+    """Roll `policy` out in `envs` from their first observations `obs` in lockstep, one batched query a step, as
+    train.rollout does, for at most max_steps. act(i, t, action) -> the (14,) action sent to episode i at step t (a
+    probe may record or alter it); an episode leaves the batch once done(i) after its step, or its env ends it."""
+    policy.reset(batch_size=len(envs))
+    live = list(range(len(envs)))
+    for t in range(max_steps):
+        actions = policy.select_action(np.stack([obs[i]["qpos"] for i in live]),
+                                       {c: np.stack([obs[i]["images"][c] for i in live]) for c in policy.model.cfg.cameras})
+        still = []
+        for row, i in enumerate(live):
+            obs[i], _, terminated, truncated, _ = envs[i].step(act(i, t, np.array(actions[row], dtype=float)))
+            still.append(not (terminated or truncated or done(i)))
+        if not all(still):
+            policy.keep(still)
+            live = [i for i, s in zip(live, still) if s]
+        if not live:
+            break
+
+
 def object_following(policy, task, seeds, shift=0.02, max_steps=250):
     """{arm: {"x": (mean, std), "y": (mean, std), "n": seeds}}: per seed, (tool at +shift - tool at -shift) /
     (2 shift) along each axis, for each arm that picks an object in `task` (sim_aloha.PICKS), all its objects
@@ -106,24 +126,14 @@ def object_following(policy, task, seeds, shift=0.02, max_steps=250):
             xy[axis] += sign * shift
             o = env.place(obj, xy)
         obs.append(o)
-    policy.reset(batch_size=len(runs))
-    live = list(range(len(runs)))
-    for t in range(max_steps):
-        actions = policy.select_action(np.stack([obs[i]["qpos"] for i in live]),
-                                       {c: np.stack([obs[i]["images"][c] for i in live]) for c in cfg.cameras})
-        still = []
-        for row, i in enumerate(live):
-            for side, _, _ in picks:
-                grip = sim_aloha.GRIPPER_INDICES[sim_aloha.ARMS.index(side)]
-                if side not in closed[i] and actions[row][grip] < 0.5:
-                    closed[i][side] = iks[side].forward(actions[row][grip - 6:grip])[0]
-            obs[i] = envs[i].step(actions[row])[0]
-            still.append(len(closed[i]) < len(picks))
-        if not all(still):
-            policy.keep(still)
-            live = [i for i, s in zip(live, still) if s]
-        if not live:
-            break
+
+    def act(i, t, action):
+        for side, _, _ in picks:
+            grip = sim_aloha.GRIPPER_INDICES[sim_aloha.ARMS.index(side)]
+            if side not in closed[i] and action[grip] < 0.5:
+                closed[i][side] = iks[side].forward(action[grip - 6:grip])[0]
+        return action
+    lockstep(policy, envs, obs, max_steps, act, done=lambda i: len(closed[i]) == len(picks))
     for env in envs:
         env.close()
     out = {}
@@ -156,28 +166,17 @@ def handover_wait(policy, seeds, hold=40, episode_len=sim_aloha.HUMAN_EPISODE_LE
     envs = [sim_aloha.AlohaEnv("transfer_cube", cfg.cameras, cfg.image_size) for _ in runs]
     obs = [env.reset(seed=seed)[0] for env, (seed, _) in zip(envs, runs)]
     closed, lifted, sent = [None] * len(runs), [None] * len(runs), [None] * len(runs)
-    policy.reset(batch_size=len(runs))
-    live = list(range(len(runs)))
-    for t in range(episode_len):
-        actions = policy.select_action(np.stack([obs[i]["qpos"] for i in live]),
-                                       {c: np.stack([obs[i]["images"][c] for i in live]) for c in cfg.cameras})
-        still = []
-        for row, i in enumerate(live):
-            action = np.array(actions[row], dtype=float)
-            if runs[i][1] and lifted[i] is None and envs[i].reached["lift"]:
-                lifted[i] = (t, sent[i][right].copy())  # the step, and the right arm's command at the lift
-            if lifted[i] is not None and t < lifted[i][0] + hold:
-                action[right] = lifted[i][1]
-            if closed[i] is None and action[left_grip] < 0.5:
-                closed[i] = t
-            sent[i] = action
-            obs[i], _, terminated, truncated, _ = envs[i].step(action)
-            still.append(not (terminated or truncated or envs[i].reached["transfer"]))
-        if not all(still):
-            policy.keep(still)
-            live = [i for i, s in zip(live, still) if s]
-        if not live:
-            break
+
+    def act(i, t, action):
+        if runs[i][1] and lifted[i] is None and envs[i].reached["lift"]:
+            lifted[i] = (t, sent[i][right].copy())  # the step, and the right arm's command at the lift
+        if lifted[i] is not None and t < lifted[i][0] + hold:
+            action[right] = lifted[i][1]
+        if closed[i] is None and action[left_grip] < 0.5:
+            closed[i] = t
+        sent[i] = action
+        return action
+    lockstep(policy, envs, obs, episode_len, act, done=lambda i: envs[i].reached["transfer"])
     transferred = [env.reached["transfer"] for env in envs]
     for env in envs:
         env.close()

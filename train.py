@@ -951,7 +951,7 @@ def claim_lines(regimes, recipe="cpu"):
     head = ["task subtask"] + [f"{REGIME_NAMES[d]}: {v}" for d in sim_aloha.DEMONSTRATORS for v in ("ACT", "InterACT", "InterACT ≥ ACT?")]
     lines = ["\n## The paper's claim in both regimes: InterACT ≥ ACT on every coordination subtask\n",
              f"Temporal ensembling, recipe `{recipe}`: mean ± std over training seeds (their count); the verdict sets "
-             "InterACT's mean against ACT's, and where each has 2 seeds, the gap against the spread (the larger of "
+             "InterACT's mean against ACT's, and where each has 2 seeds or more, the gap against the spread (the larger of "
              "the cells' std over seeds and one cell's binomial std over its rollouts). The paper's figures are on "
              "human demonstrations.\n",
              "| " + " | ".join(head) + " | paper: ACT / InterACT |", "|---" * (len(head) + 1) + "|"]

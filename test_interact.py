@@ -705,7 +705,7 @@ def test_the_wait_probe_holds_the_giving_arm_from_the_lift_and_finds_a_clock_kee
     right = slice(7, 13)  # the right arm's six joints
     for k in range(len(seeds)):
         plain, held = np.array(clocks.seen[k]), np.array(clocks.seen[len(seeds) + k])
-        t = len(plain)
+        t = min(len(plain), len(held))
         apart = np.abs(plain[:t] - held[:t]).max(1) > 1e-6
         lift = int(np.argmax(apart))  # the same seed and commands until the hold begins
         assert 50 < lift < 250, lift
@@ -713,6 +713,8 @@ def test_the_wait_probe_holds_the_giving_arm_from_the_lift_and_finds_a_clock_kee
         assert moved(held) < 0.05 and moved(plain) > 0.3  # it stays where it was sent, where the clock moved it
     with pytest.raises(train_py.CommandError, match="hold must be at least 1 step, got 0"):
         probe_py.handover_wait(clocks, seeds, hold=0)
+    with pytest.raises(train_py.CommandError, match="nothing to measure on peg_insertion: .* wait Transfer Cube's"):
+        probe_py.probe("never_read.pt", "peg_insertion", probes=["wait"])
 
 
 def test_collected_episodes_succeed_and_round_trip_as_act_folders_and_as_acts_hdf5(tmp_path, demo_dir):

@@ -437,6 +437,12 @@ def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episod
     return records, video
 
 
+def rollout_length(made, task):
+    """The steps of a rollout on `task` of a checkpoint whose demonstrations are `made` (its "demonstrations", None
+    for recordings): theirs on their own task, else the scripted demonstrations' length."""
+    return made["episode_len"] if made is not None and made["task"] == task else EPISODE_LEN["scripted"]
+
+
 def evaluate(ckpt_path, episodes=50, task=None, mode="ensemble", chunk_steps=None, episode_len=None, m=0.01,
              out=None, save_frames=None, attention=None, trace=None, batch=50, device="auto",
              precision="auto", quiet=False, record_actions=False, compile=False, phases=False, other_task=False):
@@ -462,7 +468,7 @@ def evaluate(ckpt_path, episodes=50, task=None, mode="ensemble", chunk_steps=Non
         raise CommandError(f"{ckpt_path} learnt {made['task']} from its demonstrations; evaluating it on {task} "
                            f"needs --other-task")
     if episode_len is None:
-        episode_len = made["episode_len"] if made is not None and made["task"] == task else EPISODE_LEN["scripted"]
+        episode_len = rollout_length(made, task)
     if episodes < 1 or batch < 1 or episode_len < 1:
         raise CommandError(f"episodes, batch and episode_len must be >= 1, got {episodes}, {batch}, {episode_len}")
     try:

@@ -28,8 +28,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sim_aloha  # noqa: E402
 from interact import MODELS, InterACT, InterACTConfig, Policy, load_policy, record_attention  # noqa: E402
 from recordings import EpisodeData, collate_items  # noqa: E402
-from train import (EVAL_SEED_OFFSET, CommandError, collect, load_checkpoint, mean_std, task_dir,  # noqa: E402
-                   write_json)
+from train import (EVAL_SEED_OFFSET, CommandError, collect, load_checkpoint, mean_std, rollout_length,  # noqa: E402
+                   task_dir, write_json)
 
 
 def joint_permutation_ratio(model, qpos, images):
@@ -202,21 +202,24 @@ def probe(ckpt=None, task="transfer_cube", data=None, rollouts=8, json_path=None
     frame_probes = {"joints", "attention", "readback"} & set(probes)
     if ckpt is None and not frame_probes:
         raise CommandError(f"the probes {', '.join(probes)} roll a trained policy out: give --ckpt")
+    if not frame_probes and not ({"follow"} & set(probes) and task in sim_aloha.PICKS
+                                 or "wait" in probes and task == "transfer_cube"):
+        raise CommandError(f"the probes {', '.join(probes)} have nothing to measure on {task}: follow needs a task "
+                           f"whose arms pick objects ({', '.join(sim_aloha.PICKS)}), wait Transfer Cube's handover")
+    policies, made = {}, None
     if ckpt is not None:
         c = load_checkpoint(ckpt)
-        policies = {c["policy"]: load_policy(c)}
-        made = c.get("demonstrations") or {}
-    else:
-        policies, made = {}, {}
+        policies[c["policy"]], made = load_policy(c), c.get("demonstrations")
     report = {"checkpoint": ckpt, "task": task}
     if frame_probes:
         data = data or os.path.join("runs", "data", task_dir(task))
         if ckpt is None:
             collect(task, 50, data, image_size=InterACTConfig.preset("cpu").image_size, quiet=True)  # cached
         dataset = EpisodeData(data, ("top",))
-        for name in () if ckpt is not None else ("act", "interact"):
-            torch.manual_seed(0)
-            policies[name] = Policy(MODELS[name](InterACTConfig.preset("cpu")), dataset.stats)
+        if ckpt is None:
+            for name in ("act", "interact"):
+                torch.manual_seed(0)
+                policies[name] = Policy(MODELS[name](InterACTConfig.preset("cpu")), dataset.stats)
         dataset.image_size = next(iter(policies.values())).model.cfg.image_size
         items = [(e, t) for e in range(len(dataset)) for t in range(0, int(dataset.lengths[e]), frames_every)]
         qpos_raw, images, _, _ = collate_items([dataset[item] for item in items])
@@ -238,7 +241,7 @@ def probe(ckpt=None, task="transfer_cube", data=None, rollouts=8, json_path=None
         if ckpt is not None and task in sim_aloha.PICKS and rollouts and "follow" in probes:
             r["follow"] = object_following(policy, task, seeds)
         if ckpt is not None and task == "transfer_cube" and rollouts and "wait" in probes:
-            r["wait"] = handover_wait(policy, seeds, hold, made.get("episode_len", sim_aloha.HUMAN_EPISODE_LEN))
+            r["wait"] = handover_wait(policy, seeds, hold, rollout_length(made, task))
         report[name] = r
         print(f"{name}: " + json.dumps(r))
     if json_path:

@@ -1006,6 +1006,7 @@ def test_eval_trace_holds_every_step_of_every_rollout_and_trace_summary_reads_it
         assert arm["held"] == 3 and arm["median_mm"].max() < 5 and all(0.9 < s < 1.1 for s in arm["slopes"]), arm
         assert len(arm["descent_mm"]) == 3 and max(map(abs, arm["descent_mm"])) < 0.5, arm["descent_mm"]
         assert arm["succeeded"] == [True] * 3 and arm["error_mm"].shape == (3, 3)  # per rollout, as it closes
+        assert len(set(arm["closing_steps"])) == 1 and 8 <= arm["closing_steps"][0] <= 16, arm["closing_steps"]  # one clock
         (distance, _, _, dz), = arm["never_closed"]
         assert distance > 50 and dz > 50, arm["never_closed"]
     assert list(summary["arms"]) == ["left (socket)", "right (peg)"] and len(summary["touched"]["inserted"]) == 3
@@ -1014,6 +1015,15 @@ def test_eval_trace_holds_every_step_of_every_rollout_and_trace_summary_reads_it
     assert abs(touch["peg_below"] - 10) <= 2 and abs(touch["socket_below"] - 15) <= 2 and abs(touch["tools_dz"] + 5) <= 2
     assert max(touch["peg_turned"], touch["socket_turned"]) < 10, touch
     assert trace_summary_py.report(summary)[2].startswith("inserted: 3/4; peg tip off the socket's axis")
+    # the 3 demonstrations with each gripper command a ramp from 1 at step 60.5 to 0 at step 100.5: below 0.9 from
+    # step 65 (the trace's t), below 0.1 from step 97, 32 steps to close
+    demos = [step for step in steps if step["seed"] < 3]
+    for step in demos:
+        for grip in sim_aloha.GRIPPER_INDICES:
+            step["action"][grip] = float(np.clip(1 - (step["t"] - 60.5) / 40, 0, 1))
+    slow = trace_summary_py.summarize(demos)
+    assert [arm["closing_steps"] for arm in slow["arms"].values()] == [[32] * 3] * 2
+    assert "closes from 0.9 to 0.1 in a median 32 steps (32-32)" in trace_summary_py.report(slow)[0]
 
 
 def test_trace_summary_of_slot_insertion_finds_where_the_beam_comes_down():

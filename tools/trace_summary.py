@@ -2,14 +2,16 @@
     python train.py eval --ckpt CKPT --task peg_insertion --episodes 12 --trace TRACE.jsonl
     python tools/trace_summary.py TRACE.jsonl
     python tools/trace_summary.py --demos peg_insertion     # the same of 12 scripted demonstrations
+    python tools/trace_summary.py --demos peg_insertion --demonstrator human   # of 12 human-like attempts
 For each arm that picks an object from the table (peg and slot insertion: both; transfer cube: the right,
 which picks the cube), over the trace's rollouts: in how many its fingers both held its object for 50+ steps; the
 tool's distance from the scripted demonstrations' grasp point at the step its gripper command first closes
 (< 0.5; the arm's pose as that step leaves it): its mean (a bias), median size and that step; how far the tool
 came down over the 5 steps before it (the demonstrations' arm stands still to close); how the
 tool's x and y there follow the object's across the rollouts (least-squares slope: 1 follows the object, 0
-goes to the same place wherever it lies); and, in the rollouts whose gripper never closes, how near the
-grasp point the tool ever came.
+goes to the same place wherever it lies); how many steps its gripper command takes to close, from below 0.9 to
+below 0.1 (the scripted demonstrations: 11; a policy unsure of when to close spreads it out, closing on the way);
+and, in the rollouts whose gripper never closes, how near the grasp point the tool ever came.
 Then, for peg insertion, over the rollouts whose peg touched the socket, apart for those that inserted and
 those that did not: where the peg's tip was at the first touch, from the socket's axis (the hole leaves it
 4 mm either way); how far each object sat below its tool then (the demonstrations' grasp: the peg 10 mm,
@@ -40,14 +42,15 @@ def long_axis(quat):  # an object's body x axis in the world, from its (w, x, y,
     return np.array([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)])
 
 
-def demonstration_trace(task, episodes, episode_len=400):
-    """The scripted demonstrations of `collect` (seeds 0, 1, ...) as a trace: the steps `eval --trace` writes."""
+def demonstration_trace(task, episodes, episode_len=None, kind="scripted"):
+    """The demonstrations of `collect --demonstrator kind` (seeds 0, 1, ..., each attempt, kept or not: `collect`
+    keeps the successful ones) as a trace: the steps `eval --trace` writes. episode_len: default, the kind's."""
     import train  # torch, for eval's step_trace
     env, steps = sim_aloha.AlohaEnv(task, cameras=()), []
     for seed in range(episodes):
         obs, _ = env.reset(seed=seed)
-        policy = sim_aloha.scripted_policy(env)
-        for t in range(1, episode_len + 1):
+        policy = sim_aloha.demonstrator(env, kind, seed=seed)
+        for t in range(1, (episode_len or train.EPISODE_LEN[kind]) + 1):
             action = policy(obs)
             obs, _, terminated, truncated, info = env.step(action)
             steps.append(train.step_trace(env, seed, t, action, obs, info))
@@ -82,12 +85,16 @@ def summarize(trace):
     summary = {"episodes": len(episodes), "arms": {}, "touched": {"inserted": [], "not inserted": []}, "lowered": []}
     for side, obj, grip, grasp_point in arms:
         arm = summary["arms"][f"{side} ({obj})"] = {"held": 0, "closes_at": [], "succeeded": [], "never_closed": [],
-                                                     "descent_mm": []}
+                                                     "descent_mm": [], "closing_steps": []}
         tools, targets = [], []
         for steps in episodes.values():
             both_fingers = [sum(f"{side}/finger" in c and obj in c for c in s["contacts"]) == 2 for s in steps]
             arm["held"] += sum(both_fingers) >= 50
             at = next((i for i, s in enumerate(steps) if s["action"][grip] < 0.5), None)
+            starts = next((i for i, s in enumerate(steps) if s["action"][grip] < 0.9), None)
+            shut = next((i for i, s in enumerate(steps) if s["action"][grip] < 0.1), None)
+            if shut is not None:
+                arm["closing_steps"].append(shut - starts)
             if at is not None:  # (a gripper that never closes has no reach to measure)
                 closing = steps[at]
                 tools.append(tool(closing, side, grip))
@@ -144,6 +151,9 @@ def report(summary):
                      f"steps {min(arm['closes_at'])}-{max(arm['closes_at'])}, having come down a median "
                      f"{np.median(arm['descent_mm']):.1f} mm in the 5 steps before; slope x, y "
                      f"{np.round(arm['slopes'], 2).tolist()}")
+        if arm["closing_steps"]:
+            line += (f"; its command closes from 0.9 to 0.1 in a median {np.median(arm['closing_steps']):.0f} steps "
+                     f"({min(arm['closing_steps'])}-{max(arm['closing_steps'])})")
         if arm["never_closed"]:
             line += (f"; never closed in {len(arm['never_closed'])}, its tool at its nearest to the grasp point "
                      f"(mm: distance; x, y, z): {np.round(arm['never_closed']).astype(int).tolist()}")
@@ -174,16 +184,21 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description="Why rollouts fail, from a trace (eval --trace) or of the demonstrations.")
     parser.add_argument("trace", nargs="?", help="a trace file (.jsonl) that eval --trace wrote")
     parser.add_argument("--demos", choices=sim_aloha.TASKS, metavar="TASK",
-                        help=f"instead, the scripted demonstrations of TASK ({', '.join(sim_aloha.TASKS)}), seeds 0, 1, ...")
+                        help=f"instead, the demonstrations of TASK ({', '.join(sim_aloha.TASKS)}), seeds 0, 1, ...")
+    parser.add_argument("--demonstrator", choices=sim_aloha.DEMONSTRATORS, default="scripted",
+                        help="with --demos: which demonstrator's (default scripted)")
     parser.add_argument("--episodes", type=int, default=12, help="how many demonstrations (default 12)")
     args = parser.parse_args()
     if (args.trace is None) == (args.demos is None):
         parser.error("give a trace file or --demos TASK, one of them")
+    if args.demonstrator != "scripted" and args.demos is None:
+        parser.error(f"--demonstrator {args.demonstrator} chooses the demonstrations of --demos TASK; a trace is read as it is")
     if args.episodes < 1:
         parser.error(f"--episodes {args.episodes}: at least 1 expected")
     source = args.trace or f"--demos {args.demos}"  # what an error names
     try:
-        print("\n".join(report(summarize(args.trace or demonstration_trace(args.demos, args.episodes)))))
+        print("\n".join(report(summarize(args.trace or demonstration_trace(args.demos, args.episodes,
+                                                                            kind=args.demonstrator)))))
     except OSError as e:
         sys.exit(f"error: {e}")
     except ValueError as e:  # json's, or not a trace of these tasks

@@ -1021,6 +1021,7 @@ def slot_insertion_human(obj, p, rng):
 HUMAN_PLANS = {"transfer_cube": transfer_cube_human, "peg_insertion": peg_insertion_human,
                "slot_insertion": slot_insertion_human}
 DEMONSTRATORS = ("scripted", "human")
+EPISODE_LEN = {"scripted": 400, "human": HUMAN_EPISODE_LEN}  # control steps of each one's episodes (scripted: ACT's)
 
 
 def demonstrator(env, kind="scripted", seed=None):

@@ -81,21 +81,20 @@ TASK_DESCRIPTIONS = {"transfer_cube": "Pick up the cube with the right arm and t
                      "slot_insertion": "Lift the beam with both arms and put it into the slot."}
 
 
-EPISODE_LEN = {"scripted": 400, "human": sim_aloha.HUMAN_EPISODE_LEN}  # control steps of a demonstration and a rollout
 
 
 def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), demonstrator="scripted", episode_len=None,
             quiet=False, format="episodes"):
     """Record `episodes` successful demonstrations of `task` by `demonstrator` into `out`, failed ones dropped,
-    each `episode_len` steps (default: EPISODE_LEN's). "episodes": a directory an episode (write_episode); those
+    each `episode_len` steps (default: sim_aloha.EPISODE_LEN's). "episodes": a directory an episode (write_episode); those
     already there are kept and counted, if they are what this call would record: `out`/collect.json names the
     task, and every other setting is checked against it (or, without it, against the first episode's arrays).
     "lerobot": a LeRobot v3.0 dataset (recordings.py), written whole."""
     if format not in ("episodes", "lerobot"):
         raise CommandError(f"format must be episodes or lerobot, got {format!r}")
-    if demonstrator not in EPISODE_LEN:
-        raise CommandError(f"demonstrator must be one of {sorted(EPISODE_LEN)}, got {demonstrator!r}")
-    episode_len = episode_len or EPISODE_LEN[demonstrator]
+    if demonstrator not in sim_aloha.EPISODE_LEN:
+        raise CommandError(f"demonstrator must be one of {sorted(sim_aloha.EPISODE_LEN)}, got {demonstrator!r}")
+    episode_len = episode_len or sim_aloha.EPISODE_LEN[demonstrator]
     start, failures = time.time(), 0
     env = sim_aloha.AlohaEnv(task, cameras=cameras, image_size=image_size, episode_len=episode_len)
     if format == "lerobot":
@@ -440,7 +439,7 @@ def rollout(policy, envs, seeds, episode_len, record_actions=False, video_episod
 def rollout_length(made, task):
     """The steps of a rollout on `task` of a checkpoint whose demonstrations are `made` (its "demonstrations", None
     for recordings): theirs on their own task, else the scripted demonstrations' length."""
-    return made["episode_len"] if made is not None and made["task"] == task else EPISODE_LEN["scripted"]
+    return made["episode_len"] if made is not None and made["task"] == task else sim_aloha.EPISODE_LEN["scripted"]
 
 
 def evaluate(ckpt_path, episodes=50, task=None, mode="ensemble", chunk_steps=None, episode_len=None, m=0.01,
@@ -742,9 +741,9 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
                            f"variants: {list(VARIANTS)}")
     if recipe not in RECIPES:
         raise CommandError(f"unknown recipe {recipe!r}, expected one of {sorted(RECIPES)}")
-    if demonstrator not in EPISODE_LEN:
-        raise CommandError(f"demonstrator must be one of {sorted(EPISODE_LEN)}, got {demonstrator!r}")
-    preset, episode_len = ("tiny", 60) if smoke else ("cpu", EPISODE_LEN[demonstrator])
+    if demonstrator not in sim_aloha.EPISODE_LEN:
+        raise CommandError(f"demonstrator must be one of {sorted(sim_aloha.EPISODE_LEN)}, got {demonstrator!r}")
+    preset, episode_len = ("tiny", 60) if smoke else ("cpu", sim_aloha.EPISODE_LEN[demonstrator])
     cells = [(t, v, s) for t in tasks for v in variants for s in seeds]
     wanted = {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": preset, "recipe": recipe,
               "precision": "bf16" if use_bf16(precision) else "fp32",  # a task's cells in one precision

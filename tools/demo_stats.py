@@ -32,7 +32,7 @@ HORIZON = 10  # "changes within the next 10 steps"
 
 def demonstrations(task, kind, episodes):
     """`episodes` successful demonstrations: [{"qpos": (T, 14), "action": (T, 14), "events", "ready", "started"}]."""
-    env = sim_aloha.AlohaEnv(task, cameras=(), episode_len={"scripted": 400, "human": sim_aloha.HUMAN_EPISODE_LEN}[kind])
+    env = sim_aloha.AlohaEnv(task, cameras=(), episode_len=sim_aloha.EPISODE_LEN[kind])
     out, seed = [], 0
     while len(out) < episodes:
         obs, _ = env.reset(seed=seed)

@@ -10,8 +10,8 @@ tool's distance from the scripted demonstrations' grasp point at the step its gr
 came down over the 5 steps before it (the demonstrations' arm stands still to close); how the
 tool's x and y there follow the object's across the rollouts (least-squares slope: 1 follows the object, 0
 goes to the same place wherever it lies); how many steps its gripper command takes to close, from below 0.9 to
-below 0.1 (the scripted demonstrations: 11; a policy unsure of when to close spreads it out, closing on the way);
-and, in the rollouts whose gripper never closes, how near the grasp point the tool ever came.
+below 0.1 (the scripted demonstrations of every task: 11; a policy unsure of when to close spreads it out,
+closing on the way); and, in the rollouts whose gripper never closes, how near the grasp point the tool ever came.
 Then, for peg insertion, over the rollouts whose peg touched the socket, apart for those that inserted and
 those that did not: where the peg's tip was at the first touch, from the socket's axis (the hole leaves it
 4 mm either way); how far each object sat below its tool then (the demonstrations' grasp: the peg 10 mm,
@@ -50,7 +50,7 @@ def demonstration_trace(task, episodes, episode_len=None, kind="scripted"):
     for seed in range(episodes):
         obs, _ = env.reset(seed=seed)
         policy = sim_aloha.demonstrator(env, kind, seed=seed)
-        for t in range(1, (episode_len or train.EPISODE_LEN[kind]) + 1):
+        for t in range(1, (episode_len or sim_aloha.EPISODE_LEN[kind]) + 1):
             action = policy(obs)
             obs, _, terminated, truncated, info = env.step(action)
             steps.append(train.step_trace(env, seed, t, action, obs, info))
@@ -90,11 +90,11 @@ def summarize(trace):
         for steps in episodes.values():
             both_fingers = [sum(f"{side}/finger" in c and obj in c for c in s["contacts"]) == 2 for s in steps]
             arm["held"] += sum(both_fingers) >= 50
-            at = next((i for i, s in enumerate(steps) if s["action"][grip] < 0.5), None)
-            starts = next((i for i, s in enumerate(steps) if s["action"][grip] < 0.9), None)
-            shut = next((i for i, s in enumerate(steps) if s["action"][grip] < 0.1), None)
+            command = [s["action"][grip] for s in steps]
+            below = lambda level: next((i for i, g in enumerate(command) if g < level), None)  # the first step under it
+            at, shut = below(0.5), below(0.1)
             if shut is not None:
-                arm["closing_steps"].append(shut - starts)
+                arm["closing_steps"].append(shut - below(0.9))
             if at is not None:  # (a gripper that never closes has no reach to measure)
                 closing = steps[at]
                 tools.append(tool(closing, side, grip))

@@ -1302,8 +1302,8 @@ def test_the_claim_table_sets_interact_against_act_in_each_regime(tmp_path):
     assert table_row(claim, "peg_insertion contact")[3] == "below, within the spread"
     assert table_row(claim, "peg_insertion insert")[3] == "≥, within the spread"  # equal means: the claim's ≥ holds
     assert table_row(claim, "slot_insertion insert")[3].startswith("≥ (a third seed due")
-    assert ("- Scripted demonstrations: not decided yet: slot_insertion insert still needs 2 seeds of each policy (3 "
-            "where two are more than 20 apart).") in claim
+    assert ("- Scripted demonstrations: the claim fails: InterACT is below ACT on peg_insertion contact (not decided "
+            "yet: slot_insertion insert still needs 2 seeds of each policy (3 where two are more than 20 apart)).") in claim
     assert ("- Human-like demonstrations: not decided yet: transfer_cube transfer, peg_insertion contact, "
             "peg_insertion insert, slot_insertion insert still need 2 seeds of each policy (3 where two are more "
             "than 20 apart).") in claim
@@ -1313,6 +1313,13 @@ def test_the_claim_table_sets_interact_against_act_in_each_regime(tmp_path):
     claim = claim_section(open(train_py.write_tables(str(tmp_path))["table1"]).read())
     assert table_row(claim, "slot_insertion insert")[1:4] == ["25 ± 15 (3)", "30 ± 0 (2)", "≥, within the spread"]
     assert "- Scripted demonstrations: the claim fails: InterACT is below ACT on peg_insertion contact." in claim
+    for seed in (0, 1):  # human-like: InterACT level or above on every coordination subtask, 2 seeds each
+        for task, act, interact in (("transfer_cube", (90, 50, 40), (90, 50, 40 + seed)),
+                                    ("peg_insertion", (80, 50, 20), (80, 52, 20)), ("slot_insertion", (100, 60), (100, 70))):
+            write_result(tmp_path, task, "act", seed, act, **human)
+            write_result(tmp_path, task, "interact", seed, interact, **human)
+    claim = claim_section(open(train_py.write_tables(str(tmp_path))["table1"]).read())
+    assert "- Human-like demonstrations: the claim holds." in claim
 
 
 def test_the_readmes_table1_is_the_committed_claim_table():

@@ -969,13 +969,15 @@ def claim_lines(regimes, recipe="cpu"):
     for d in sim_aloha.DEMONSTRATORS:
         verdicts = [verdict(d, t, sub) for t, sub in COORDINATION]
         which = lambda keep: ", ".join(f"{t} {sub}" for (t, sub), v in zip(COORDINATION, verdicts) if keep(v))
-        if pending := which(lambda v: v == "–" or "(" in v):  # no cell, or seeds too few to judge
-            answer = (f"not decided yet: {pending} still need{'s' if ', ' not in pending else ''} 2 seeds of each "
-                      f"policy (3 where two are more than {SEED_AGREEMENT} apart)")
-        elif all(v.startswith("≥") for v in verdicts):
-            answer = "the claim holds"
+        pending = which(lambda v: v == "–" or "(" in v)  # no cell, or seeds too few to judge
+        wait = (f"{pending} still need{'s' if ', ' not in pending else ''} 2 seeds of each policy (3 where two are "
+                f"more than {SEED_AGREEMENT} apart)")
+        if below := which(lambda v: v.startswith("below") and "(" not in v):  # one subtask judged below fails the claim
+            answer = f"the claim fails: InterACT is below ACT on {below}" + (f" (not decided yet: {wait})" if pending else "")
+        elif pending:
+            answer = f"not decided yet: {wait}"
         else:
-            answer = f"the claim fails: InterACT is below ACT on {which(lambda v: v.startswith('below'))}"
+            answer = "the claim holds"
         lines.append(f"- {REGIME_NAMES[d].capitalize()} demonstrations: {answer}.")
     falls = [f"{t} {sub} {ensembled('scripted', t, 'act', sub)[0]:.0f} -> {ensembled('human', t, 'act', sub)[0]:.0f}"
              for t in sim_aloha.TASKS for sub in sim_aloha.SUBTASKS[t] if runs("scripted", t, "act") and runs("human", t, "act")]

@@ -81,6 +81,11 @@ TASK_DESCRIPTIONS = {"transfer_cube": "Pick up the cube with the right arm and t
                      "slot_insertion": "Lift the beam with both arms and put it into the slot."}
 
 
+def demonstration_length(demonstrator):
+    """The control steps of `demonstrator`'s episodes, and of the rollouts of policies trained on them."""
+    if demonstrator not in sim_aloha.EPISODE_LEN:
+        raise CommandError(f"demonstrator must be one of {sorted(sim_aloha.EPISODE_LEN)}, got {demonstrator!r}")
+    return sim_aloha.EPISODE_LEN[demonstrator]
 
 
 def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), demonstrator="scripted", episode_len=None,
@@ -92,9 +97,8 @@ def collect(task, episodes, out, cameras=("top",), image_size=(120, 160), demons
     "lerobot": a LeRobot v3.0 dataset (recordings.py), written whole."""
     if format not in ("episodes", "lerobot"):
         raise CommandError(f"format must be episodes or lerobot, got {format!r}")
-    if demonstrator not in sim_aloha.EPISODE_LEN:
-        raise CommandError(f"demonstrator must be one of {sorted(sim_aloha.EPISODE_LEN)}, got {demonstrator!r}")
-    episode_len = episode_len or sim_aloha.EPISODE_LEN[demonstrator]
+    demonstrators_len = demonstration_length(demonstrator)  # (it checks the name, whatever episode_len is)
+    episode_len = episode_len or demonstrators_len
     start, failures = time.time(), 0
     env = sim_aloha.AlohaEnv(task, cameras=cameras, image_size=image_size, episode_len=episode_len)
     if format == "lerobot":
@@ -741,9 +745,8 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
                            f"variants: {list(VARIANTS)}")
     if recipe not in RECIPES:
         raise CommandError(f"unknown recipe {recipe!r}, expected one of {sorted(RECIPES)}")
-    if demonstrator not in sim_aloha.EPISODE_LEN:
-        raise CommandError(f"demonstrator must be one of {sorted(sim_aloha.EPISODE_LEN)}, got {demonstrator!r}")
-    preset, episode_len = ("tiny", 60) if smoke else ("cpu", sim_aloha.EPISODE_LEN[demonstrator])
+    episode_len = demonstration_length(demonstrator)  # (checked also in a smoke run, which shortens it)
+    preset, episode_len = ("tiny", 60) if smoke else ("cpu", episode_len)
     cells = [(t, v, s) for t in tasks for v in variants for s in seeds]
     wanted = {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": preset, "recipe": recipe,
               "precision": "bf16" if use_bf16(precision) else "fp32",  # a task's cells in one precision

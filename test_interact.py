@@ -1399,6 +1399,34 @@ def test_the_grid_rule_keeps_todays_setting_where_no_finalist_beats_it(tmp_path)
     assert grid.rstrip().endswith("Kept by the rule: InterACT, today's setting (mean 42.5)."), grid
 
 
+def test_table2_and_the_grid_compare_no_cells_trained_apart_from_the_full_models(tmp_path):
+    today = {"own_joint_dropout": 0.5, "own_joint_dropout_scope": "everywhere", "n_cls_arm": 7}
+    earlier = {"own_joint_dropout": 0.5, "n_cls_arm": 7}  # a file from before the scope existed records none
+    for seed in (0, 1):
+        write_result(tmp_path, "slot_insertion", "interact", seed, (100, 50), config=today)
+        write_result(tmp_path, "slot_insertion", "no_joint_dropout", seed, (100, 90),  # the scope is moot at rate 0
+                     config={**earlier, "own_joint_dropout": 0.0})
+        write_result(tmp_path, "slot_insertion", "one_cls", seed, (100, 20), config={**earlier, "n_cls_arm": 1})
+    cells = {(t, v): runs for (_, t, v), runs in train_py.load_results(str(tmp_path)).items()}
+    verdicts = "\n".join(train_py.ablation_verdicts(cells, ["slot_insertion"], train_py.GRID))
+    assert "- InterACT (no own-joint dropout), slot_insertion: lift 100 against 100" in verdicts
+    assert ("- InterACT (1 CLS token a segment), slot_insertion: not compared, its cells and the full model's were "
+            "trained apart in own_joint_dropout_scope: rerun the older") in verdicts  # n_cls_arm is its own field
+    grid = grid_decision_text(tmp_path)
+    assert "ruled out" not in grid.split("(1 CLS token a segment)")[1]  # 30 points below, yet not compared
+    assert ("- InterACT (1 CLS token a segment): slot_insertion insert 20; trained apart from today's, so not compared, "
+            "on slot_insertion (own_joint_dropout_scope)") in grid
+    assert "Not decided: InterACT (1 CLS token a segment) and today's setting were trained apart" in grid
+    for seed in (0, 1):  # today's form: now it is compared, and falls
+        write_result(tmp_path, "slot_insertion", "one_cls", seed, (100, 20), config={**today, "n_cls_arm": 1})
+    grid = grid_decision_text(tmp_path)
+    assert "- InterACT (1 CLS token a segment): slot_insertion insert 20; ruled out, slot_insertion insert below today's" in grid
+    write_result(tmp_path, "slot_insertion", "interact", 1, (100, 50), config=earlier)  # seeds of the full model apart
+    assert "trained apart in own_joint_dropout_scope" in "\n".join(
+        train_py.ablation_verdicts({(t, v): r for (_, t, v), r in train_py.load_results(str(tmp_path)).items()},
+                                   ["slot_insertion"], train_py.GRID))
+
+
 def test_experiment_resumes_after_a_kill_and_refuses_a_result_of_other_settings(tmp_path, monkeypatch):
     results, out = str(tmp_path / "results"), str(tmp_path / "runs")
     monkeypatch.setattr(train_py, "fast_bf16", lambda: False)  # auto is fp32, as in the cells written here

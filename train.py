@@ -842,6 +842,18 @@ def against_full(full, other, sub):
     return m0, m1, spread, "below" if m0 - m1 > spread else "above" if m1 - m0 > spread else "within the spread"
 
 
+def trained_apart(full, other, variant):
+    """The InterACTConfig fields, beyond `variant`'s own (VARIANTS), in which the full model's runs and a variant's
+    (or the runs of either among themselves) were trained differently: Table 2 and the grid compare a variant with
+    the full model only where there are none. A result file from before own_joint_dropout_scope existed records no
+    scope: it hid an arm from its decoder and its CLS tokens, not from the CVAE's qpos token. The scope is moot
+    where a run's dropout is 0. Runs that record no config are taken as alike."""
+    settings = [{"own_joint_dropout_scope": None, **r["config"]} for r in full + other if "config" in r]
+    moot = {"own_joint_dropout_scope"} if any(not s.get("own_joint_dropout") for s in settings) else set()
+    fields = {k for s in settings for k in s} - set(VARIANTS[variant][1]) - moot
+    return sorted(k for k in fields if len({json.dumps(s.get(k)) for s in settings}) > 1)
+
+
 def ablation_verdicts(cells, tasks, rows=TABLE2):
     """Table 2's claim per ablation, task and subtask (ensembled; every subtask, as a last one near 0 cannot show a
     loss): below the full model, rows[0], by more than the spread (against_full; 2 seeds of each needed)."""
@@ -851,6 +863,10 @@ def ablation_verdicts(cells, tasks, rows=TABLE2):
         full, ablated = (cells.get((task, v), []) for v in (rows[0], variant))
         if min(len(full), len(ablated)) < 2:
             lines.append(f"- {VARIANT_LABELS[variant]}, {task}: {len(ablated)} seed(s) against {len(full)}: needs 2 seeds of each")
+            continue
+        if apart := trained_apart(full, ablated, variant):
+            lines.append(f"- {VARIANT_LABELS[variant]}, {task}: not compared, its cells and the full model's were trained "
+                         f"apart in {', '.join(apart)}: rerun the older")
             continue
         verdicts = []
         for sub in sim_aloha.SUBTASKS[task]:
@@ -890,20 +906,29 @@ def grid_decision(cells, rows=GRID):
     ensembled = lambda t, v, sub: mean_std([r["success"]["ensemble"][sub] for r in runs(t, v)])[0]
     third = lambda t, v: needs_third_seed(runs(t, v), [s for task, s in COORDINATION if task == t])
     slot = {v: ensembled("slot_insertion", v, "insert") for v in rows if len(runs("slot_insertion", v)) >= 2}
+    tasks = list(dict.fromkeys(t for t, _ in COORDINATION))
+    # per variant: the tasks on which its cells and today's were trained apart (trained_apart), and so not compared
+    unlike = {v: {} for v in rows}
+    for v, t in ((v, t) for v in rows for t in tasks if runs(t, v)):
+        if fields := trained_apart(runs(t, today), runs(t, v), v):
+            unlike[v][t] = fields
     below, values = {}, {}  # per variant: the subtasks ruled out on; its COORDINATION means, once all are measured
     for v in rows:
         below[v] = [f"{t} {s}" for t, s in COORDINATION
-                    if v != today and min(len(runs(t, v)), len(runs(t, today))) >= 2
+                    if v != today and t not in unlike[v] and min(len(runs(t, v)), len(runs(t, today))) >= 2
                     and against_full(runs(t, today), runs(t, v), s)[3] == "below"]
         if all(len(runs(t, v)) >= 2 and not third(t, v) for t, _ in COORDINATION):
             values[v] = [ensembled(t, v, s) for t, s in COORDINATION]
     score = {v: float(np.mean(m)) for v, m in values.items()}
     stage1 = list(rows[1:])
     chosen = None
-    if all(v in slot for v in stage1):
+    if all(v in slot and "slot_insertion" not in unlike[v] for v in stage1):
         chosen = sorted((v for v in stage1 if not below[v]), key=slot.get, reverse=True)[:2]
     for v in rows:
         what = [f"slot_insertion insert {slot[v]:.0f}" if v in slot else "slot_insertion: needs 2 seeds"]
+        if unlike[v]:
+            what.append("trained apart from today's, so not compared, on " + ", ".join(
+                f"{t} ({', '.join(f)})" for t, f in unlike[v].items()))
         if below[v]:
             what.append(f"ruled out, {', '.join(below[v])} below today's")
         elif chosen is not None and v in stage1 and v not in chosen:
@@ -919,7 +944,10 @@ def grid_decision(cells, rows=GRID):
                 what.append(f"needs a third seed on {', '.join(apart)} (2 seeds more than {SEED_AGREEMENT} points apart)")
         lines.append(f"- {VARIANT_LABELS[v]}: " + "; ".join(what))
     finalists = [today] + (chosen or [])
-    if chosen is None:
+    if apart_now := [v for v in (stage1 if chosen is None else finalists) if unlike[v]]:
+        lines.append("\nNot decided: " + ", ".join(VARIANT_LABELS[v] for v in apart_now) + " and today's setting were "
+                     "trained apart; rerun the older cells.")
+    elif chosen is None:
         lines.append("\nNot decided: stage 1 is not complete.")
     elif not all(v in score for v in finalists):
         lines.append("\nNot decided: stage 2 needs cells of " + ", ".join(VARIANT_LABELS[v] for v in finalists if v not in score) + ".")

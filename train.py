@@ -936,7 +936,7 @@ def grid_decision(cells, rows=GRID):
         if v in values:
             what.append(", ".join(f"{m:.0f}" for m in values[v]) + f": mean {score[v]:.1f}")
         elif not below[v] and (v == today or (chosen and v in chosen)):
-            few = dict.fromkeys(t for t, _ in COORDINATION if len(runs(t, v)) < 2)
+            few = dict.fromkeys(t for t, _ in COORDINATION if len(runs(t, v)) < 2 and t != "slot_insertion")  # said first
             apart = dict.fromkeys(t for t, _ in COORDINATION if third(t, v))
             if few:
                 what.append("needs 2 seeds on " + ", ".join(few))

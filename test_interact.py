@@ -1336,9 +1336,12 @@ def write_two_seeds(results, variant, **tasks):  # per task its ensembled subtas
             write_result(results, task, variant, seed, ensemble)
 
 
+def task_cells(results):  # {(task, variant): runs} of results' scripted cells, as write_tables has a recipe's
+    return {(t, v): runs for (_, t, v), runs in train_py.load_results(str(results)).items()}
+
+
 def grid_decision_text(results):  # what grid.md will say of the cells in results, without drawing every table's plots
-    cells = {(t, v): runs for (_, t, v), runs in train_py.load_results(str(results)).items()}
-    return "\n".join(train_py.grid_decision(cells))
+    return "\n".join(train_py.grid_decision(task_cells(results)))
 
 
 def test_the_grid_rule_takes_stage_1s_best_two_and_adopts_by_the_coordination_mean(tmp_path):
@@ -1407,8 +1410,7 @@ def test_table2_and_the_grid_compare_no_cells_trained_apart_from_the_full_models
         write_result(tmp_path, "slot_insertion", "no_joint_dropout", seed, (100, 90),  # the scope is moot at rate 0
                      config={**earlier, "own_joint_dropout": 0.0})
         write_result(tmp_path, "slot_insertion", "one_cls", seed, (100, 20), config={**earlier, "n_cls_arm": 1})
-    cells = {(t, v): runs for (_, t, v), runs in train_py.load_results(str(tmp_path)).items()}
-    verdicts = "\n".join(train_py.ablation_verdicts(cells, ["slot_insertion"], train_py.GRID))
+    verdicts = "\n".join(train_py.ablation_verdicts(task_cells(tmp_path), ["slot_insertion"], train_py.GRID))
     assert "- InterACT (no own-joint dropout), slot_insertion: lift 100 against 100" in verdicts
     assert ("- InterACT (1 CLS token a segment), slot_insertion: not compared, its cells and the full model's were "
             "trained apart in own_joint_dropout_scope: rerun the older") in verdicts  # n_cls_arm is its own field
@@ -1423,8 +1425,7 @@ def test_table2_and_the_grid_compare_no_cells_trained_apart_from_the_full_models
     assert "- InterACT (1 CLS token a segment): slot_insertion insert 20; ruled out, slot_insertion insert below today's" in grid
     write_result(tmp_path, "slot_insertion", "interact", 1, (100, 50), config=earlier)  # seeds of the full model apart
     assert "trained apart in own_joint_dropout_scope" in "\n".join(
-        train_py.ablation_verdicts({(t, v): r for (_, t, v), r in train_py.load_results(str(tmp_path)).items()},
-                                   ["slot_insertion"], train_py.GRID))
+        train_py.ablation_verdicts(task_cells(tmp_path), ["slot_insertion"], train_py.GRID))
 
 
 def test_experiment_resumes_after_a_kill_and_refuses_a_result_of_other_settings(tmp_path, monkeypatch):

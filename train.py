@@ -944,8 +944,8 @@ def grid_decision(cells, rows=GRID):
                 what.append(f"needs a third seed on {', '.join(apart)} (2 seeds more than {SEED_AGREEMENT} points apart)")
         lines.append(f"- {VARIANT_LABELS[v]}: " + "; ".join(what))
     finalists = [today] + (chosen or [])
-    if apart_now := [v for v in (stage1 if chosen is None else finalists) if unlike[v]]:
-        lines.append("\nNot decided: " + ", ".join(VARIANT_LABELS[v] for v in apart_now) + " and today's setting were "
+    if unlike_today := [v for v in (stage1 if chosen is None else finalists) if unlike[v]]:
+        lines.append("\nNot decided: " + ", ".join(VARIANT_LABELS[v] for v in unlike_today) + " and today's setting were "
                      "trained apart; rerun the older cells.")
     elif chosen is None:
         lines.append("\nNot decided: stage 1 is not complete.")

@@ -1426,6 +1426,12 @@ def test_table2_and_the_grid_compare_no_cells_trained_apart_from_the_full_models
     write_result(tmp_path, "slot_insertion", "interact", 1, (100, 50), config=earlier)  # seeds of the full model apart
     assert "trained apart in own_joint_dropout_scope" in "\n".join(
         train_py.ablation_verdicts(task_cells(tmp_path), ["slot_insertion"], train_py.GRID))
+    one = tmp_path / "one"  # a single seed of today's full model: the lasting reason, trained apart, is the one given
+    write_result(one, "slot_insertion", "interact", 0, (100, 50), config=today)
+    for seed in (0, 1):
+        write_result(one, "slot_insertion", "one_cls", seed, (100, 20), config={**earlier, "n_cls_arm": 1})
+    verdicts = "\n".join(train_py.ablation_verdicts(task_cells(one), ["slot_insertion"], train_py.GRID))
+    assert "(1 CLS token a segment), slot_insertion: not compared" in verdicts and "needs 2 seeds" not in verdicts
 
 
 def test_experiment_resumes_after_a_kill_and_refuses_a_result_of_other_settings(tmp_path, monkeypatch):

@@ -861,12 +861,12 @@ def ablation_verdicts(cells, tasks, rows=TABLE2):
              "the larger of the cells' std over seeds and one cell's binomial std over its rollouts)\n"]
     for variant, task in ((v, t) for v in rows[1:] for t in tasks if cells.get((t, v))):
         full, ablated = (cells.get((task, v), []) for v in (rows[0], variant))
-        if min(len(full), len(ablated)) < 2:
-            lines.append(f"- {VARIANT_LABELS[variant]}, {task}: {len(ablated)} seed(s) against {len(full)}: needs 2 seeds of each")
-            continue
-        if apart := trained_apart(full, ablated, variant):
+        if apart := trained_apart(full, ablated, variant):  # said first: more seeds would not make them comparable
             lines.append(f"- {VARIANT_LABELS[variant]}, {task}: not compared, its cells and the full model's were trained "
                          f"apart in {', '.join(apart)}: rerun the older")
+            continue
+        if min(len(full), len(ablated)) < 2:
+            lines.append(f"- {VARIANT_LABELS[variant]}, {task}: {len(ablated)} seed(s) against {len(full)}: needs 2 seeds of each")
             continue
         verdicts = []
         for sub in sim_aloha.SUBTASKS[task]:

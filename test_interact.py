@@ -1423,6 +1423,16 @@ def test_table2_and_the_grid_compare_no_cells_trained_apart_from_the_full_models
         write_result(tmp_path, "slot_insertion", "one_cls", seed, (100, 20), config={**today, "n_cls_arm": 1})
     grid = grid_decision_text(tmp_path)
     assert "- InterACT (1 CLS token a segment): slot_insertion insert 20; ruled out, slot_insertion insert below today's" in grid
+    for seed in (0, 1):  # 1 CLS token falls on Peg Insertion too, where today's has one seed: not yet ruled out there
+        write_result(tmp_path, "peg_insertion", "one_cls", seed, (60, 10, 0), config={**today, "n_cls_arm": 1})
+    write_result(tmp_path, "peg_insertion", "interact", 0, (60, 50, 5), config=today)
+    grid = grid_decision_text(tmp_path)
+    assert ("- InterACT (1 CLS token a segment): slot_insertion insert 20; not yet compared on peg_insertion, where "
+            "today's has fewer than 2 seeds") in grid
+    assert "Not decided: today's setting needs 2 seeds on peg_insertion to be set against the variants there." in grid
+    write_result(tmp_path, "peg_insertion", "interact", 1, (60, 50, 5), config=today)
+    assert ("slot_insertion insert 20; ruled out, peg_insertion contact, peg_insertion insert, slot_insertion insert "
+            "below today's") in grid_decision_text(tmp_path)
     write_result(tmp_path, "slot_insertion", "interact", 1, (100, 50), config=earlier)  # seeds of the full model apart
     assert "trained apart in own_joint_dropout_scope" in "\n".join(
         train_py.ablation_verdicts(task_cells(tmp_path), ["slot_insertion"], train_py.GRID))

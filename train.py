@@ -894,7 +894,8 @@ def grid_decision(cells, rows=GRID):
     """The grid's rule, fixed before its cells ran. Stage 1, Slot Insertion: of the variants of today's setting
     (rows[0]) not ruled out, the two with the best insert rate go on to stage 2, the other tasks (one ruled out
     there gives its place to the next). Ruled out: a COORDINATION subtask (ensembled, 2 seeds of each) below
-    today's by more than the spread (against_full). Of today's and the two, adopt the one with the best mean over
+    today's by more than the spread (against_full); stage 1 waits while a variant has 2 seeds on a task where
+    today's has fewer, as it cannot yet be ruled out there. Of today's and the two, adopt the one with the best mean over
     the COORDINATION subtasks, each task's taken once its seeds agree (needs_third_seed): one recipe for all three
     tasks. Lines for grid.md, ending with the decision or what it still waits for."""
     lines = ["\n### The rule: the best mean over Table 1's coordination subtasks ("
@@ -921,14 +922,19 @@ def grid_decision(cells, rows=GRID):
             values[v] = [ensembled(t, v, s) for t, s in COORDINATION]
     score = {v: float(np.mean(m)) for v, m in values.items()}
     stage1 = list(rows[1:])
+    # per variant: the tasks where it has 2 seeds and today's fewer, so that it cannot yet be ruled out there
+    unmatched = {v: [t for t in tasks if v != today and t not in unlike[v] and len(runs(t, v)) >= 2
+                     and len(runs(t, today)) < 2] for v in rows}
     chosen = None
-    if all(v in slot and "slot_insertion" not in unlike[v] for v in stage1):
+    if all(v in slot and "slot_insertion" not in unlike[v] and not unmatched[v] for v in stage1):
         chosen = sorted((v for v in stage1 if not below[v]), key=slot.get, reverse=True)[:2]
     for v in rows:
         what = [f"slot_insertion insert {slot[v]:.0f}" if v in slot else "slot_insertion: needs 2 seeds"]
         if unlike[v]:
             what.append("trained apart from today's, so not compared, on " + ", ".join(
                 f"{t} ({', '.join(f)})" for t, f in unlike[v].items()))
+        if unmatched[v]:
+            what.append("not yet compared on " + ", ".join(unmatched[v]) + ", where today's has fewer than 2 seeds")
         if below[v]:
             what.append(f"ruled out, {', '.join(below[v])} below today's")
         elif chosen is not None and v in stage1 and v not in chosen:
@@ -947,6 +953,9 @@ def grid_decision(cells, rows=GRID):
     if unlike_today := [v for v in (stage1 if chosen is None else finalists) if unlike[v]]:
         lines.append("\nNot decided: " + ", ".join(VARIANT_LABELS[v] for v in unlike_today) + " and today's setting were "
                      "trained apart; rerun the older cells.")
+    elif waiting := [t for t in tasks if any(t in unmatched[v] for v in stage1)]:
+        lines.append(f"\nNot decided: today's setting needs 2 seeds on {', '.join(waiting)} to be set against the "
+                     "variants there.")
     elif chosen is None:
         lines.append("\nNot decided: stage 1 is not complete.")
     elif not all(v in score for v in finalists):

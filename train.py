@@ -895,9 +895,9 @@ def grid_decision(cells, rows=GRID):
     (rows[0]) not ruled out, the two with the best insert rate go on to stage 2, the other tasks (one ruled out
     there gives its place to the next). Ruled out: a COORDINATION subtask (ensembled, 2 seeds of each) below
     today's by more than the spread (against_full); stage 1 waits while a variant has 2 seeds on a task where
-    today's has fewer, as it cannot yet be ruled out there. Of today's and the two, adopt the one with the best mean over
-    the COORDINATION subtasks, each task's taken once its seeds agree (needs_third_seed): one recipe for all three
-    tasks. Lines for grid.md, ending with the decision or what it still waits for."""
+    today's has fewer, as it cannot yet be ruled out there. Of today's and the two, adopt the one with the best
+    mean over the COORDINATION subtasks, each task's taken once its seeds agree (needs_third_seed): one recipe for
+    all three tasks. Lines for grid.md, ending with the decision or what it still waits for."""
     lines = ["\n### The rule: the best mean over Table 1's coordination subtasks ("
              + ", ".join(f"{t} {s}" for t, s in COORDINATION) + "; temporal ensembling), none below today's by more "
              f"than the spread, a task's 2 seeds more than {SEED_AGREEMENT} points apart given a third first; stage 2 takes "

@@ -913,18 +913,19 @@ def grid_decision(cells, rows=GRID):
     for v, t in ((v, t) for v in rows for t in tasks if runs(t, v)):
         if fields := trained_apart(runs(t, today), runs(t, v), v):
             unlike[v][t] = fields
+    alike = lambda t, v: v != today and t not in unlike[v]  # a variant that may be set against today's on task t
     below, values = {}, {}  # per variant: the subtasks ruled out on; its COORDINATION means, once all are measured
     for v in rows:
         below[v] = [f"{t} {s}" for t, s in COORDINATION
-                    if v != today and t not in unlike[v] and min(len(runs(t, v)), len(runs(t, today))) >= 2
+                    if alike(t, v) and min(len(runs(t, v)), len(runs(t, today))) >= 2
                     and against_full(runs(t, today), runs(t, v), s)[3] == "below"]
         if all(len(runs(t, v)) >= 2 and not third(t, v) for t, _ in COORDINATION):
             values[v] = [ensembled(t, v, s) for t, s in COORDINATION]
     score = {v: float(np.mean(m)) for v, m in values.items()}
     stage1 = list(rows[1:])
     # per variant: the tasks where it has 2 seeds and today's fewer, so that it cannot yet be ruled out there
-    unmatched = {v: [t for t in tasks if v != today and t not in unlike[v] and len(runs(t, v)) >= 2
-                     and len(runs(t, today)) < 2] for v in rows}
+    unmatched = {v: [t for t in tasks if alike(t, v) and len(runs(t, v)) >= 2 and len(runs(t, today)) < 2]
+                 for v in rows}
     chosen = None
     if all(v in slot and "slot_insertion" not in unlike[v] and not unmatched[v] for v in stage1):
         chosen = sorted((v for v in stage1 if not below[v]), key=slot.get, reverse=True)[:2]

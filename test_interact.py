@@ -1362,15 +1362,16 @@ def test_the_grid_rule_takes_stage_1s_best_two_and_adopts_by_the_coordination_me
     grid = decision()
     assert "- InterACT (1 CLS token a segment): slot_insertion insert 60; left at stage 1" in grid
     assert "- InterACT (own-joint dropout 0.2): slot_insertion insert 80; needs 2 seeds on transfer_cube, peg_insertion" in grid
-    assert ("Not decided: stage 2 needs cells of InterACT (own-joint dropout 0.2), InterACT (an arm hidden from its "
-            "own decoder only).") in grid
+    assert ("Not decided: stage 2 needs more seeds of InterACT (own-joint dropout 0.2), InterACT (an arm hidden from its "
+            "own decoder only) (the lines above say where).") in grid
     cells("weak_joint_dropout", transfer_cube=(90, 80, 70), peg_insertion=(80, 50, 10))  # mean 52.5
     # the best mean (100, 20, 60, 70: 62.5), but its contact is 30 below today's, beyond the spread (binomial: 6.7)
     cells("decoder_joint_dropout", transfer_cube=(100, 100, 100), peg_insertion=(80, 20, 60))
     grid = decision()
     assert ("- InterACT (an arm hidden from its own decoder only): slot_insertion insert 70; ruled out, peg_insertion "
             "contact below today's; 100, 20, 60, 70: mean 62.5") in grid
-    assert "Not decided: stage 2 needs cells of InterACT (1 CLS token a segment)." in grid  # the next takes its place
+    # the next takes its place
+    assert "Not decided: stage 2 needs more seeds of InterACT (1 CLS token a segment) (the lines above say where)." in grid
     cells("one_cls", transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10))  # 60, 50, 10, 60: mean 45
     assert "Adopted by the rule: InterACT (own-joint dropout 0.2) (mean 52.5)." in decision()
     # two seeds 30 points apart on Peg contact (60 and 30 around today's 50, within the spread) are not yet a mean
@@ -1379,7 +1380,7 @@ def test_the_grid_rule_takes_stage_1s_best_two_and_adopts_by_the_coordination_me
     grid = decision()
     assert ("- InterACT (1 CLS token a segment): slot_insertion insert 60; needs a third seed on peg_insertion (2 seeds "
             "more than 20 points apart)") in grid
-    assert "Not decided: stage 2 needs cells of InterACT (1 CLS token a segment)." in grid
+    assert "Not decided: stage 2 needs more seeds of InterACT (1 CLS token a segment) (the lines above say where)." in grid
     write_result(tmp_path, "peg_insertion", "one_cls", 2, (80, 90, 10))  # contact 60: 60, 60, 10, 60
     assert "- InterACT (1 CLS token a segment): slot_insertion insert 60; 60, 60, 10, 60: mean 47.5" in decision()
     assert "Adopted by the rule: InterACT (own-joint dropout 0.2) (mean 52.5)." in decision()

@@ -960,7 +960,8 @@ def grid_decision(cells, rows=GRID):
     elif chosen is None:
         lines.append("\nNot decided: stage 1 is not complete.")
     elif not all(v in score for v in finalists):
-        lines.append("\nNot decided: stage 2 needs cells of " + ", ".join(VARIANT_LABELS[v] for v in finalists if v not in score) + ".")
+        lines.append("\nNot decided: stage 2 needs more seeds of "
+                     + ", ".join(VARIANT_LABELS[v] for v in finalists if v not in score) + " (the lines above say where).")
     else:
         best = max(finalists, key=score.get)
         if best == today:

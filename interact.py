@@ -64,7 +64,7 @@ class InterACTConfig:
     sync_block: bool = True  # synchronization block between the arm decoders
     # ours (results/README.md): while training, hide an arm's joint values in this fraction of the samples
     # (each arm drawn apart), so that the arm's state must be read from the image. 0 is the paper's; the cpu
-    # preset's is 0.5. ACT ignores it. Where an arm is hidden from, own_joint_dropout_scope:
+    # preset's is 0.2. ACT ignores it. Where an arm is hidden from, own_joint_dropout_scope:
     #   "everywhere"   its decoder, its segment's CLS tokens (so no other token can pass its joints on) and
     #                  the CVAE encoder's qpos token (so the latent cannot either)
     #   "own_decoder"  its own decoder's memory and the CVAE's qpos token only: the other arm's decoder still
@@ -108,17 +108,18 @@ class InterACTConfig:
     @classmethod
     def preset(cls, name, **overrides):
         """"paper" (Appendix C); "cpu", the reduced one train.py runs on 2 CPU cores (the same structure at
-        smaller sizes and 120x160 images, and own-joint dropout): the model of the committed results, so
-        InterACTConfig.preset("cpu") is the config they trained; "tiny", toy sizes for the tests. How a model
-        is trained (learning rate, schedule) is train.py's recipe, not the model's config."""
+        smaller sizes and 120x160 images, and own-joint dropout): the model of Table 1's InterACT cells, so
+        InterACTConfig.preset("cpu") is the config they trained (each result file records its own); "tiny", toy
+        sizes for the tests. How a model is trained (learning rate, schedule) is train.py's recipe, not the
+        model's config."""
         presets = {
             "paper": {},
-            # own-joint dropout 0.5: without it InterACT grasped the peg in 13% of rollouts against 61%, though it
-            # inserted the beam in 88% against 55%; a grid of weaker and narrower forms (rate 0.2, an arm hidden
-            # from its own decoder only, 1 CLS token a segment) served the three tasks no better (results/grid.md)
+            # own-joint dropout 0.2: without it InterACT grasped the peg in 13% of rollouts, though it inserted the
+            # beam in 88%; of a grid of rates and forms (none, 0.2, 0.5, an arm hidden from its own decoder only,
+            # 1 CLS token a segment), 0.2 served the three tasks best by the grid's rule (results/grid.md)
             "cpu": dict(image_size=(120, 160), d_model=128, n_heads=4, dim_feedforward=512,
                         encoder_blocks=2, decoder_layers=2, sync_after=1, act_encoder_layers=2,
-                        act_decoder_layers=2, cvae_encoder_layers=2, own_joint_dropout=0.5),
+                        act_decoder_layers=2, cvae_encoder_layers=2, own_joint_dropout=0.2),
             # every structural piece at toy sizes: things connect, not learn (tests, `train.py --smoke`)
             "tiny": dict(image_size=(48, 64), d_model=32, n_heads=2, dim_feedforward=64, chunk_size=8,
                          encoder_blocks=2, decoder_layers=2, sync_after=1, n_cls_arm=3, n_cls_visual=2,

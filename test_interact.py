@@ -1348,101 +1348,101 @@ def test_the_grid_rule_takes_stage_1s_best_two_and_adopts_by_the_coordination_me
     cells = functools.partial(write_two_seeds, tmp_path)
     decision = functools.partial(grid_decision_text, tmp_path)
 
-    # today's: coordination subtasks transfer 60, contact 50, insert 10, slot insert 50: mean 42.5
-    cells("interact", transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10), slot_insertion=(100, 50))
+    # the control: coordination subtasks transfer 60, contact 50, insert 10, slot insert 50: mean 42.5
+    cells("strong_joint_dropout", transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10), slot_insertion=(100, 50))
     cells("no_joint_dropout", slot_insertion=(100, 90), peg_insertion=(20, 10, 10))  # best on Slot, but Peg contact falls
-    cells("weak_joint_dropout", slot_insertion=(100, 80))
+    cells("interact", slot_insertion=(100, 80))
     cells("decoder_joint_dropout", slot_insertion=(100, 70))
     grid = decision()
-    assert "- InterACT: slot_insertion insert 50; 60, 50, 10, 50: mean 42.5" in grid
-    assert "- InterACT (no own-joint dropout): slot_insertion insert 90; ruled out, peg_insertion contact below today's" in grid
-    assert "- InterACT (1 CLS token a segment): slot_insertion: needs 2 seeds" in grid
+    assert "- InterACT (own-joint dropout 0.5): slot_insertion insert 50; 60, 50, 10, 50: mean 42.5" in grid
+    assert "- InterACT (no own-joint dropout): slot_insertion insert 90; ruled out, peg_insertion contact below the control's" in grid
+    assert "- InterACT (0.5, 1 CLS token a segment): slot_insertion: needs 2 seeds" in grid
     assert "Not decided: stage 1 is not complete." in grid
     cells("one_cls", slot_insertion=(100, 60))  # stage 1 complete: 0.2 and the decoder-only scope go on, 1 CLS stays
     grid = decision()
-    assert "- InterACT (1 CLS token a segment): slot_insertion insert 60; left at stage 1" in grid
-    assert "- InterACT (own-joint dropout 0.2): slot_insertion insert 80; needs 2 seeds on transfer_cube, peg_insertion" in grid
-    assert ("Not decided: stage 2 needs more seeds of InterACT (own-joint dropout 0.2), InterACT (an arm hidden from its "
-            "own decoder only) (the lines above say where).") in grid
-    cells("weak_joint_dropout", transfer_cube=(90, 80, 70), peg_insertion=(80, 50, 10))  # mean 52.5
-    # the best mean (100, 20, 60, 70: 62.5), but its contact is 30 below today's, beyond the spread (binomial: 6.7)
+    assert "- InterACT (0.5, 1 CLS token a segment): slot_insertion insert 60; left at stage 1" in grid
+    assert "- InterACT (own-joint dropout 0.2, the preset's): slot_insertion insert 80; needs 2 seeds on transfer_cube, peg_insertion" in grid
+    assert ("Not decided: stage 2 needs more seeds of InterACT (own-joint dropout 0.2, the preset's), InterACT (0.5, an arm hidden "
+            "from its own decoder only) (the lines above say where).") in grid
+    cells("interact", transfer_cube=(90, 80, 70), peg_insertion=(80, 50, 10))  # mean 52.5
+    # the best mean (100, 20, 60, 70: 62.5), but its contact is 30 below the control's, beyond the spread (binomial: 6.7)
     cells("decoder_joint_dropout", transfer_cube=(100, 100, 100), peg_insertion=(80, 20, 60))
     grid = decision()
-    assert ("- InterACT (an arm hidden from its own decoder only): slot_insertion insert 70; ruled out, peg_insertion "
-            "contact below today's; 100, 20, 60, 70: mean 62.5") in grid
+    assert ("- InterACT (0.5, an arm hidden from its own decoder only): slot_insertion insert 70; ruled out, peg_insertion "
+            "contact below the control's; 100, 20, 60, 70: mean 62.5") in grid
     # the next takes its place
-    assert "Not decided: stage 2 needs more seeds of InterACT (1 CLS token a segment) (the lines above say where)." in grid
+    assert "Not decided: stage 2 needs more seeds of InterACT (0.5, 1 CLS token a segment) (the lines above say where)." in grid
     cells("one_cls", transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10))  # 60, 50, 10, 60: mean 45
-    assert "Adopted by the rule: InterACT (own-joint dropout 0.2) (mean 52.5)." in decision()
-    # two seeds 30 points apart on Peg contact (60 and 30 around today's 50, within the spread) are not yet a mean
+    assert "Adopted by the rule: InterACT (own-joint dropout 0.2, the preset's) (mean 52.5)." in decision()
+    # two seeds 30 points apart on Peg contact (60 and 30 around the control's 50, within the spread) are not yet a mean
     write_result(tmp_path, "peg_insertion", "one_cls", 0, (80, 60, 10))
     write_result(tmp_path, "peg_insertion", "one_cls", 1, (80, 30, 10))
     grid = decision()
-    assert ("- InterACT (1 CLS token a segment): slot_insertion insert 60; needs a third seed on peg_insertion (2 seeds "
+    assert ("- InterACT (0.5, 1 CLS token a segment): slot_insertion insert 60; needs a third seed on peg_insertion (2 seeds "
             "more than 20 points apart)") in grid
-    assert "Not decided: stage 2 needs more seeds of InterACT (1 CLS token a segment) (the lines above say where)." in grid
+    assert "Not decided: stage 2 needs more seeds of InterACT (0.5, 1 CLS token a segment) (the lines above say where)." in grid
     write_result(tmp_path, "peg_insertion", "one_cls", 2, (80, 90, 10))  # contact 60: 60, 60, 10, 60
-    assert "- InterACT (1 CLS token a segment): slot_insertion insert 60; 60, 60, 10, 60: mean 47.5" in decision()
-    assert "Adopted by the rule: InterACT (own-joint dropout 0.2) (mean 52.5)." in decision()
+    assert "- InterACT (0.5, 1 CLS token a segment): slot_insertion insert 60; 60, 60, 10, 60: mean 47.5" in decision()
+    assert "Adopted by the rule: InterACT (own-joint dropout 0.2, the preset's) (mean 52.5)." in decision()
     assert decision() in open(train_py.write_tables(str(tmp_path))["grid"]).read()  # grid.md ends with it
 
 
-def test_the_grid_rule_keeps_todays_setting_where_no_finalist_beats_it(tmp_path):
-    write_two_seeds(tmp_path, "interact", transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10),
+def test_the_grid_rule_keeps_the_control_where_no_finalist_beats_it(tmp_path):
+    write_two_seeds(tmp_path, "strong_joint_dropout", transfer_cube=(90, 80, 60), peg_insertion=(80, 50, 10),
                     slot_insertion=(100, 50))  # mean 42.5
     write_two_seeds(tmp_path, "no_joint_dropout", slot_insertion=(100, 90), peg_insertion=(20, 10, 10))  # out: Peg contact
-    write_two_seeds(tmp_path, "weak_joint_dropout", slot_insertion=(100, 50), transfer_cube=(90, 80, 60),
+    write_two_seeds(tmp_path, "interact", slot_insertion=(100, 50), transfer_cube=(90, 80, 60),
                     peg_insertion=(80, 46, 10))
     write_two_seeds(tmp_path, "decoder_joint_dropout", slot_insertion=(100, 45), transfer_cube=(90, 80, 60),
                     peg_insertion=(80, 50, 10))
     write_two_seeds(tmp_path, "one_cls", slot_insertion=(100, 44))  # the worst insert of stage 1: left there
     grid = grid_decision_text(tmp_path)
-    assert "- InterACT (own-joint dropout 0.2): slot_insertion insert 50; 60, 46, 10, 50: mean 41.5" in grid
-    assert "- InterACT (an arm hidden from its own decoder only): slot_insertion insert 45; 60, 50, 10, 45: mean 41.2" in grid
-    assert "- InterACT (1 CLS token a segment): slot_insertion insert 44; left at stage 1" in grid
-    assert grid.rstrip().endswith("Kept by the rule: InterACT, today's setting (mean 42.5)."), grid
+    assert "- InterACT (own-joint dropout 0.2, the preset's): slot_insertion insert 50; 60, 46, 10, 50: mean 41.5" in grid
+    assert "- InterACT (0.5, an arm hidden from its own decoder only): slot_insertion insert 45; 60, 50, 10, 45: mean 41.2" in grid
+    assert "- InterACT (0.5, 1 CLS token a segment): slot_insertion insert 44; left at stage 1" in grid
+    assert grid.rstrip().endswith("Kept by the rule: InterACT (own-joint dropout 0.5), the control (mean 42.5)."), grid
 
 
-def test_table2_and_the_grid_compare_no_cells_trained_apart_from_the_full_models(tmp_path):
-    today = {"own_joint_dropout": 0.5, "own_joint_dropout_scope": "everywhere", "n_cls_arm": 7}
+def test_table2_and_the_grid_compare_no_cells_trained_apart_from_the_full_model_or_control(tmp_path):
+    control = {"own_joint_dropout": 0.5, "own_joint_dropout_scope": "everywhere", "n_cls_arm": 7}
     earlier = {"own_joint_dropout": 0.5, "n_cls_arm": 7}  # a file from before the scope existed records none
     for seed in (0, 1):
-        write_result(tmp_path, "slot_insertion", "interact", seed, (100, 50), config=today)
+        write_result(tmp_path, "slot_insertion", "strong_joint_dropout", seed, (100, 50), config=control)
         write_result(tmp_path, "slot_insertion", "no_joint_dropout", seed, (100, 90),  # the scope is moot at rate 0
                      config={**earlier, "own_joint_dropout": 0.0})
         write_result(tmp_path, "slot_insertion", "one_cls", seed, (100, 20), config={**earlier, "n_cls_arm": 1})
-    verdicts = "\n".join(train_py.ablation_verdicts(task_cells(tmp_path), ["slot_insertion"], train_py.GRID))
+    verdicts = "\n".join(train_py.ablation_verdicts(task_cells(tmp_path), ["slot_insertion"], train_py.GRID, "the control"))
     assert "- InterACT (no own-joint dropout), slot_insertion: lift 100 against 100" in verdicts
-    assert ("- InterACT (1 CLS token a segment), slot_insertion: not compared, its cells and the full model's were "
+    assert ("- InterACT (0.5, 1 CLS token a segment), slot_insertion: not compared, its cells and the control's were "
             "trained apart in own_joint_dropout_scope: rerun the older") in verdicts  # n_cls_arm is its own field
     grid = grid_decision_text(tmp_path)
-    assert "ruled out" not in grid.split("(1 CLS token a segment)")[1]  # 30 points below, yet not compared
-    assert ("- InterACT (1 CLS token a segment): slot_insertion insert 20; trained apart from today's, so not compared, "
+    assert "ruled out" not in grid.split("(0.5, 1 CLS token a segment)")[1]  # 30 points below, yet not compared
+    assert ("- InterACT (0.5, 1 CLS token a segment): slot_insertion insert 20; trained apart from the control, so not compared, "
             "on slot_insertion (own_joint_dropout_scope)") in grid
-    assert "Not decided: InterACT (1 CLS token a segment) and today's setting were trained apart" in grid
-    for seed in (0, 1):  # today's form: now it is compared, and falls
-        write_result(tmp_path, "slot_insertion", "one_cls", seed, (100, 20), config={**today, "n_cls_arm": 1})
+    assert "Not decided: InterACT (0.5, 1 CLS token a segment) and the control were trained apart" in grid
+    for seed in (0, 1):  # the control's form: now it is compared, and falls
+        write_result(tmp_path, "slot_insertion", "one_cls", seed, (100, 20), config={**control, "n_cls_arm": 1})
     grid = grid_decision_text(tmp_path)
-    assert "- InterACT (1 CLS token a segment): slot_insertion insert 20; ruled out, slot_insertion insert below today's" in grid
-    for seed in (0, 1):  # 1 CLS token falls on Peg Insertion too, where today's has one seed: not yet ruled out there
-        write_result(tmp_path, "peg_insertion", "one_cls", seed, (60, 10, 0), config={**today, "n_cls_arm": 1})
-    write_result(tmp_path, "peg_insertion", "interact", 0, (60, 50, 5), config=today)
+    assert "- InterACT (0.5, 1 CLS token a segment): slot_insertion insert 20; ruled out, slot_insertion insert below the control's" in grid
+    for seed in (0, 1):  # 1 CLS token falls on Peg Insertion too, where the control has one seed: not yet ruled out there
+        write_result(tmp_path, "peg_insertion", "one_cls", seed, (60, 10, 0), config={**control, "n_cls_arm": 1})
+    write_result(tmp_path, "peg_insertion", "strong_joint_dropout", 0, (60, 50, 5), config=control)
     grid = grid_decision_text(tmp_path)
-    assert ("- InterACT (1 CLS token a segment): slot_insertion insert 20; not yet compared on peg_insertion, where "
-            "today's has fewer than 2 seeds") in grid
-    assert "Not decided: today's setting needs 2 seeds on peg_insertion to be set against the variants there." in grid
-    write_result(tmp_path, "peg_insertion", "interact", 1, (60, 50, 5), config=today)
+    assert ("- InterACT (0.5, 1 CLS token a segment): slot_insertion insert 20; not yet compared on peg_insertion, where "
+            "the control has fewer than 2 seeds") in grid
+    assert "Not decided: the control needs 2 seeds on peg_insertion to be set against the variants there." in grid
+    write_result(tmp_path, "peg_insertion", "strong_joint_dropout", 1, (60, 50, 5), config=control)
     assert ("slot_insertion insert 20; ruled out, peg_insertion contact, peg_insertion insert, slot_insertion insert "
-            "below today's") in grid_decision_text(tmp_path)
-    write_result(tmp_path, "slot_insertion", "interact", 1, (100, 50), config=earlier)  # seeds of the full model apart
+            "below the control's") in grid_decision_text(tmp_path)
+    write_result(tmp_path, "slot_insertion", "strong_joint_dropout", 1, (100, 50), config=earlier)  # seeds of the full model apart
     assert "trained apart in own_joint_dropout_scope" in "\n".join(
-        train_py.ablation_verdicts(task_cells(tmp_path), ["slot_insertion"], train_py.GRID))
-    one = tmp_path / "one"  # a single seed of today's full model: the lasting reason, trained apart, is the one given
-    write_result(one, "slot_insertion", "interact", 0, (100, 50), config=today)
+        train_py.ablation_verdicts(task_cells(tmp_path), ["slot_insertion"], train_py.GRID, "the control"))
+    one = tmp_path / "one"  # a single seed of the control: the lasting reason, trained apart, is the one given
+    write_result(one, "slot_insertion", "strong_joint_dropout", 0, (100, 50), config=control)
     for seed in (0, 1):
         write_result(one, "slot_insertion", "one_cls", seed, (100, 20), config={**earlier, "n_cls_arm": 1})
-    verdicts = "\n".join(train_py.ablation_verdicts(task_cells(one), ["slot_insertion"], train_py.GRID))
-    assert "(1 CLS token a segment), slot_insertion: not compared" in verdicts and "needs 2 seeds" not in verdicts
+    verdicts = "\n".join(train_py.ablation_verdicts(task_cells(one), ["slot_insertion"], train_py.GRID, "the control"))
+    assert "(0.5, 1 CLS token a segment), slot_insertion: not compared" in verdicts and "needs 2 seeds" not in verdicts
 
 
 def test_experiment_resumes_after_a_kill_and_refuses_a_result_of_other_settings(tmp_path, monkeypatch):
@@ -1489,6 +1489,31 @@ def test_experiment_resumes_after_a_kill_and_refuses_a_result_of_other_settings(
     assert (r["recipe"], r["training"]["lr_schedule"], r["config"]["own_joint_dropout"]) == ("paper", "constant", 0.0)
     with pytest.raises(train_py.CommandError, match="unknown recipe 'fast'"):
         train_py.experiment(variants=("act",), steps=2, recipe="fast", **common)
+
+
+def test_a_result_of_the_same_variant_name_but_another_model_is_not_the_cell(tmp_path):
+    # a preset changed since the cell ran (an adopted own-joint dropout rate): the old result is not skipped as
+    # finished, and nothing is replaced without --redo; ACT's cells do not read the InterACT-only fields
+    wanted = {"steps": 100, "demos": 50}
+    path = train_py.result_path(str(tmp_path), "cpu", "slot_insertion", "interact", 0)
+    model = lambda policy, **fields: (policy, InterACTConfig.preset("cpu", **fields).to_dict())
+    write_result(tmp_path, "slot_insertion", "interact", 0, (100, 50), config=model("interact", own_joint_dropout=0.5)[1])
+    assert train_py.finished(path, wanted, model=model("interact", own_joint_dropout=0.5))
+    with pytest.raises(train_py.CommandError, match=r"made with \{'config': \{'own_joint_dropout': 0.5\}\}, this run "
+                       r"asks for \{'config': \{'own_joint_dropout': 0.2\}\}; --redo replaces it"):
+        train_py.finished(path, wanted, model=model("interact", own_joint_dropout=0.2))
+    assert not train_py.finished(path, wanted, redo=True, model=model("interact", own_joint_dropout=0.2))  # redone
+    assert train_py.finished(path, wanted, model=model("act", own_joint_dropout=0.2))  # ACT ignores the rate
+    with pytest.raises(train_py.CommandError, match=r"'config': \{'d_model': 128\}"):  # but not the width
+        train_py.finished(path, wanted, model=model("act", own_joint_dropout=0.2, d_model=64))
+    old = {k: v for k, v in model("interact", own_joint_dropout=0.5)[1].items() if k != "own_joint_dropout_scope"}
+    write_result(tmp_path, "slot_insertion", "interact", 0, (100, 50), config=old)  # before the scope was recorded
+    with pytest.raises(train_py.CommandError, match=r"\{'config': \{'own_joint_dropout_scope': None\}\}"):
+        train_py.finished(path, wanted, model=model("interact", own_joint_dropout=0.5))
+    write_result(tmp_path, "slot_insertion", "interact", 0, (100, 50), config={**old, "own_joint_dropout": 0.0})
+    assert train_py.finished(path, wanted, model=model("interact", own_joint_dropout=0.0))  # no dropout: scope moot
+    write_result(tmp_path, "slot_insertion", "interact", 0, (100, 50))  # no config recorded: taken as this model's
+    assert train_py.finished(path, wanted, model=model("interact", own_joint_dropout=0.2))
 
 
 def test_the_two_regimes_train_on_their_own_demonstrations_and_never_take_each_others_cells(tmp_path, monkeypatch):
@@ -1569,19 +1594,17 @@ def test_each_variant_trains_its_model_a_plain_experiment_writes_under_runs_and_
         r = train_py.read_result(path)
         assert r["variant"] in train_py.VARIANTS and path == train_py.result_path(
             os.path.join(train_py.HERE, "results"), r["recipe"], r["task"], r["variant"], r["seed"], r["demonstrator"])
-        assert train_py.finished(path, {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": "cpu",
-                                        "recipe": r["recipe"], "sim_version": sim_aloha.TASK_VERSIONS[r["task"]],
-                                        "precision": r["precision"]}), path
+        wanted = {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": "cpu", "recipe": r["recipe"],
+                  "sim_version": sim_aloha.TASK_VERSIONS[r["task"]], "precision": r["precision"]}
+        # the model a cell trained is the cpu preset with its variant's fields (VARIANTS): a cell whose setting the
+        # preset no longer is (an adopted change) must move to a variant that names it, or, as Table 2's ablations
+        # of an earlier own-joint dropout, wait for their rerun, which a plain run then refuses to skip
+        model = (train_py.VARIANTS[r["variant"]][0], InterACTConfig.preset("cpu", **train_py.VARIANTS[r["variant"]][1]).to_dict())
+        try:
+            assert train_py.finished(path, wanted, model=model), path
+        except train_py.CommandError as e:
+            assert r["variant"] in train_py.TABLE2[1:] and "{'config': {'own_joint_dropout" in str(e), (path, e)
         precisions.setdefault((r["recipe"], r["demonstrator"], r["task"]), set()).add(r["precision"])
-        if "config" in r:  # older ACT cells lack it
-            # the model a cell trained is the cpu preset with its variant's fields, one call away: so a cell whose
-            # setting the preset no longer is (an adopted change) must move to a variant that names it
-            preset = InterACTConfig.preset("cpu", **train_py.VARIANTS[r["variant"]][1]).to_dict()
-            # fields added since default to what those cells ran; an arm was hidden nearly everywhere before
-            # own_joint_dropout_scope existed (all but the CVAE's qpos token)
-            config = {"own_joint_dropout_scope": "everywhere", **r["config"]}
-            shared = [k for k in config if k in preset and k not in ("cameras", "image_size")]
-            assert "own_joint_dropout" in shared and {k: config[k] for k in shared} == {k: preset[k] for k in shared}, path
     assert all(len(p) == 1 for p in precisions.values()), precisions
 
 

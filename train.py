@@ -672,20 +672,22 @@ VARIANTS = {  # name: (policy, InterACTConfig fields over the preset): Table 1's
     "no_sync": ("interact", {"sync_block": False}),
     "no_cvae": ("interact", {"use_cvae": False}),
     "no_joint_dropout": ("interact", {"own_joint_dropout": 0.0}),
-    # the own-joint dropout grid on Slot Insertion (results/README.md): a weaker rate, an arm hidden from its own
-    # decoder only, and one CLS token a segment (the official code's) with the preset's dropout
-    "weak_joint_dropout": ("interact", {"own_joint_dropout": 0.2}),
-    "decoder_joint_dropout": ("interact", {"own_joint_dropout_scope": "own_decoder"}),
-    "one_cls": ("interact", {"n_cls_arm": 1, "n_cls_visual": 1}),
+    # the own-joint dropout grid on Slot Insertion (results/README.md): its control, the rate the preset had before
+    # the grid; against it a weaker rate (the preset's since), an arm hidden from its own decoder only, and one CLS
+    # token a segment (the official code's), these two at the control's rate
+    "strong_joint_dropout": ("interact", {"own_joint_dropout": 0.5}),
+    "decoder_joint_dropout": ("interact", {"own_joint_dropout": 0.5, "own_joint_dropout_scope": "own_decoder"}),
+    "one_cls": ("interact", {"n_cls_arm": 1, "n_cls_visual": 1, "own_joint_dropout": 0.5}),
 }
-GRID = ("interact", "no_joint_dropout", "weak_joint_dropout", "decoder_joint_dropout", "one_cls")  # its rows
+# the grid's rows, its control first; "interact" is the weaker rate, 0.2, which the grid adopted
+GRID = ("strong_joint_dropout", "no_joint_dropout", "interact", "decoder_joint_dropout", "one_cls")
 TABLE2 = ("interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae", "no_joint_dropout")  # its rows
 VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no CLS tokens)",
                   "no_cross_segment": "InterACT (no CS encoder)", "no_sync": "InterACT (no sync block)",
                   "no_cvae": "InterACT (no CVAE, L1 only)", "no_joint_dropout": "InterACT (no own-joint dropout)",
-                  "weak_joint_dropout": "InterACT (own-joint dropout 0.2)",
-                  "decoder_joint_dropout": "InterACT (an arm hidden from its own decoder only)",
-                  "one_cls": "InterACT (1 CLS token a segment)"}
+                  "strong_joint_dropout": "InterACT (own-joint dropout 0.5)",
+                  "decoder_joint_dropout": "InterACT (0.5, an arm hidden from its own decoder only)",
+                  "one_cls": "InterACT (0.5, 1 CLS token a segment)"}
 # The paper's figures (human demonstrations, 480x640, GPU; 3 seeds x 50 episodes), for comparison
 PAPER_TABLE1 = {"act": {"transfer_cube": (82, 60, 50), "peg_insertion": (76, 66, 20), "slot_insertion": (96, 88)},
                 "interact": {"transfer_cube": (98, 88, 82), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
@@ -716,15 +718,31 @@ def read_result(path):
         return {"sim_version": 1, "precision": "fp32", "demonstrator": "scripted", **json.load(f)}
 
 
-def finished(path, wanted, redo=False):
+# InterACTConfig fields that ACT's model does not read: a cell of ACT is not told apart by them (finished)
+ACT_IGNORES = ("encoder_blocks", "n_cls_arm", "n_cls_visual", "decoder_layers", "sync_after", "sync_layers",
+               "cls_to_decoder", "cross_segment", "sync_block", "own_joint_dropout", "own_joint_dropout_scope")
+
+
+def finished(path, wanted, redo=False, model=None):
     """Whether the result file at `path` exists and was made with the `wanted` settings (steps, demos,
-    rollouts, preset, recipe, precision, sim version). One made with others is an error naming the field, unless
-    `redo`: then it is redone and replaced, its checkpoint, if still there and not past `steps`, trained on
-    from where it stopped (2000 steps extended to 5000); of another sim version there is none (task_dir)."""
+    rollouts, preset, recipe, precision, sim version) and, given `model` (policy name, config dict), trained that
+    model: a result of the same variant name but another setting (a preset changed since) is not this cell's. One
+    made with others is an error naming the field, unless `redo`: then it is redone and replaced, its checkpoint,
+    if still there and not past `steps`, trained on from where it stopped (2000 steps extended to 5000); of another
+    sim version there is none (task_dir). A file that records no config is taken as of this model."""
     if not os.path.exists(path):
         return False
     r = read_result(path)
     differ = {k: r.get(k) for k, v in wanted.items() if r.get(k) != v}
+    if model is not None and "config" in r:
+        policy, config = model
+        made = {"own_joint_dropout_scope": None, **r["config"]}  # a file from before the scope existed records none
+        fields = [k for k in config if json.dumps(made.get(k)) != json.dumps(config[k])
+                  and not (policy == "act" and k in ACT_IGNORES)
+                  and not (k == "own_joint_dropout_scope" and not made["own_joint_dropout"] and not config["own_joint_dropout"])]
+        if fields:
+            differ["config"] = {k: made.get(k) for k in fields}
+            wanted = {**wanted, "config": {k: config[k] for k in fields}}
     if differ and not redo:
         hint = f"--precision {differ['precision']} matches it, " if "precision" in differ else ""
         raise CommandError(f"{path} was made with {differ}, this run asks for {({k: wanted[k] for k in differ})}; "
@@ -751,8 +769,9 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
     wanted = {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": preset, "recipe": recipe,
               "precision": "bf16" if use_bf16(precision) else "fp32",  # a task's cells in one precision
               "demonstrator": demonstrator}
+    model = lambda variant: (VARIANTS[variant][0], InterACTConfig.preset(preset, **VARIANTS[variant][1]).to_dict())
     todo = [c for c in cells if not finished(result_path(results, recipe, *c, demonstrator),
-                                             {**wanted, "sim_version": sim_aloha.TASK_VERSIONS[c[0]]}, redo)]
+                                             {**wanted, "sim_version": sim_aloha.TASK_VERSIONS[c[0]]}, redo, model(c[1]))]
     print(f"experiment: {len(cells)} cells, {len(cells) - len(todo)} already have a result in {results}/{recipe}/")
     for n, (task, variant, seed) in enumerate(todo):
         start = time.time()
@@ -842,27 +861,31 @@ def against_full(full, other, sub):
     return m0, m1, spread, "below" if m0 - m1 > spread else "above" if m1 - m0 > spread else "within the spread"
 
 
-def trained_apart(full, other, variant):
-    """The InterACTConfig fields, beyond `variant`'s own (VARIANTS), in which the full model's runs and a variant's
-    (or the runs of either among themselves) were trained differently: Table 2 and the grid compare a variant with
-    the full model only where there are none. A result file from before own_joint_dropout_scope existed records no
-    scope: it hid an arm from its decoder and its CLS tokens, not from the CVAE's qpos token. The scope is moot
-    where a run's dropout is 0. Runs that record no config are taken as alike."""
+def trained_apart(full, other, variant, full_variant="interact"):
+    """The InterACTConfig fields, beyond those in which `variant` and `full_variant` are declared to differ
+    (VARIANTS), in which the full model's runs and a variant's (or the runs of either among themselves) were trained
+    differently: Table 2 and the grid compare a variant with the full model only where there are none. A result
+    file from before own_joint_dropout_scope existed records no scope: it hid an arm from its decoder and its CLS
+    tokens, not from the CVAE's qpos token. The scope is moot where a run's dropout is 0. Runs that record no config
+    are taken as alike."""
+    (_, a), (_, b) = VARIANTS[full_variant], VARIANTS[variant]
+    declared = {k for k in {**a, **b} if k not in a or k not in b or a[k] != b[k]}
     settings = [{"own_joint_dropout_scope": None, **r["config"]} for r in full + other if "config" in r]
     moot = {"own_joint_dropout_scope"} if any(not s.get("own_joint_dropout") for s in settings) else set()
-    fields = {k for s in settings for k in s} - set(VARIANTS[variant][1]) - moot
+    fields = {k for s in settings for k in s} - declared - moot
     return sorted(k for k in fields if len({json.dumps(s.get(k)) for s in settings}) > 1)
 
 
-def ablation_verdicts(cells, tasks, rows=TABLE2):
+def ablation_verdicts(cells, tasks, rows=TABLE2, full_name="the full model"):
     """Table 2's claim per ablation, task and subtask (ensembled; every subtask, as a last one near 0 cannot show a
-    loss): below the full model, rows[0], by more than the spread (against_full; 2 seeds of each needed)."""
-    lines = ["\n### Below the full model by more than the spread? (each subtask, temporal ensembling; the spread: "
+    loss): below the full model, rows[0] (the grid's: its control), by more than the spread (against_full; 2 seeds
+    of each needed)."""
+    lines = [f"\n### Below {full_name} by more than the spread? (each subtask, temporal ensembling; the spread: "
              "the larger of the cells' std over seeds and one cell's binomial std over its rollouts)\n"]
     for variant, task in ((v, t) for v in rows[1:] for t in tasks if cells.get((t, v))):
         full, ablated = (cells.get((task, v), []) for v in (rows[0], variant))
-        if apart := trained_apart(full, ablated, variant):  # said first: more seeds would not make them comparable
-            lines.append(f"- {VARIANT_LABELS[variant]}, {task}: not compared, its cells and the full model's were trained "
+        if apart := trained_apart(full, ablated, variant, rows[0]):  # said first: more seeds would not make them comparable
+            lines.append(f"- {VARIANT_LABELS[variant]}, {task}: not compared, its cells and {full_name}'s were trained "
                          f"apart in {', '.join(apart)}: rerun the older")
             continue
         if min(len(full), len(ablated)) < 2:
@@ -891,40 +914,43 @@ def needs_third_seed(runs, subtasks):
 
 
 def grid_decision(cells, rows=GRID):
-    """The grid's rule, fixed before its cells ran. Stage 1, Slot Insertion: of the variants of today's setting
-    (rows[0]) not ruled out, the two with the best insert rate go on to stage 2, the other tasks (one ruled out
-    there gives its place to the next). Ruled out: a COORDINATION subtask (ensembled, 2 seeds of each) below
-    today's by more than the spread (against_full); stage 1 waits while a variant has 2 seeds on a task where
-    today's has fewer, as it cannot yet be ruled out there. Of today's and the two, adopt the one with the best
-    mean over the COORDINATION subtasks, each task's taken once its seeds agree (needs_third_seed): one recipe for
-    all three tasks. Lines for grid.md, ending with the decision or what it still waits for."""
+    """The grid's rule, fixed before its cells ran. Stage 1, Slot Insertion: of the variants of the control (rows[0],
+    the preset's setting when the grid began) not ruled out, the two with the best insert rate go on to stage 2, the
+    other tasks (one ruled out there gives its place to the next). Ruled out: a COORDINATION subtask (ensembled, 2
+    seeds of each) below the control's by more than the spread (against_full); stage 1 waits while a variant has 2
+    seeds on a task where the control has fewer, as it cannot yet be ruled out there. Of the control and the two,
+    adopt the one with the best mean over the COORDINATION subtasks, each task's taken once its seeds agree
+    (needs_third_seed): one recipe for all three tasks. Lines for grid.md, ending with the decision or what it still
+    waits for."""
     lines = ["\n### The rule: the best mean over Table 1's coordination subtasks ("
-             + ", ".join(f"{t} {s}" for t, s in COORDINATION) + "; temporal ensembling), none below today's by more "
+             + ", ".join(f"{t} {s}" for t, s in COORDINATION) + "; temporal ensembling), none below the control's by more "
              f"than the spread, a task's 2 seeds more than {SEED_AGREEMENT} points apart given a third first; stage 2 takes "
              "stage 1's two best on slot_insertion insert\n"]
-    today = rows[0]
+    control = rows[0]
+    preset_rate = InterACTConfig.preset("cpu").own_joint_dropout  # the full model's, which VARIANT_LABELS leaves unsaid
+    label = lambda v: VARIANT_LABELS[v] + (f" (own-joint dropout {preset_rate:g}, the preset's)" if v == "interact" else "")
     runs = lambda t, v: cells.get((t, v), [])  # a cell's result files, one a seed
     ensembled = lambda t, v, sub: mean_std([r["success"]["ensemble"][sub] for r in runs(t, v)])[0]
     third = lambda t, v: needs_third_seed(runs(t, v), [s for task, s in COORDINATION if task == t])
     slot = {v: ensembled("slot_insertion", v, "insert") for v in rows if len(runs("slot_insertion", v)) >= 2}
     tasks = list(dict.fromkeys(t for t, _ in COORDINATION))
-    # per variant: the tasks on which its cells and today's were trained apart (trained_apart), and so not compared
+    # per variant: the tasks on which its cells and the control's were trained apart (trained_apart), and so not compared
     unlike = {v: {} for v in rows}
     for v, t in ((v, t) for v in rows for t in tasks if runs(t, v)):
-        if fields := trained_apart(runs(t, today), runs(t, v), v):
+        if fields := trained_apart(runs(t, control), runs(t, v), v, control):
             unlike[v][t] = fields
-    alike = lambda t, v: v != today and t not in unlike[v]  # a variant that may be set against today's on task t
+    alike = lambda t, v: v != control and t not in unlike[v]  # a variant that may be set against the control on task t
     below, values = {}, {}  # per variant: the subtasks ruled out on; its COORDINATION means, once all are measured
     for v in rows:
         below[v] = [f"{t} {s}" for t, s in COORDINATION
-                    if alike(t, v) and min(len(runs(t, v)), len(runs(t, today))) >= 2
-                    and against_full(runs(t, today), runs(t, v), s)[3] == "below"]
+                    if alike(t, v) and min(len(runs(t, v)), len(runs(t, control))) >= 2
+                    and against_full(runs(t, control), runs(t, v), s)[3] == "below"]
         if all(len(runs(t, v)) >= 2 and not third(t, v) for t, _ in COORDINATION):
             values[v] = [ensembled(t, v, s) for t, s in COORDINATION]
     score = {v: float(np.mean(m)) for v, m in values.items()}
     stage1 = list(rows[1:])
-    # per variant: the tasks where it has 2 seeds and today's fewer, so that it cannot yet be ruled out there
-    unmatched = {v: [t for t in tasks if alike(t, v) and len(runs(t, v)) >= 2 and len(runs(t, today)) < 2]
+    # per variant: the tasks where it has 2 seeds and the control fewer, so that it cannot yet be ruled out there
+    unmatched = {v: [t for t in tasks if alike(t, v) and len(runs(t, v)) >= 2 and len(runs(t, control)) < 2]
                  for v in rows}
     chosen = None
     if all(v in slot and "slot_insertion" not in unlike[v] and not unmatched[v] for v in stage1):
@@ -932,42 +958,42 @@ def grid_decision(cells, rows=GRID):
     for v in rows:
         what = [f"slot_insertion insert {slot[v]:.0f}" if v in slot else "slot_insertion: needs 2 seeds"]
         if unlike[v]:
-            what.append("trained apart from today's, so not compared, on " + ", ".join(
+            what.append("trained apart from the control, so not compared, on " + ", ".join(
                 f"{t} ({', '.join(f)})" for t, f in unlike[v].items()))
         if unmatched[v]:
-            what.append("not yet compared on " + ", ".join(unmatched[v]) + ", where today's has fewer than 2 seeds")
+            what.append("not yet compared on " + ", ".join(unmatched[v]) + ", where the control has fewer than 2 seeds")
         if below[v]:
-            what.append(f"ruled out, {', '.join(below[v])} below today's")
+            what.append(f"ruled out, {', '.join(below[v])} below the control's")
         elif chosen is not None and v in stage1 and v not in chosen:
             what.append("left at stage 1")
         if v in values:
             what.append(", ".join(f"{m:.0f}" for m in values[v]) + f": mean {score[v]:.1f}")
-        elif not below[v] and (v == today or (chosen and v in chosen)):
+        elif not below[v] and (v == control or (chosen and v in chosen)):
             few = dict.fromkeys(t for t, _ in COORDINATION if len(runs(t, v)) < 2 and t != "slot_insertion")  # said first
             apart = dict.fromkeys(t for t, _ in COORDINATION if third(t, v))
             if few:
                 what.append("needs 2 seeds on " + ", ".join(few))
             if apart:
                 what.append(f"needs a third seed on {', '.join(apart)} (2 seeds more than {SEED_AGREEMENT} points apart)")
-        lines.append(f"- {VARIANT_LABELS[v]}: " + "; ".join(what))
-    finalists = [today] + (chosen or [])
-    if unlike_today := [v for v in (stage1 if chosen is None else finalists) if unlike[v]]:
-        lines.append("\nNot decided: " + ", ".join(VARIANT_LABELS[v] for v in unlike_today) + " and today's setting were "
+        lines.append(f"- {label(v)}: " + "; ".join(what))
+    finalists = [control] + (chosen or [])
+    if unlike_control := [v for v in (stage1 if chosen is None else finalists) if unlike[v]]:
+        lines.append("\nNot decided: " + ", ".join(label(v) for v in unlike_control) + " and the control were "
                      "trained apart; rerun the older cells.")
     elif waiting := [t for t in tasks if any(t in unmatched[v] for v in stage1)]:
-        lines.append(f"\nNot decided: today's setting needs 2 seeds on {', '.join(waiting)} to be set against the "
+        lines.append(f"\nNot decided: the control needs 2 seeds on {', '.join(waiting)} to be set against the "
                      "variants there.")
     elif chosen is None:
         lines.append("\nNot decided: stage 1 is not complete.")
     elif not all(v in score for v in finalists):
         lines.append("\nNot decided: stage 2 needs more seeds of "
-                     + ", ".join(VARIANT_LABELS[v] for v in finalists if v not in score) + " (the lines above say where).")
+                     + ", ".join(label(v) for v in finalists if v not in score) + " (the lines above say where).")
     else:
         best = max(finalists, key=score.get)
-        if best == today:
-            lines.append(f"\nKept by the rule: {VARIANT_LABELS[today]}, today's setting (mean {score[today]:.1f}).")
+        if best == control:
+            lines.append(f"\nKept by the rule: {label(control)}, the control (mean {score[control]:.1f}).")
         else:
-            lines.append(f"\nAdopted by the rule: {VARIANT_LABELS[best]} (mean {score[best]:.1f}).")
+            lines.append(f"\nAdopted by the rule: {label(best)} (mean {score[best]:.1f}).")
     return lines + [""]
 
 
@@ -1075,7 +1101,8 @@ def write_tables(results):
              + ", ".join(f"{t} v{sim_aloha.TASK_VERSIONS[t]}" for t in tasks) + ".\n")
     paths = {}
     for name, rows, paper, title in (
-            ("table1", ("act", "interact"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
+            # Table 1 shows the grid's control beside the full model: the preset's rate before the grid adopted 0.2
+            ("table1", ("act", "interact", "strong_joint_dropout"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
             ("table2", TABLE2, PAPER_TABLE2, "Table 2: ablations of InterACT"),
             ("grid", GRID, {}, "The own-joint dropout grid: InterACT's recipe against its variants")):
         body = [f"# {title} (built by `python train.py experiment` from {shown}/<recipe>/[human/]<task>/<variant>/"
@@ -1089,12 +1116,12 @@ def write_tables(results):
             kinds = sorted({(r["steps"], r["demos"], r["eval_episodes"]) for runs in mine.values() for r in runs})
             body.append(f"\n## {REGIME_NAMES[demonstrator].capitalize()} demonstrations ({REGIMES[demonstrator]}), "
                         f"recipe `{recipe}` ({RECIPES[recipe]}; steps, demos, rollouts: " + ", ".join("/".join(map(str, k)) for k in kinds) + ")\n")
-            if setting := full_model_setting(mine, full=next(v for v in rows if v != "act")):  # its first InterACT row
+            if setting := full_model_setting(mine):
                 body.append(setting)
             for mode in MODES:
                 body += [f"\n### {MODE_LABELS[mode]}\n", table_markdown(mine, rows, paper, mode, tasks), ""]
             if name != "table1":
-                body += ablation_verdicts(mine, tasks, rows)
+                body += ablation_verdicts(mine, tasks, rows, "the control" if name == "grid" else "the full model")
             if name == "grid":
                 body += grid_decision(mine)
         paths[name] = os.path.join(results, f"{name}.md")
@@ -1326,8 +1353,9 @@ def parse_args(argv):
     x.add_argument("--tasks", nargs="+", choices=sim_aloha.TASKS, default=list(sim_aloha.TASKS), help="sim tasks")
     x.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=["act", "interact"],
                    help="act, interact (Table 1, the default); Table 2's ablations no_cls, no_cross_segment, no_sync, "
-                        "no_cvae; the own-joint dropout grid: no_joint_dropout, weak_joint_dropout (0.2), "
-                        "decoder_joint_dropout (from its own decoder only), one_cls (1 CLS token a segment)")
+                        "no_cvae; the own-joint dropout grid: strong_joint_dropout (0.5, its control), "
+                        "no_joint_dropout, decoder_joint_dropout (0.5, from its own decoder only), one_cls (0.5, "
+                        "1 CLS token a segment); interact is its weaker rate, 0.2")
     x.add_argument("--recipe", choices=sorted(RECIPES), default="cpu", help="how the cells are trained (default cpu)")
     x.add_argument("--demonstrator", choices=sim_aloha.DEMONSTRATORS, default="scripted",
                    help="the regime: the cells train on scripted (default) or human-like demonstrations")

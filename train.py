@@ -737,9 +737,10 @@ def finished(path, wanted, redo=False, model=None):
     if model is not None and "config" in r:
         policy, config = model
         made = {"own_joint_dropout_scope": None, **r["config"]}  # a file from before the scope existed records none
-        fields = [k for k in config if json.dumps(made.get(k)) != json.dumps(config[k])
-                  and not (policy == "act" and k in ACT_IGNORES)
-                  and not (k == "own_joint_dropout_scope" and not made["own_joint_dropout"] and not config["own_joint_dropout"])]
+        ignored = set(ACT_IGNORES) if policy == "act" else set()
+        if not made.get("own_joint_dropout") and not config.get("own_joint_dropout"):
+            ignored.add("own_joint_dropout_scope")  # where no arm is hidden, it does not matter from what
+        fields = [k for k in config if k not in ignored and json.dumps(made.get(k)) != json.dumps(config[k])]
         if fields:
             differ["config"] = {k: made.get(k) for k in fields}
             wanted = {**wanted, "config": {k: config[k] for k in fields}}

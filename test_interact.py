@@ -1384,7 +1384,9 @@ def test_the_grid_rule_takes_stage_1s_best_two_and_adopts_by_the_coordination_me
     write_result(tmp_path, "peg_insertion", "one_cls", 2, (80, 90, 10))  # contact 60: 60, 60, 10, 60
     assert "- InterACT (0.5, 1 CLS token a segment): slot_insertion insert 60; 60, 60, 10, 60: mean 47.5" in decision()
     assert "Adopted by the rule: InterACT (own-joint dropout 0.2, the preset's) (mean 52.5)." in decision()
-    assert decision() in open(train_py.write_tables(str(tmp_path))["grid"]).read()  # grid.md ends with it
+    grid_md = open(train_py.write_tables(str(tmp_path))["grid"]).read()
+    assert decision() in grid_md  # grid.md ends with it
+    assert "- InterACT (own-joint dropout 0.2, the preset's), transfer_cube: touch 90 against 90" in grid_md  # vs the control
 
 
 def test_the_grid_rule_keeps_the_control_where_no_finalist_beats_it(tmp_path):

@@ -688,6 +688,14 @@ VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no 
                   "strong_joint_dropout": "InterACT (own-joint dropout 0.5)",
                   "decoder_joint_dropout": "InterACT (0.5, an arm hidden from its own decoder only)",
                   "one_cls": "InterACT (0.5, 1 CLS token a segment)"}
+
+
+def grid_label(variant):
+    """VARIANT_LABELS' name, and for the full model the rate it has, which the grid sets against the others."""
+    rate = InterACTConfig.preset("cpu").own_joint_dropout
+    return VARIANT_LABELS[variant] + (f" (own-joint dropout {rate:g}, the preset's)" if variant == "interact" else "")
+
+
 # The paper's figures (human demonstrations, 480x640, GPU; 3 seeds x 50 episodes), for comparison
 PAPER_TABLE1 = {"act": {"transfer_cube": (82, 60, 50), "peg_insertion": (76, 66, 20), "slot_insertion": (96, 88)},
                 "interact": {"transfer_cube": (98, 88, 82), "peg_insertion": (88, 78, 44), "slot_insertion": (100, 100)}}
@@ -877,7 +885,7 @@ def trained_apart(full, other, variant, full_variant="interact"):
     return sorted(k for k in fields if len({json.dumps(s.get(k)) for s in settings}) > 1)
 
 
-def ablation_verdicts(cells, tasks, rows=TABLE2, full_name="the full model"):
+def ablation_verdicts(cells, tasks, rows=TABLE2, full_name="the full model", label=VARIANT_LABELS.get):
     """Table 2's claim per ablation, task and subtask (ensembled; every subtask, as a last one near 0 cannot show a
     loss): below the full model, rows[0] (the grid's: its control), by more than the spread (against_full; 2 seeds
     of each needed)."""
@@ -886,17 +894,17 @@ def ablation_verdicts(cells, tasks, rows=TABLE2, full_name="the full model"):
     for variant, task in ((v, t) for v in rows[1:] for t in tasks if cells.get((t, v))):
         full, ablated = (cells.get((task, v), []) for v in (rows[0], variant))
         if apart := trained_apart(full, ablated, variant, rows[0]):  # said first: more seeds would not make them comparable
-            lines.append(f"- {VARIANT_LABELS[variant]}, {task}: not compared, its cells and {full_name}'s were trained "
+            lines.append(f"- {label(variant)}, {task}: not compared, its cells and {full_name}'s were trained "
                          f"apart in {', '.join(apart)}: rerun the older")
             continue
         if min(len(full), len(ablated)) < 2:
-            lines.append(f"- {VARIANT_LABELS[variant]}, {task}: {len(ablated)} seed(s) against {len(full)}: needs 2 seeds of each")
+            lines.append(f"- {label(variant)}, {task}: {len(ablated)} seed(s) against {len(full)}: needs 2 seeds of each")
             continue
         verdicts = []
         for sub in sim_aloha.SUBTASKS[task]:
             m0, m1, spread, verdict = against_full(full, ablated, sub)
             verdicts.append(f"{sub} {m1:.0f} against {m0:.0f}, spread {spread:.0f}: {verdict}")
-        lines.append(f"- {VARIANT_LABELS[variant]}, {task}: " + "; ".join(verdicts))
+        lines.append(f"- {label(variant)}, {task}: " + "; ".join(verdicts))
     return lines + [""]
 
 
@@ -928,8 +936,6 @@ def grid_decision(cells, rows=GRID):
              f"than the spread, a task's 2 seeds more than {SEED_AGREEMENT} points apart given a third first; stage 2 takes "
              "stage 1's two best on slot_insertion insert\n"]
     control = rows[0]
-    preset_rate = InterACTConfig.preset("cpu").own_joint_dropout  # the full model's, which VARIANT_LABELS leaves unsaid
-    label = lambda v: VARIANT_LABELS[v] + (f" (own-joint dropout {preset_rate:g}, the preset's)" if v == "interact" else "")
     runs = lambda t, v: cells.get((t, v), [])  # a cell's result files, one a seed
     ensembled = lambda t, v, sub: mean_std([r["success"]["ensemble"][sub] for r in runs(t, v)])[0]
     third = lambda t, v: needs_third_seed(runs(t, v), [s for task, s in COORDINATION if task == t])
@@ -976,10 +982,10 @@ def grid_decision(cells, rows=GRID):
                 what.append("needs 2 seeds on " + ", ".join(few))
             if apart:
                 what.append(f"needs a third seed on {', '.join(apart)} (2 seeds more than {SEED_AGREEMENT} points apart)")
-        lines.append(f"- {label(v)}: " + "; ".join(what))
+        lines.append(f"- {grid_label(v)}: " + "; ".join(what))
     finalists = [control] + (chosen or [])
     if unlike_control := [v for v in (stage1 if chosen is None else finalists) if unlike[v]]:
-        lines.append("\nNot decided: " + ", ".join(label(v) for v in unlike_control) + " and the control were "
+        lines.append("\nNot decided: " + ", ".join(grid_label(v) for v in unlike_control) + " and the control were "
                      "trained apart; rerun the older cells.")
     elif waiting := [t for t in tasks if any(t in unmatched[v] for v in stage1)]:
         lines.append(f"\nNot decided: the control needs 2 seeds on {', '.join(waiting)} to be set against the "
@@ -988,13 +994,13 @@ def grid_decision(cells, rows=GRID):
         lines.append("\nNot decided: stage 1 is not complete.")
     elif not all(v in score for v in finalists):
         lines.append("\nNot decided: stage 2 needs more seeds of "
-                     + ", ".join(label(v) for v in finalists if v not in score) + " (the lines above say where).")
+                     + ", ".join(grid_label(v) for v in finalists if v not in score) + " (the lines above say where).")
     else:
         best = max(finalists, key=score.get)
         if best == control:
-            lines.append(f"\nKept by the rule: {label(control)}, the control (mean {score[control]:.1f}).")
+            lines.append(f"\nKept by the rule: {grid_label(control)}, the control (mean {score[control]:.1f}).")
         else:
-            lines.append(f"\nAdopted by the rule: {label(best)} (mean {score[best]:.1f}).")
+            lines.append(f"\nAdopted by the rule: {grid_label(best)} (mean {score[best]:.1f}).")
     return lines + [""]
 
 
@@ -1122,7 +1128,8 @@ def write_tables(results):
             for mode in MODES:
                 body += [f"\n### {MODE_LABELS[mode]}\n", table_markdown(mine, rows, paper, mode, tasks), ""]
             if name != "table1":
-                body += ablation_verdicts(mine, tasks, rows, "the control" if name == "grid" else "the full model")
+                body += (ablation_verdicts(mine, tasks, rows, "the control", grid_label) if name == "grid"
+                         else ablation_verdicts(mine, tasks, rows))
             if name == "grid":
                 body += grid_decision(mine)
         paths[name] = os.path.join(results, f"{name}.md")

@@ -1387,6 +1387,13 @@ def test_the_grid_rule_takes_stage_1s_best_two_and_adopts_by_the_coordination_me
     grid_md = open(train_py.write_tables(str(tmp_path))["grid"]).read()
     assert decision() in grid_md  # grid.md ends with it
     assert "- InterACT (own-joint dropout 0.2, the preset's), transfer_cube: touch 90 against 90" in grid_md  # vs the control
+    # Table 1's cells of another regime (the grid's control and the model it adopted) are no grid of that regime's
+    write_result(tmp_path, "slot_insertion", "interact", 0, (100, 50), demonstrator="human")
+    write_result(tmp_path, "slot_insertion", "strong_joint_dropout", 0, (100, 40), demonstrator="human")
+    grid_md = open(train_py.write_tables(str(tmp_path))["grid"]).read()
+    assert "## Scripted demonstrations" in grid_md and "## Human-like" not in grid_md
+    write_result(tmp_path, "slot_insertion", "one_cls", 0, (100, 40), demonstrator="human")  # a variant of its own
+    assert "## Human-like" in open(train_py.write_tables(str(tmp_path))["grid"]).read()
 
 
 def test_the_grid_rule_keeps_the_control_where_no_finalist_beats_it(tmp_path):

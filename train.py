@@ -681,6 +681,7 @@ VARIANTS = {  # name: (policy, InterACTConfig fields over the preset): Table 1's
 }
 # the grid's rows, its control first; "interact" is the weaker rate, 0.2, which the grid adopted
 GRID = ("strong_joint_dropout", "no_joint_dropout", "interact", "decoder_joint_dropout", "one_cls")
+TABLE1 = ("act", "interact", "strong_joint_dropout")  # its rows: the grid's control beside the model it adopted
 TABLE2 = ("interact", "no_cls", "no_cross_segment", "no_sync", "no_cvae", "no_joint_dropout")  # its rows
 VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no CLS tokens)",
                   "no_cross_segment": "InterACT (no CS encoder)", "no_sync": "InterACT (no sync block)",
@@ -1108,8 +1109,7 @@ def write_tables(results):
              + ", ".join(f"{t} v{sim_aloha.TASK_VERSIONS[t]}" for t in tasks) + ".\n")
     paths = {}
     for name, rows, paper, title in (
-            # Table 1 shows the grid's control beside the full model: the preset's rate before the grid adopted 0.2
-            ("table1", ("act", "interact", "strong_joint_dropout"), PAPER_TABLE1, "Table 1: ACT vs InterACT"),
+            ("table1", TABLE1, PAPER_TABLE1, "Table 1: ACT vs InterACT"),
             ("table2", TABLE2, PAPER_TABLE2, "Table 2: ablations of InterACT"),
             ("grid", GRID, {}, "The own-joint dropout grid: InterACT's recipe against its variants")):
         body = [f"# {title} (built by `python train.py experiment` from {shown}/<recipe>/[human/]<task>/<variant>/"
@@ -1118,7 +1118,8 @@ def write_tables(results):
             body += claim_lines(regimes)
         for (demonstrator, cells), recipe in ((c, r) for c in regimes.items() for r in RECIPES):
             mine = {(t, v): runs for (rc, t, v), runs in cells.items() if rc == recipe}
-            if not any(v in (rows if name == "table1" else rows[1:]) for _, v in mine):  # Table 2, the grid: a variant
+            # Table 2 and the grid: a section where a variant of theirs ran, not Table 1's cells alone
+            if not any(v in rows and (name == "table1" or v not in TABLE1) for _, v in mine):
                 continue
             kinds = sorted({(r["steps"], r["demos"], r["eval_episodes"]) for runs in mine.values() for r in runs})
             body.append(f"\n## {REGIME_NAMES[demonstrator].capitalize()} demonstrations ({REGIMES[demonstrator]}), "

@@ -727,6 +727,12 @@ def read_result(path):
         return {"sim_version": 1, "precision": "fp32", "demonstrator": "scripted", **json.load(f)}
 
 
+def recorded_config(r):
+    """The model config a result file records; one from before own_joint_dropout_scope existed records no scope,
+    read as None (it hid an arm from its decoder and its CLS tokens, not from the CVAE's qpos token)."""
+    return {"own_joint_dropout_scope": None, **r["config"]}
+
+
 # InterACTConfig fields that ACT's model does not read: a cell of ACT is not told apart by them (finished)
 ACT_IGNORES = ("encoder_blocks", "n_cls_arm", "n_cls_visual", "decoder_layers", "sync_after", "sync_layers",
                "cls_to_decoder", "cross_segment", "sync_block", "own_joint_dropout", "own_joint_dropout_scope")
@@ -745,7 +751,7 @@ def finished(path, wanted, redo=False, model=None):
     differ = {k: r.get(k) for k, v in wanted.items() if r.get(k) != v}
     if model is not None and "config" in r:
         policy, config = model
-        made = {"own_joint_dropout_scope": None, **r["config"]}  # a file from before the scope existed records none
+        made = recorded_config(r)
         ignored = set(ACT_IGNORES) if policy == "act" else set()
         if not made.get("own_joint_dropout") and not config.get("own_joint_dropout"):
             ignored.add("own_joint_dropout_scope")  # where no arm is hidden, it does not matter from what
@@ -880,7 +886,7 @@ def trained_apart(full, other, variant, full_variant="interact"):
     are taken as alike."""
     (_, a), (_, b) = VARIANTS[full_variant], VARIANTS[variant]
     declared = {k for k in {**a, **b} if k not in a or k not in b or a[k] != b[k]}
-    settings = [{"own_joint_dropout_scope": None, **r["config"]} for r in full + other if "config" in r]
+    settings = [recorded_config(r) for r in full + other if "config" in r]
     moot = {"own_joint_dropout_scope"} if any(not s.get("own_joint_dropout") for s in settings) else set()
     fields = {k for s in settings for k in s} - declared - moot
     return sorted(k for k in fields if len({json.dumps(s.get(k)) for s in settings}) > 1)

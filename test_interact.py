@@ -1444,8 +1444,9 @@ def test_table2_and_the_grid_compare_no_cells_trained_apart_from_the_full_model_
     assert ("slot_insertion insert 20; ruled out, peg_insertion contact, peg_insertion insert, slot_insertion insert "
             "below the control's") in grid_decision_text(tmp_path)
     write_result(tmp_path, "slot_insertion", "strong_joint_dropout", 1, (100, 50), config=earlier)  # seeds of the full model apart
-    assert "trained apart in own_joint_dropout_scope" in "\n".join(
-        train_py.ablation_verdicts(task_cells(tmp_path), ["slot_insertion"], train_py.GRID, "the control"))
+    verdicts = "\n".join(train_py.ablation_verdicts(task_cells(tmp_path), ["slot_insertion"], train_py.GRID, "the control"))
+    assert ("- InterACT (no own-joint dropout), slot_insertion: not compared, its cells and the control's were trained "
+            "apart in own_joint_dropout_scope") in verdicts  # moot for the variant's runs, not among the control's
     one = tmp_path / "one"  # a single seed of the control: the lasting reason, trained apart, is the one given
     write_result(one, "slot_insertion", "strong_joint_dropout", 0, (100, 50), config=control)
     for seed in (0, 1):

@@ -733,6 +733,12 @@ def recorded_config(r):
     return {"own_joint_dropout_scope": None, **r["config"]}
 
 
+def scope_moot(config):
+    """Whether own_joint_dropout_scope does not matter to the model `config` trained: where no arm is hidden
+    (own-joint dropout 0), it does not matter from what it would be hidden."""
+    return not config.get("own_joint_dropout")
+
+
 # InterACTConfig fields that ACT's model does not read: a cell of ACT is not told apart by them (finished)
 ACT_IGNORES = ("encoder_blocks", "n_cls_arm", "n_cls_visual", "decoder_layers", "sync_after", "sync_layers",
                "cls_to_decoder", "cross_segment", "sync_block", "own_joint_dropout", "own_joint_dropout_scope")
@@ -753,8 +759,8 @@ def finished(path, wanted, redo=False, model=None):
         policy, config = model
         made = recorded_config(r)
         ignored = set(ACT_IGNORES) if policy == "act" else set()
-        if not made.get("own_joint_dropout") and not config.get("own_joint_dropout"):
-            ignored.add("own_joint_dropout_scope")  # where no arm is hidden, it does not matter from what
+        if scope_moot(made) and scope_moot(config):
+            ignored.add("own_joint_dropout_scope")
         fields = [k for k in config if k not in ignored and json.dumps(made.get(k)) != json.dumps(config[k])]
         if fields:
             differ["config"] = {k: made.get(k) for k in fields}
@@ -882,14 +888,15 @@ def trained_apart(full, other, variant, full_variant="interact"):
     (VARIANTS), in which the full model's runs and a variant's (or the runs of either among themselves) were trained
     differently: Table 2 and the grid compare a variant with the full model only where there are none. A result
     file from before own_joint_dropout_scope existed records no scope: it hid an arm from its decoder and its CLS
-    tokens, not from the CVAE's qpos token. The scope is moot where a run's dropout is 0. Runs that record no config
-    are taken as alike."""
+    tokens, not from the CVAE's qpos token. The scope is compared among the runs that hide an arm (scope_moot).
+    Runs that record no config are taken as alike."""
     (_, a), (_, b) = VARIANTS[full_variant], VARIANTS[variant]
     declared = {k for k in {**a, **b} if k not in a or k not in b or a[k] != b[k]}
     settings = [recorded_config(r) for r in full + other if "config" in r]
-    moot = {"own_joint_dropout_scope"} if any(not s.get("own_joint_dropout") for s in settings) else set()
-    fields = {k for s in settings for k in s} - declared - moot
-    return sorted(k for k in fields if len({json.dumps(s.get(k)) for s in settings}) > 1)
+
+    def values(k):
+        return {json.dumps(s.get(k)) for s in settings if k != "own_joint_dropout_scope" or not scope_moot(s)}
+    return sorted(k for k in {k for s in settings for k in s} - declared if len(values(k)) > 1)
 
 
 def ablation_verdicts(cells, tasks, rows=TABLE2, full_name="the full model", label=VARIANT_LABELS.get):

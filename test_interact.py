@@ -1609,9 +1609,8 @@ def test_each_variant_trains_its_model_a_plain_experiment_writes_under_runs_and_
         # the model a cell trained is the cpu preset with its variant's fields (VARIANTS): a cell whose setting the
         # preset no longer is (an adopted change) must move to a variant that names it, or, as Table 2's ablations
         # of an earlier own-joint dropout, wait for their rerun, which a plain run then refuses to skip
-        model = (train_py.VARIANTS[r["variant"]][0], InterACTConfig.preset("cpu", **train_py.VARIANTS[r["variant"]][1]).to_dict())
         try:
-            assert train_py.finished(path, wanted, model=model), path
+            assert train_py.finished(path, wanted, model=train_py.variant_model(r["variant"])), path
         except train_py.CommandError as e:
             assert r["variant"] in train_py.TABLE2[1:] and "{'config': {'own_joint_dropout" in str(e), (path, e)
         precisions.setdefault((r["recipe"], r["demonstrator"], r["task"]), set()).add(r["precision"])

@@ -691,6 +691,12 @@ VARIANT_LABELS = {"act": "ACT", "interact": "InterACT", "no_cls": "InterACT (no 
                   "one_cls": "InterACT (0.5, 1 CLS token a segment)"}
 
 
+def variant_model(variant, preset="cpu"):
+    """(policy name, config dict) of the model that `variant` trains: `preset` with the variant's fields (VARIANTS)."""
+    policy, overrides = VARIANTS[variant]
+    return policy, InterACTConfig.preset(preset, **overrides).to_dict()
+
+
 def grid_label(variant):
     """VARIANT_LABELS' name, and for the full model the rate it has, which the grid sets against the others."""
     rate = InterACTConfig.preset("cpu").own_joint_dropout
@@ -791,9 +797,9 @@ def experiment(tasks=sim_aloha.TASKS, variants=tuple(VARIANTS), seeds=(0,), step
     wanted = {"steps": steps, "demos": demos, "eval_episodes": eval_episodes, "preset": preset, "recipe": recipe,
               "precision": "bf16" if use_bf16(precision) else "fp32",  # a task's cells in one precision
               "demonstrator": demonstrator}
-    model = lambda variant: (VARIANTS[variant][0], InterACTConfig.preset(preset, **VARIANTS[variant][1]).to_dict())
     todo = [c for c in cells if not finished(result_path(results, recipe, *c, demonstrator),
-                                             {**wanted, "sim_version": sim_aloha.TASK_VERSIONS[c[0]]}, redo, model(c[1]))]
+                                             {**wanted, "sim_version": sim_aloha.TASK_VERSIONS[c[0]]}, redo,
+                                             variant_model(c[1], preset))]
     print(f"experiment: {len(cells)} cells, {len(cells) - len(todo)} already have a result in {results}/{recipe}/")
     for n, (task, variant, seed) in enumerate(todo):
         start = time.time()

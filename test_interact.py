@@ -1522,6 +1522,8 @@ def test_a_result_of_the_same_variant_name_but_another_model_is_not_the_cell(tmp
         train_py.finished(path, wanted, model=model("interact", own_joint_dropout=0.5))
     write_result(tmp_path, "slot_insertion", "interact", 0, (100, 50), config={**old, "own_joint_dropout": 0.0})
     assert train_py.finished(path, wanted, model=model("interact", own_joint_dropout=0.0))  # no dropout: scope moot
+    with pytest.raises(train_py.CommandError, match=r"made with \{'config': \{'own_joint_dropout': 0.0\}\}, this"):
+        train_py.finished(path, wanted, model=model("interact", own_joint_dropout=0.2))  # the rate alone, not the scope
     write_result(tmp_path, "slot_insertion", "interact", 0, (100, 50))  # no config recorded: taken as this model's
     assert train_py.finished(path, wanted, model=model("interact", own_joint_dropout=0.2))
 

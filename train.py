@@ -765,7 +765,7 @@ def finished(path, wanted, redo=False, model=None):
         policy, config = model
         made = recorded_config(r)
         ignored = set(ACT_IGNORES) if policy == "act" else set()
-        if scope_moot(made) and scope_moot(config):
+        if scope_moot(made) or scope_moot(config):  # where only one hides an arm, their rates differ: said alone
             ignored.add("own_joint_dropout_scope")
         fields = [k for k in config if k not in ignored and json.dumps(made.get(k)) != json.dumps(config[k])]
         if fields:
@@ -1127,10 +1127,11 @@ def write_tables(results):
              "120x160 images, a CPU; the paper's: human demonstrations, 480x640, 3 seeds x 50 rollouts. Sim versions: "
              + ", ".join(f"{t} v{sim_aloha.TASK_VERSIONS[t]}" for t in tasks) + ".\n")
     paths = {}
-    for name, rows, paper, title in (
-            ("table1", TABLE1, PAPER_TABLE1, "Table 1: ACT vs InterACT"),
-            ("table2", TABLE2, PAPER_TABLE2, "Table 2: ablations of InterACT"),
-            ("grid", GRID, {}, "The own-joint dropout grid: InterACT's recipe against its variants")):
+    for name, rows, paper, title, against in (  # against: whom the variants are set against, and their labels
+            ("table1", TABLE1, PAPER_TABLE1, "Table 1: ACT vs InterACT", None),
+            ("table2", TABLE2, PAPER_TABLE2, "Table 2: ablations of InterACT", ("the full model", VARIANT_LABELS.get)),
+            ("grid", GRID, {}, "The own-joint dropout grid: InterACT's recipe against its variants",
+             ("the control", grid_label))):
         body = [f"# {title} (built by `python train.py experiment` from {shown}/<recipe>/[human/]<task>/<variant>/"
                 "seed*.json)\n", intro]
         if name == "table1":
@@ -1147,9 +1148,8 @@ def write_tables(results):
                 body.append(setting)
             for mode in MODES:
                 body += [f"\n### {MODE_LABELS[mode]}\n", table_markdown(mine, rows, paper, mode, tasks), ""]
-            if name != "table1":
-                body += (ablation_verdicts(mine, tasks, rows, "the control", grid_label) if name == "grid"
-                         else ablation_verdicts(mine, tasks, rows))
+            if against:
+                body += ablation_verdicts(mine, tasks, rows, *against)
             if name == "grid":
                 body += grid_decision(mine)
         paths[name] = os.path.join(results, f"{name}.md")

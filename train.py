@@ -765,7 +765,7 @@ def finished(path, wanted, redo=False, model=None):
         policy, config = model
         made = recorded_config(r)
         ignored = set(ACT_IGNORES) if policy == "act" else set()
-        if scope_moot(made) or scope_moot(config):  # where only one hides an arm, their rates differ: said alone
+        if scope_moot(made) or scope_moot(config):  # where only one hides an arm their rates differ: name the rate alone
             ignored.add("own_joint_dropout_scope")
         fields = [k for k in config if k not in ignored and json.dumps(made.get(k)) != json.dumps(config[k])]
         if fields:
